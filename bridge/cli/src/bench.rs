@@ -1,0 +1,257 @@
+//! `gymwire bench`: per-step round trips (unary and session stream), batched steps, and T = 100
+//! server-side rollouts, each beside in-process stepping of the same env and a raw TCP
+//! ping-pong of the same payload sizes (the floor), all in one run.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use prost::Message;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+
+use gymwire_bridge::{Client, ClientConfig, OpenOptions};
+use gymwire_proto::controller::LinearGaussianController;
+use gymwire_proto::pb;
+use gymwire_proto::rollout::{Noise, RolloutSpec};
+use gymwire_proto::{Dict, Env, Space, Value};
+
+/// Arguments of `gymwire bench`.
+#[derive(clap::Args)]
+pub(crate) struct BenchArgs {
+    /// grpc://HOST:PORT, or local:ENV_ID for an in-process server.
+    address: String,
+    /// Timed per-step round trips per measurement.
+    #[arg(long, default_value_t = 3000)]
+    steps: usize,
+    /// Timed rollouts.
+    #[arg(long, default_value_t = 200)]
+    rollouts: usize,
+    /// Batch sizes for batched stepping.
+    #[arg(long, value_delimiter = ',', default_value = "1,8,64")]
+    batch: Vec<u32>,
+    /// Also print the results as one JSON object on the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+struct Stats {
+    name: String,
+    p50: f64,
+    p99: f64,
+    mean: f64,
+    n: usize,
+}
+
+fn stats(name: impl Into<String>, mut d: Vec<Duration>) -> Stats {
+    // The first tenth warms caches, connections and the allocator; it is not reported.
+    let warm = d.len() / 10;
+    d.drain(..warm);
+    d.sort();
+    let us = |x: Duration| x.as_secs_f64() * 1e6;
+    let n = d.len().max(1);
+    Stats {
+        name: name.into(),
+        p50: us(d[n / 2]),
+        p99: us(d[(n * 99 / 100).min(n - 1)]),
+        mean: d.iter().map(|x| us(*x)).sum::<f64>() / n as f64,
+        n,
+    }
+}
+
+pub(crate) async fn run(args: BenchArgs) -> Result<()> {
+    let ((rows, targets), target) = crate::with_server(&args.address, async |authority: String| bench(&authority, &args).await).await?;
+    println!("gymwire bench {target}");
+    println!("machine: {}", machine());
+    println!();
+    println!("| measurement | n | p50 µs | p99 µs | mean µs | p50 / raw TCP p50 |");
+    println!("|---|---:|---:|---:|---:|---:|");
+    let floor = rows.iter().find(|r| r.name.starts_with("raw TCP")).map(|r| r.p50).unwrap_or(f64::NAN);
+    for r in &rows {
+        println!("| {} | {} | {:.1} | {:.1} | {:.2} | {:.2} |", r.name, r.n, r.p50, r.p99, r.mean, r.p50 / floor);
+    }
+    println!();
+    for t in &targets {
+        println!("{t}");
+    }
+    if args.json {
+        let j: Vec<_> = rows.iter().map(|r| serde_json::json!({"name": r.name, "n": r.n, "p50_us": r.p50, "p99_us": r.p99, "mean_us": r.mean})).collect();
+        println!("{}", serde_json::json!({"target": target, "machine": machine(), "rows": j, "targets": targets}));
+    }
+    Ok(())
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
+    format!("{cpu}, {cores} cores, {} {}", std::env::consts::OS, std::env::consts::ARCH)
+}
+
+async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<String>)> {
+    let client = Client::connect(authority, ClientConfig::default()).await?;
+    let hs = client.handshake("").await?;
+    let spec = hs.spec.clone();
+    let mut rows = Vec::new();
+    let action = spec.action_space.sample(&mut rand::rng());
+
+    // In-process stepping of the same env, when it is a native one: the limit.
+    let local = gymwire_envs::registry().make(&spec.id, None).ok();
+    let inproc_mean = match local {
+        Some(mut env) => {
+            let d = time_local(env.as_mut(), &action, args.steps * 10)?;
+            let s = stats(format!("in-process step ({})", spec.id), d);
+            let m = s.mean;
+            rows.push(s);
+            Some(m)
+        }
+        None => None,
+    };
+
+    // Payload sizes of one step on the wire, for the raw TCP floor.
+    let mut s = client.open(&OpenOptions::env(spec.id.clone())).await?;
+    s.reset(0, Some(0), &Dict::new()).await?;
+    let st = s.step(0, &action).await?;
+    let req_len = (pb::SessionRequest { id: 1, kind: Some(gymwire_bridge::grpc_client::step_request(0, &action)) }).encoded_len();
+    let resp_len = pb::SessionResponse {
+        id: 1,
+        kind: Some(pb::session_response::Kind::Step(pb::StepResponse {
+            observation: Some(gymwire_proto::convert::value_to_pb(st.observation.clone())),
+            reward: st.reward,
+            terminated: false,
+            truncated: false,
+            info: Some(gymwire_proto::convert::dict_to_pb(st.info.clone())),
+        })),
+    }
+    .encoded_len();
+    let raw = raw_tcp(req_len, resp_len, args.steps).await?;
+    let raw_p50 = {
+        let s = stats(format!("raw TCP ping-pong ({req_len} B → {resp_len} B)"), raw);
+        let p = s.p50;
+        rows.push(s);
+        p
+    };
+
+    // Session stream, one step per round trip.
+    let mut d = Vec::with_capacity(args.steps);
+    for _ in 0..args.steps {
+        let t0 = Instant::now();
+        let st = s.step(0, &action).await?;
+        d.push(t0.elapsed());
+        if st.terminated || st.truncated {
+            s.reset(0, None, &Dict::new()).await?;
+        }
+    }
+    let stream = stats("gRPC session stream step", d);
+    let stream_p50 = stream.p50;
+    rows.push(stream);
+
+    // Unary calls on a server-held session.
+    let mut u = client.open_unary(&OpenOptions::env(spec.id.clone())).await?;
+    u.reset(0, Some(0), &Dict::new()).await?;
+    let mut d = Vec::with_capacity(args.steps);
+    for _ in 0..args.steps {
+        let t0 = Instant::now();
+        let st = u.step(0, &action).await?;
+        d.push(t0.elapsed());
+        if st.terminated || st.truncated {
+            u.reset(0, None, &Dict::new()).await?;
+        }
+    }
+    rows.push(stats("gRPC unary step", d));
+    u.close().await?;
+
+    // Batched steps (NEXT_STEP autoreset keeps every instance running).
+    for &n in &args.batch {
+        let mut b = client.open(&OpenOptions::env(spec.id.clone()).num_envs(n)).await.with_context(|| format!("opening {n} instances"))?;
+        b.reset_batch(Some(0), vec![], &Dict::new(), vec![]).await?;
+        let acts: Vec<&Value> = (0..n).map(|_| &action).collect();
+        let batched = spec.action_space.concatenate(&acts)?;
+        let iters = (args.steps / (n as usize).max(1)).max(200);
+        let mut d = Vec::with_capacity(iters);
+        for _ in 0..iters {
+            let t0 = Instant::now();
+            b.step_batch(&batched).await?;
+            d.push(t0.elapsed());
+        }
+        rows.push(stats(format!("gRPC batched step, N = {n} (per batch)"), d));
+    }
+
+    // Server-side rollout of T = 100 (or the episode limit).
+    let horizon = spec.max_episode_steps.map_or(100, |m| (m as usize).min(100));
+    let mut targets = vec![format!(
+        "session-stream step p50 / raw TCP p50 = {:.2} (target ≤ 1.3)",
+        stream_p50 / raw_p50
+    )];
+    if let Space::Box(bx) = &spec.action_space {
+        let (dx, du) = (spec.observation_space.flatdim(), bx.numel());
+        let ctrl = LinearGaussianController::constant(horizon, dx, &vec![0.0; du], 0.01)?;
+        let mut d = Vec::with_capacity(args.rollouts);
+        for k in 0..args.rollouts {
+            let spec_k = RolloutSpec { reset_seed: Some(k as u64), reset_options: Dict::new(), noise: Noise::Seed(k as u64) };
+            let t0 = Instant::now();
+            s.rollout(horizon, Some(&ctrl), &[(spec_k, None)]).await?;
+            d.push(t0.elapsed());
+        }
+        let r = stats(format!("server-side rollout, T = {horizon}"), d);
+        if let Some(m) = inproc_mean {
+            let budget = 2.0 * stream_p50 + horizon as f64 * m;
+            targets.push(format!(
+                "rollout p50 = {:.1} µs vs budget 2 × stream p50 + {horizon} × in-process step = {budget:.1} µs: {:.2} of budget (target ≤ 1)",
+                r.p50,
+                r.p50 / budget
+            ));
+        }
+        rows.push(r);
+    }
+    s.close().await?;
+    Ok((rows, targets))
+}
+
+fn time_local(env: &mut dyn Env, action: &Value, n: usize) -> Result<Vec<Duration>> {
+    env.reset(Some(0), &Dict::new())?;
+    let mut d = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t0 = Instant::now();
+        let st = env.step(action)?;
+        d.push(t0.elapsed());
+        if st.terminated || st.truncated {
+            env.reset(None, &Dict::new())?;
+        }
+    }
+    Ok(d)
+}
+
+/// Ping-pong of `req` bytes out and `resp` bytes back over loopback TCP with TCP_NODELAY, on the
+/// same tokio runtime as the gRPC measurements.
+async fn raw_tcp(req: usize, resp: usize, n: usize) -> Result<Vec<Duration>> {
+    let listener = TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let server = tokio::spawn(async move {
+        let (mut sock, _) = listener.accept().await?;
+        sock.set_nodelay(true)?;
+        let mut inb = vec![0u8; req];
+        let out = vec![7u8; resp];
+        loop {
+            if sock.read_exact(&mut inb).await.is_err() {
+                return Ok::<_, std::io::Error>(());
+            }
+            sock.write_all(&out).await?;
+        }
+    });
+    let mut sock = TcpStream::connect(addr).await?;
+    sock.set_nodelay(true)?;
+    let out = vec![1u8; req];
+    let mut inb = vec![0u8; resp];
+    let mut d = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t0 = Instant::now();
+        sock.write_all(&out).await?;
+        sock.read_exact(&mut inb).await?;
+        d.push(t0.elapsed());
+    }
+    drop(sock);
+    let _ = server.await;
+    Ok(d)
+}

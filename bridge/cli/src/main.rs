@@ -1,0 +1,175 @@
+//! `gymwire`: serve envs over gRPC, check servers against the protocol, benchmark transports.
+
+mod bench;
+
+use std::net::SocketAddr;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+
+use gymwire_bridge::{Address, ServerConfig};
+use gymwire_conformance::SuiteOptions;
+use gymwire_proto::validate::ActionBounds;
+
+#[derive(Parser)]
+#[command(name = "gymwire", version, about = "Gymnasium envs over the network: serve, check, bench")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Bounds {
+    /// Out-of-bounds actions get INVALID_ARGUMENT.
+    Reject,
+    /// Out-of-bounds actions are clipped into the Box.
+    Clip,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve a native env over gRPC until Ctrl-C or SIGTERM.
+    Serve {
+        /// Env id, e.g. PointMass-v0 or Nav2D-v0 (`gymwire envs` lists them).
+        env_id: String,
+        /// Address to listen on; port 0 picks a free port (printed on start).
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        listen: SocketAddr,
+        /// Env instances per session by default.
+        #[arg(long, default_value_t = 1)]
+        num_envs: u32,
+        /// Most env instances one session may ask for.
+        #[arg(long, default_value_t = 256)]
+        max_num_envs: u32,
+        /// What per-step calls do with out-of-bounds actions.
+        #[arg(long, value_enum, default_value_t = Bounds::Reject)]
+        action_bounds: Bounds,
+        /// Largest message accepted, in bytes.
+        #[arg(long, default_value_t = 64 << 20)]
+        max_message_bytes: usize,
+    },
+    /// Run the protocol conformance suite against a server; exits non-zero on a failure.
+    Check {
+        /// grpc://HOST:PORT, or local:ENV_ID to check an in-process server.
+        address: String,
+        /// Env to check on a multi-env server (default: the server's default env).
+        #[arg(long, default_value = "")]
+        env: String,
+        /// Run only checks whose name contains this.
+        #[arg(long)]
+        filter: Option<String>,
+        /// Seed for every seeded reset.
+        #[arg(long, default_value_t = 1234)]
+        seed: u64,
+        /// Deadline per call, in seconds.
+        #[arg(long, default_value_t = 30.0)]
+        timeout: f64,
+    },
+    /// Benchmark per-step round trips, batched steps and rollouts against in-process stepping
+    /// and a raw TCP ping-pong of the same payload sizes.
+    Bench(bench::BenchArgs),
+    /// List the native env ids.
+    Envs,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    let cli = Cli::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(run(cli.command)) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn run(cmd: Command) -> Result<ExitCode> {
+    match cmd {
+        Command::Serve { env_id, listen, num_envs, max_num_envs, action_bounds, max_message_bytes } => {
+            let registry = gymwire_envs::registry().only(&env_id)?;
+            let mut config = ServerConfig::default()
+                .with_action_bounds(match action_bounds {
+                    Bounds::Reject => ActionBounds::Reject,
+                    Bounds::Clip => ActionBounds::Clip,
+                })
+                .with_max_message_bytes(max_message_bytes);
+            config.max_num_envs = max_num_envs;
+            config = config.with_num_envs(num_envs);
+            let listener = tokio::net::TcpListener::bind(listen).await.with_context(|| format!("cannot listen on {listen}"))?;
+            let addr = listener.local_addr()?;
+            // Tests and scripts read this line to learn the port.
+            println!("gymwire: serving {env_id} on grpc://{addr}");
+            gymwire_bridge::grpc_server::serve_listener(registry, config, listener, shutdown_signal()).await?;
+            eprintln!("gymwire: stopped");
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Check { address, env, filter, seed, timeout } => {
+            let opts = SuiteOptions { env_id: env, seed, timeout: Duration::from_secs_f64(timeout), filter };
+            let (report, target) = with_server(&address, async |authority: String| {
+                let r = gymwire_conformance::run(&authority, opts).await;
+                Ok(r)
+            })
+            .await?;
+            println!("gymwire check {target}");
+            print!("{}", report.table());
+            Ok(if report.passed() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        Command::Bench(args) => {
+            bench::run(args).await?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Envs => {
+            for id in gymwire_envs::registry().ids() {
+                println!("{id}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+/// Runs `f` against the server at `address`; a `local:` address gets an in-process server on a
+/// free loopback port for the duration.
+pub(crate) async fn with_server<T>(address: &str, f: impl AsyncFnOnce(String) -> Result<T>) -> Result<(T, String)> {
+    match Address::parse(address)? {
+        Address::Grpc { authority } => Ok((f(authority).await?, address.to_string())),
+        Address::Local { env_id } => {
+            let registry = gymwire_envs::registry().only(&env_id)?;
+            let server = gymwire_bridge::spawn(registry, ServerConfig::default(), "127.0.0.1:0".parse()?).await?;
+            let authority = server.local_addr.to_string();
+            let out = f(authority.clone()).await;
+            server.shutdown().await?;
+            Ok((out?, format!("{address} (in-process server on grpc://{authority})")))
+        }
+    }
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+                return;
+            }
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}

@@ -1,0 +1,66 @@
+//! Env addresses: `grpc://HOST:PORT` (a server) and `local:ENV_ID` (in-process).
+
+use std::fmt;
+
+use crate::error::BridgeError;
+
+/// Where an env lives.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Address {
+    /// A gRPC server, `grpc://HOST:PORT`.
+    Grpc {
+        /// `HOST:PORT`.
+        authority: String,
+    },
+    /// An env of the native registry in this process, `local:ENV_ID`.
+    Local {
+        /// The env id.
+        env_id: String,
+    },
+}
+
+impl Address {
+    /// Parses an address, saying which forms are accepted when it is none of them.
+    pub fn parse(s: &str) -> Result<Address, BridgeError> {
+        let bad = |reason: &str| BridgeError::Address { address: s.to_string(), reason: reason.to_string() };
+        if let Some(rest) = s.strip_prefix("grpc://") {
+            let rest = rest.trim_end_matches('/');
+            let (host, port) = rest.rsplit_once(':').ok_or_else(|| bad("expected grpc://HOST:PORT, e.g. grpc://127.0.0.1:50051"))?;
+            if host.is_empty() || port.parse::<u16>().is_err() {
+                return Err(bad("expected grpc://HOST:PORT with a port in 0..=65535"));
+            }
+            return Ok(Address::Grpc { authority: rest.to_string() });
+        }
+        if let Some(id) = s.strip_prefix("local:") {
+            if id.is_empty() {
+                return Err(bad("expected local:ENV_ID, e.g. local:Nav2D-v0"));
+            }
+            return Ok(Address::Local { env_id: id.to_string() });
+        }
+        Err(bad("expected grpc://HOST:PORT or local:ENV_ID"))
+    }
+}
+
+impl fmt::Display for Address {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Address::Grpc { authority } => write!(f, "grpc://{authority}"),
+            Address::Local { env_id } => write!(f, "local:{env_id}"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_and_rejects() {
+        assert_eq!(Address::parse("grpc://127.0.0.1:50051").unwrap(), Address::Grpc { authority: "127.0.0.1:50051".into() });
+        assert_eq!(Address::parse("local:Nav2D-v0").unwrap(), Address::Local { env_id: "Nav2D-v0".into() });
+        for bad in ["127.0.0.1:50051", "grpc://host", "grpc://h:99999", "local:", "zmq://x"] {
+            let e = Address::parse(bad).unwrap_err().to_string();
+            assert!(e.contains("expected"), "{bad}: {e}");
+        }
+    }
+}

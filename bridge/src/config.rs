@@ -1,0 +1,102 @@
+//! Server and client configuration, with defaults.
+
+use std::time::Duration;
+
+use gymwire_proto::validate::ActionBounds;
+
+/// How an env server behaves. Build with [`ServerConfig::default`] and the `with_*` methods.
+#[derive(Clone, Debug)]
+pub struct ServerConfig {
+    /// Instances a session gets when it asks for 0 (`--num-envs`).
+    pub num_envs: u32,
+    /// Most instances one session may hold.
+    pub max_num_envs: u32,
+    /// What a per-step call does with an out-of-bounds action.
+    pub action_bounds: ActionBounds,
+    /// Largest request or response message, in bytes.
+    pub max_message_bytes: usize,
+    /// Most sessions (streams and unary) open at once.
+    pub max_sessions: usize,
+    /// A unary session unused this long is closed.
+    pub session_idle_timeout: Duration,
+    /// HTTP/2 keepalive ping interval; `None` disables pings.
+    pub keepalive_interval: Option<Duration>,
+    /// How long to wait for a keepalive ack before closing the connection.
+    pub keepalive_timeout: Duration,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            num_envs: 1,
+            max_num_envs: 256,
+            action_bounds: ActionBounds::Reject,
+            max_message_bytes: 64 << 20,
+            max_sessions: 1024,
+            session_idle_timeout: Duration::from_secs(600),
+            keepalive_interval: Some(Duration::from_secs(30)),
+            keepalive_timeout: Duration::from_secs(10),
+        }
+    }
+}
+
+impl ServerConfig {
+    /// Sets [`ServerConfig::num_envs`].
+    pub fn with_num_envs(mut self, n: u32) -> Self {
+        self.num_envs = n.max(1);
+        self.max_num_envs = self.max_num_envs.max(self.num_envs);
+        self
+    }
+    /// Sets [`ServerConfig::action_bounds`].
+    pub fn with_action_bounds(mut self, b: ActionBounds) -> Self {
+        self.action_bounds = b;
+        self
+    }
+    /// Sets [`ServerConfig::max_message_bytes`].
+    pub fn with_max_message_bytes(mut self, n: usize) -> Self {
+        self.max_message_bytes = n;
+        self
+    }
+    /// Sets [`ServerConfig::max_sessions`].
+    pub fn with_max_sessions(mut self, n: usize) -> Self {
+        self.max_sessions = n;
+        self
+    }
+    /// Sets [`ServerConfig::session_idle_timeout`].
+    pub fn with_session_idle_timeout(mut self, d: Duration) -> Self {
+        self.session_idle_timeout = d;
+        self
+    }
+}
+
+/// How a client talks to a server.
+#[derive(Clone, Debug)]
+pub struct ClientConfig {
+    /// Deadline for each call (a rollout is one call).
+    pub timeout: Duration,
+    /// Deadline for establishing the connection.
+    pub connect_timeout: Duration,
+    /// Largest message the client sends or accepts.
+    pub max_message_bytes: usize,
+    /// HTTP/2 keepalive ping interval; `None` disables pings.
+    pub keepalive_interval: Option<Duration>,
+}
+
+impl Default for ClientConfig {
+    fn default() -> Self {
+        ClientConfig {
+            timeout: Duration::from_secs(60),
+            connect_timeout: Duration::from_secs(10),
+            max_message_bytes: 64 << 20,
+            keepalive_interval: Some(Duration::from_secs(30)),
+        }
+    }
+}
+
+impl ClientConfig {
+    /// Sets [`ClientConfig::timeout`].
+    pub fn with_timeout(mut self, d: Duration) -> Self {
+        self.timeout = d;
+        self
+    }
+}

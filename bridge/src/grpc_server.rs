@@ -1,0 +1,309 @@
+//! The gRPC env server: `EnvService` over [`crate::session::Session`], plus the standard health
+//! service, message-size limits, keepalive and graceful shutdown.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::Instant;
+
+use tokio::net::TcpListener;
+use tokio::sync::{Mutex, mpsc, oneshot};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use gymwire_proto::pb::env_service_server::{EnvService, EnvServiceServer};
+use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
+use gymwire_proto::{Error, Registry};
+
+use crate::config::ServerConfig;
+use crate::error::BridgeError;
+use crate::session::{Session, handshake};
+
+struct UnaryEntry {
+    session: Session,
+    last_used: Instant,
+}
+
+struct Shared {
+    registry: Registry,
+    config: ServerConfig,
+    unary: std::sync::Mutex<HashMap<String, Arc<Mutex<UnaryEntry>>>>,
+    open_sessions: AtomicUsize,
+    next_session: AtomicU64,
+}
+
+impl Shared {
+    /// Reserves a session slot, or says why not.
+    fn admit(self: &Arc<Self>) -> Result<SessionSlot, Error> {
+        let n = self.open_sessions.fetch_add(1, Ordering::SeqCst);
+        if n >= self.config.max_sessions {
+            self.open_sessions.fetch_sub(1, Ordering::SeqCst);
+            return Err(Error::ResourceExhausted(format!(
+                "this server already holds {n} sessions, its limit; close one or retry later"
+            )));
+        }
+        Ok(SessionSlot(self.clone()))
+    }
+
+    fn new_id(&self) -> String {
+        format!("s{}-{}", std::process::id(), self.next_session.fetch_add(1, Ordering::Relaxed))
+    }
+
+    /// Closes unary sessions idle for longer than the timeout and frees their slots.
+    fn expire_idle(&self) {
+        let timeout = self.config.session_idle_timeout;
+        let mut map = self.unary.lock().expect("session table");
+        let before = map.len();
+        map.retain(|_, e| match e.try_lock() {
+            Ok(g) => g.last_used.elapsed() < timeout,
+            Err(_) => true, // in use right now
+        });
+        self.open_sessions.fetch_sub(before - map.len(), Ordering::SeqCst);
+    }
+}
+
+/// Releases its session slot on drop, however the session ends.
+struct SessionSlot(Arc<Shared>);
+
+impl Drop for SessionSlot {
+    fn drop(&mut self) {
+        self.0.open_sessions.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// The `EnvService` implementation. Cheap to clone.
+#[derive(Clone)]
+pub struct EnvServer {
+    shared: Arc<Shared>,
+}
+
+impl EnvServer {
+    /// A service serving every env of `registry`.
+    pub fn new(registry: Registry, config: ServerConfig) -> EnvServer {
+        EnvServer {
+            shared: Arc::new(Shared {
+                registry,
+                config,
+                unary: std::sync::Mutex::new(HashMap::new()),
+                open_sessions: AtomicUsize::new(0),
+                next_session: AtomicU64::new(1),
+            }),
+        }
+    }
+
+    /// The tonic service with this server's message-size limits.
+    pub fn into_service(self) -> EnvServiceServer<EnvServer> {
+        let max = self.shared.config.max_message_bytes;
+        EnvServiceServer::new(self).max_decoding_message_size(max).max_encoding_message_size(max)
+    }
+}
+
+fn run_env<T>(f: impl FnOnce() -> T) -> T {
+    // Env calls are synchronous and may be long (a rollout, a render). On the multi-threaded
+    // runtime, block_in_place lets other connections proceed meanwhile.
+    match tokio::runtime::Handle::try_current() {
+        Ok(h) if h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread => tokio::task::block_in_place(f),
+        _ => f(),
+    }
+}
+
+fn is_long(req: &Req) -> bool {
+    matches!(req, Req::Rollout(_) | Req::Render(_) | Req::StepBatch(_) | Req::ResetBatch(_))
+}
+
+fn respond(session: &mut Session, req: Req) -> Result<Resp, Error> {
+    if is_long(&req) { run_env(|| session.handle(req)) } else { session.handle(req) }
+}
+
+type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::SessionResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl EnvService for EnvServer {
+    async fn handshake(&self, request: Request<pb::HandshakeRequest>) -> Result<Response<pb::HandshakeResponse>, Status> {
+        Ok(Response::new(handshake(&self.shared.registry, &self.shared.config, request.get_ref())?))
+    }
+
+    type SessionStream = SessionStream;
+
+    async fn session(&self, request: Request<Streaming<pb::SessionRequest>>) -> Result<Response<SessionStream>, Status> {
+        let slot = self.shared.admit()?;
+        let mut inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel::<Result<pb::SessionResponse, Status>>(64);
+        let shared = self.shared.clone();
+        tokio::spawn(async move {
+            let _slot = slot;
+            let mut session: Option<Session> = None;
+            loop {
+                let msg = match inbound.message().await {
+                    Ok(Some(m)) => m,
+                    Ok(None) => break,
+                    Err(status) => {
+                        // Undecodable or oversized message: the stream cannot continue, say why.
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
+                };
+                let id = msg.id;
+                let (kind, closing) = match (msg.kind, session.as_mut()) {
+                    (None, _) => (Err(Error::InvalidArgument("session request has no call set".into())), false),
+                    (Some(Req::Open(open)), None) => {
+                        let sid = shared.new_id();
+                        match run_env(|| Session::open(&shared.registry, &shared.config, &open, &sid)) {
+                            Ok((s, resp)) => {
+                                session = Some(s);
+                                (Ok(Resp::Open(resp)), false)
+                            }
+                            Err(e) => (Err(e), false),
+                        }
+                    }
+                    (Some(_), None) => (Err(Error::FailedPrecondition("the session is not open; send open first".into())), false),
+                    (Some(req), Some(s)) => {
+                        let closing = matches!(req, Req::Close(_));
+                        (respond(s, req), closing)
+                    }
+                };
+                let kind = match kind {
+                    Ok(k) => k,
+                    Err(e) => Resp::Error(e.into()),
+                };
+                if tx.send(Ok(pb::SessionResponse { id, kind: Some(kind) })).await.is_err() || closing {
+                    break;
+                }
+            }
+            if let Some(mut s) = session {
+                run_env(|| s.close());
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn open_session(&self, request: Request<pb::OpenRequest>) -> Result<Response<pb::OpenResponse>, Status> {
+        self.shared.expire_idle();
+        let slot = self.shared.admit()?;
+        let sid = self.shared.new_id();
+        let (session, resp) = run_env(|| Session::open(&self.shared.registry, &self.shared.config, request.get_ref(), &sid))?;
+        // The slot is held as long as the entry exists; forget it here and release on removal.
+        std::mem::forget(slot);
+        self.shared.unary.lock().expect("session table").insert(sid, Arc::new(Mutex::new(UnaryEntry { session, last_used: Instant::now() })));
+        Ok(Response::new(resp))
+    }
+
+    async fn call(&self, request: Request<pb::CallRequest>) -> Result<Response<pb::SessionResponse>, Status> {
+        let pb::CallRequest { session_id, request } = request.into_inner();
+        let entry = self.shared.unary.lock().expect("session table").get(&session_id).cloned().ok_or_else(|| {
+            Error::NotFound(format!("session {session_id:?} is not open (closed, expired after idling, or never opened)"))
+        })?;
+        let req = request.ok_or_else(|| Error::InvalidArgument("call has no request".into()))?;
+        let kind = match req.kind {
+            None => return Err(Error::InvalidArgument("session request has no call set".into()).into()),
+            Some(Req::Open(_)) => return Err(Error::InvalidArgument("open is not allowed in Call; use OpenSession".into()).into()),
+            Some(k) => k,
+        };
+        let closing = matches!(kind, Req::Close(_));
+        let mut guard = entry.lock().await;
+        guard.last_used = Instant::now();
+        let resp = respond(&mut guard.session, kind)?;
+        drop(guard);
+        if closing {
+            self.remove_unary(&session_id);
+        }
+        Ok(Response::new(pb::SessionResponse { id: req.id, kind: Some(resp) }))
+    }
+
+    async fn close_session(&self, request: Request<pb::CloseSessionRequest>) -> Result<Response<pb::CloseSessionResponse>, Status> {
+        let sid = &request.get_ref().session_id;
+        if !self.remove_unary(sid) {
+            return Err(Error::NotFound(format!("session {sid:?} is not open")).into());
+        }
+        Ok(Response::new(pb::CloseSessionResponse {}))
+    }
+}
+
+impl EnvServer {
+    fn remove_unary(&self, sid: &str) -> bool {
+        let removed = self.shared.unary.lock().expect("session table").remove(sid);
+        match removed {
+            Some(entry) => {
+                if let Ok(mut e) = entry.try_lock() {
+                    e.session.close();
+                }
+                self.shared.open_sessions.fetch_sub(1, Ordering::SeqCst);
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+/// A running server: its bound address and a handle to stop it.
+pub struct RunningServer {
+    /// The address it listens on (the real port when bound to port 0).
+    pub local_addr: SocketAddr,
+    shutdown: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<Result<(), BridgeError>>,
+}
+
+impl RunningServer {
+    /// `grpc://ip:port` of the server.
+    pub fn address(&self) -> String {
+        format!("grpc://{}", self.local_addr)
+    }
+
+    /// Graceful shutdown: stop accepting, let in-flight calls finish, then return.
+    pub async fn shutdown(mut self) -> Result<(), BridgeError> {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        self.task.await.map_err(|e| BridgeError::Serve(e.to_string()))?
+    }
+}
+
+/// Binds `listen` (e.g. `127.0.0.1:0`) and serves `registry` in the background.
+pub async fn spawn(registry: Registry, config: ServerConfig, listen: SocketAddr) -> Result<RunningServer, BridgeError> {
+    let listener = TcpListener::bind(listen).await.map_err(|e| BridgeError::Bind { addr: listen.to_string(), source: e })?;
+    let local_addr = listener.local_addr().map_err(|e| BridgeError::Bind { addr: listen.to_string(), source: e })?;
+    let (tx, rx) = oneshot::channel::<()>();
+    let task = tokio::spawn(serve_listener(registry, config, listener, async move {
+        let _ = rx.await;
+    }));
+    Ok(RunningServer { local_addr, shutdown: Some(tx), task })
+}
+
+/// Serves on `listener` until `shutdown` resolves.
+pub async fn serve_listener(
+    registry: Registry,
+    config: ServerConfig,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), BridgeError> {
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<EnvServiceServer<EnvServer>>().await;
+    let server = EnvServer::new(registry, config.clone());
+    let reaper = {
+        let shared = server.shared.clone();
+        let every = (config.session_idle_timeout / 4).max(std::time::Duration::from_millis(100));
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(every).await;
+                shared.expire_idle();
+            }
+        })
+    };
+    // With a caller-supplied listener tonic does not set TCP_NODELAY itself; without it every
+    // small reply waits for the peer's delayed ACK (~40 ms).
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let result = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .http2_keepalive_interval(config.keepalive_interval)
+        .http2_keepalive_timeout(Some(config.keepalive_timeout))
+        .add_service(health_service)
+        .add_service(server.into_service())
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await
+        .map_err(|e| BridgeError::Serve(e.to_string()));
+    reaper.abort();
+    result
+}

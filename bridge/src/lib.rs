@@ -1,0 +1,28 @@
+//! gymwire transports.
+//!
+//! # Layout
+//! - [`address`]: `grpc://HOST:PORT` and `local:ENV_ID`.
+//! - [`config`]: [`ServerConfig`] and [`ClientConfig`], with defaults.
+//! - [`session`]: the server side of one session, transport-independent (validation, autoreset,
+//!   rollouts). Every transport's server drives this one type.
+//! - [`grpc_server`]: `EnvService` over tonic, health, limits, graceful shutdown.
+//! - [`grpc_client`]: [`Client`] and [`Session`], one typed API over the stream and the unary
+//!   calls.
+//! - [`remote_env`]: [`RemoteEnv`] (a remote env behind the synchronous `Env` trait) and
+//!   [`make_env`] for any address.
+//! - [`error`]: setup errors; call errors are `gymwire_proto::Error`.
+
+pub mod address;
+pub mod config;
+pub mod error;
+pub mod grpc_client;
+pub mod grpc_server;
+pub mod remote_env;
+pub mod session;
+
+pub use address::Address;
+pub use config::{ClientConfig, ServerConfig};
+pub use error::BridgeError;
+pub use grpc_client::{BatchStep, Client, Handshake, OpenOptions, Session};
+pub use grpc_server::{EnvServer, RunningServer, spawn};
+pub use remote_env::{RemoteEnv, make_env};

@@ -1,0 +1,93 @@
+//! [`RemoteEnv`]: a remote env behind the synchronous [`Env`] trait, and [`make_env`], which
+//! turns any address into an `Env`.
+
+use std::sync::Mutex;
+
+use gymwire_proto::{Dict, Env, EnvSpec, Error, Result, Step, Tensor, Value};
+
+use crate::address::Address;
+use crate::config::ClientConfig;
+use crate::error::BridgeError;
+use crate::grpc_client::{Client, OpenOptions, Session};
+
+/// A one-instance session on a remote server, usable wherever an [`Env`] is.
+///
+/// It owns a single-threaded tokio runtime to drive its calls, so it is for synchronous code; do
+/// not call it from inside an async task (use [`Session`] there).
+pub struct RemoteEnv {
+    runtime: tokio::runtime::Runtime,
+    // A mutex only so that `get_state(&self)` can make its network call; there is no contention.
+    session: Mutex<Option<Session>>,
+    spec: EnvSpec,
+    supports_state: bool,
+}
+
+impl RemoteEnv {
+    /// Connects to `grpc://HOST:PORT` and opens `opts`.
+    pub fn connect(address: &str, opts: &OpenOptions, config: ClientConfig) -> Result<RemoteEnv, BridgeError> {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| BridgeError::Connect { addr: address.to_string(), reason: e.to_string() })?;
+        let session = runtime.block_on(async {
+            let client = Client::connect(address, config).await?;
+            Ok::<_, BridgeError>(client.open(opts).await?)
+        })?;
+        let spec = session.spec().clone();
+        let supports_state = session.handshake().has("state");
+        Ok(RemoteEnv { runtime, session: Mutex::new(Some(session)), spec, supports_state })
+    }
+
+    /// Runs `f` on the open session.
+    fn with<T>(&self, f: impl AsyncFnOnce(&mut Session) -> Result<T>) -> Result<T> {
+        let mut guard = self.session.lock().map_err(|_| Error::Env("RemoteEnv session lock poisoned".into()))?;
+        let session = guard.as_mut().ok_or_else(|| Error::FailedPrecondition("the RemoteEnv is closed".into()))?;
+        self.runtime.block_on(f(session))
+    }
+}
+
+impl Env for RemoteEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
+        self.with(async |s| s.reset(0, seed, options).await)
+    }
+    fn step(&mut self, action: &Value) -> Result<Step> {
+        self.with(async |s| s.step(0, action).await)
+    }
+    fn render(&mut self) -> Result<Tensor> {
+        self.with(async |s| s.render(0).await)
+    }
+    fn get_state(&self) -> Result<Vec<u8>> {
+        self.with(async |s| s.get_state(0).await)
+    }
+    fn set_state(&mut self, state: &[u8]) -> Result<()> {
+        self.with(async |s| s.set_state(0, state).await)
+    }
+    fn supports_state(&self) -> bool {
+        self.supports_state
+    }
+    fn close(&mut self) {
+        let taken = self.session.lock().ok().and_then(|mut g| g.take());
+        if let Some(s) = taken {
+            // Best effort: the server closes the instances when the stream ends anyway.
+            let _ = self.runtime.block_on(s.close());
+        }
+    }
+}
+
+impl Drop for RemoteEnv {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
+/// An env for any address: `local:ID` makes one from the native registry in-process,
+/// `grpc://HOST:PORT` connects.
+pub fn make_env(address: &str, config: ClientConfig) -> Result<Box<dyn Env>, BridgeError> {
+    match Address::parse(address)? {
+        Address::Local { env_id } => Ok(gymwire_envs::registry().make(&env_id, None)?),
+        Address::Grpc { authority } => Ok(Box::new(RemoteEnv::connect(&authority, &OpenOptions::default(), config)?)),
+    }
+}

@@ -1,0 +1,343 @@
+//! The server side of one session, independent of the transport: a set of env instances and
+//! the protocol's per-request semantics (validation first, so a bad request changes nothing;
+//! Gymnasium's vector autoreset modes; server-side rollouts).
+
+use std::sync::Arc;
+
+use gymwire_proto::controller::LinearGaussianController;
+use gymwire_proto::convert::{self, dict_to_pb, value_to_pb};
+use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
+use gymwire_proto::rollout::{self, RolloutSpec};
+use gymwire_proto::validate::{ActionBounds, check_action};
+use gymwire_proto::{Dict, Env, EnvSpec, Error, PROTOCOL_VERSION, Registry, Result, Value};
+
+use crate::config::ServerConfig;
+
+/// The handshake for `env_id` on a server with `registry` and `config`.
+pub fn handshake(registry: &Registry, config: &ServerConfig, req: &pb::HandshakeRequest) -> Result<pb::HandshakeResponse> {
+    if req.protocol_version != 0 && req.protocol_version != PROTOCOL_VERSION {
+        return Err(Error::FailedPrecondition(format!(
+            "client speaks protocol version {}, this server speaks version {PROTOCOL_VERSION}",
+            req.protocol_version
+        )));
+    }
+    let spec = registry.get(&req.env_id)?.spec();
+    let mut caps: Vec<String> = ["session", "unary", "batch", "rollout", "autoreset:next_step", "autoreset:same_step", "autoreset:disabled"]
+        .into_iter()
+        .map(String::from)
+        .collect();
+    if spec.render_modes.iter().any(|m| m == "rgb_array") {
+        caps.push("render".into());
+    }
+    // Probing one instance is the only honest way to learn whether state snapshots work.
+    if registry.make(&spec.id, None).map(|e| e.supports_state()).unwrap_or(false) {
+        caps.push("state".into());
+    }
+    Ok(pb::HandshakeResponse {
+        protocol_version: PROTOCOL_VERSION,
+        capabilities: caps,
+        spec: Some(convert::spec_to_pb(&spec)),
+        num_envs: config.num_envs,
+        max_num_envs: config.max_num_envs,
+        action_bounds: match config.action_bounds {
+            ActionBounds::Reject => pb::ActionBoundsPolicy::ActionBoundsReject,
+            ActionBounds::Clip => pb::ActionBoundsPolicy::ActionBoundsClip,
+        } as i32,
+        env_ids: registry.ids(),
+        server: format!("gymwire-rust/{}", env!("CARGO_PKG_VERSION")),
+        max_message_bytes: config.max_message_bytes as u64,
+    })
+}
+
+struct Instance {
+    env: Box<dyn Env>,
+    /// Reset at least once since the session opened.
+    started: bool,
+    /// The episode ended (terminated or truncated) and no reset followed.
+    ended: bool,
+    /// Last observation, for batched replies that leave this instance alone.
+    last_obs: Option<Value>,
+}
+
+/// One open session.
+pub struct Session {
+    spec: Arc<EnvSpec>,
+    instances: Vec<Instance>,
+    autoreset: pb::AutoresetMode,
+    bounds: ActionBounds,
+}
+
+impl Session {
+    /// Opens a session: makes the instances, answers with the handshake.
+    pub fn open(registry: &Registry, config: &ServerConfig, req: &pb::OpenRequest, session_id: &str) -> Result<(Session, pb::OpenResponse)> {
+        let mut hs = handshake(registry, config, &pb::HandshakeRequest { protocol_version: 0, env_id: req.env_id.clone() })?;
+        let n = if req.num_envs == 0 { config.num_envs } else { req.num_envs };
+        if n > config.max_num_envs {
+            return Err(Error::ResourceExhausted(format!(
+                "asked for {n} env instances; this server allows at most {} per session", config.max_num_envs
+            )));
+        }
+        let autoreset = pb::AutoresetMode::try_from(req.autoreset_mode).map_err(|_| {
+            Error::InvalidArgument(format!("autoreset_mode {} is not a valid AutoresetMode", req.autoreset_mode))
+        })?;
+        let render_mode = (!req.render_mode.is_empty()).then_some(req.render_mode.as_str());
+        let id = registry.get(&req.env_id)?.spec().id;
+        let instances = (0..n)
+            .map(|_| registry.make(&id, render_mode).map(|env| Instance { env, started: false, ended: false, last_obs: None }))
+            .collect::<Result<Vec<_>>>()?;
+        let spec = Arc::new(instances[0].env.spec().clone());
+        hs.num_envs = n;
+        let session = Session { spec, instances, autoreset, bounds: config.action_bounds };
+        Ok((session, pb::OpenResponse { session_id: session_id.to_string(), handshake: Some(hs) }))
+    }
+
+    /// The env spec of the session's instances.
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// Number of instances.
+    pub fn num_envs(&self) -> usize {
+        self.instances.len()
+    }
+
+    /// Handles one request. On `Err`, the session and every env are as they were before the
+    /// call (unless the env itself failed mid-call, which is reported as INTERNAL).
+    pub fn handle(&mut self, req: Req) -> Result<Resp> {
+        match req {
+            Req::Open(_) => Err(Error::FailedPrecondition("the session is already open".into())),
+            Req::Reset(r) => self.reset(r).map(Resp::Reset),
+            Req::Step(r) => self.step(r).map(Resp::Step),
+            Req::ResetBatch(r) => self.reset_batch(r).map(Resp::ResetBatch),
+            Req::StepBatch(r) => self.step_batch(r).map(Resp::StepBatch),
+            Req::Rollout(r) => self.rollout(r).map(Resp::Rollout),
+            Req::Render(r) => {
+                let frame = self.instance(r.index)?.env.render()?;
+                Ok(Resp::Render(pb::RenderResponse { frame: Some(convert::tensor_to_pb(frame)) }))
+            }
+            Req::GetState(r) => {
+                let inst = self.instance(r.index)?;
+                Ok(Resp::GetState(pb::GetStateResponse { state: inst.env.get_state()? }))
+            }
+            Req::SetState(r) => {
+                let inst = self.instance(r.index)?;
+                inst.env.set_state(&r.state)?;
+                inst.started = true;
+                inst.ended = false;
+                inst.last_obs = None;
+                Ok(Resp::SetState(pb::SetStateResponse {}))
+            }
+            Req::Close(_) => {
+                self.close();
+                Ok(Resp::Close(pb::CloseResponse {}))
+            }
+        }
+    }
+
+    /// Closes every instance.
+    pub fn close(&mut self) {
+        for i in &mut self.instances {
+            i.env.close();
+        }
+    }
+
+    fn instance(&mut self, index: u32) -> Result<&mut Instance> {
+        let n = self.instances.len();
+        self.instances.get_mut(index as usize).ok_or_else(|| {
+            Error::InvalidArgument(format!("instance index {index} is out of range; this session has {n} instance(s)"))
+        })
+    }
+
+    fn reset(&mut self, r: pb::ResetRequest) -> Result<pb::ResetResponse> {
+        let options = convert::opt_dict_from_pb(r.options)?;
+        let inst = self.instance(r.index)?;
+        let (obs, info) = inst.env.reset(r.seed, &options)?;
+        inst.started = true;
+        inst.ended = false;
+        inst.last_obs = Some(obs.clone());
+        Ok(pb::ResetResponse { observation: Some(value_to_pb(obs)), info: Some(dict_to_pb(info)) })
+    }
+
+    fn step(&mut self, r: pb::StepRequest) -> Result<pb::StepResponse> {
+        let (space, bounds) = (self.spec.clone(), self.bounds);
+        let inst = self.instance(r.index)?;
+        if !inst.started {
+            return Err(Error::ResetNeeded(format!("instance {} has not been reset; call reset before step", r.index)));
+        }
+        if inst.ended {
+            return Err(Error::ResetNeeded(format!(
+                "the episode of instance {} has ended (terminated or truncated); call reset before stepping again", r.index
+            )));
+        }
+        let action = convert::required_value(r.action, "step action")?;
+        let (action, clipped) = check_action(&space.action_space, action, bounds)?;
+        let mut s = inst.env.step(&action)?;
+        inst.ended = s.terminated || s.truncated;
+        inst.last_obs = Some(s.observation.clone());
+        if clipped {
+            s.info.insert("gymwire.clipped", Value::bool(true));
+        }
+        Ok(pb::StepResponse {
+            observation: Some(value_to_pb(s.observation)),
+            reward: s.reward,
+            terminated: s.terminated,
+            truncated: s.truncated,
+            info: Some(dict_to_pb(s.info)),
+        })
+    }
+
+    fn batched_obs(&self) -> Result<pb::Value> {
+        let obs: Vec<&Value> = self.instances.iter().map(|i| i.last_obs.as_ref().expect("every instance has an observation")).collect();
+        Ok(value_to_pb(self.spec.observation_space.concatenate(&obs)?))
+    }
+
+    fn reset_batch(&mut self, r: pb::ResetBatchRequest) -> Result<pb::ResetBatchResponse> {
+        let n = self.instances.len();
+        let options = convert::opt_dict_from_pb(r.options)?;
+        if !r.seeds.is_empty() && r.seeds.len() != n {
+            return Err(Error::InvalidArgument(format!("{} seeds given for {n} instances; give one per instance or none", r.seeds.len())));
+        }
+        if !r.reset_mask.is_empty() && r.reset_mask.len() != n {
+            return Err(Error::InvalidArgument(format!("reset_mask has {} entries for {n} instances", r.reset_mask.len())));
+        }
+        let mask = |i: usize| r.reset_mask.is_empty() || r.reset_mask[i];
+        if let Some(i) = (0..n).find(|&i| !mask(i) && self.instances[i].last_obs.is_none()) {
+            return Err(Error::FailedPrecondition(format!(
+                "instance {i} has no observation yet (never reset); include it in reset_mask"
+            )));
+        }
+        let mut infos = Vec::with_capacity(n);
+        for (i, inst) in self.instances.iter_mut().enumerate() {
+            if !mask(i) {
+                infos.push(pb::Dict::default());
+                continue;
+            }
+            let seed = if !r.seeds.is_empty() { Some(r.seeds[i]) } else { r.seed.map(|s| s.wrapping_add(i as u64)) };
+            let (obs, info) = inst.env.reset(seed, &options)?;
+            inst.started = true;
+            inst.ended = false;
+            inst.last_obs = Some(obs);
+            infos.push(dict_to_pb(info));
+        }
+        Ok(pb::ResetBatchResponse { observations: Some(self.batched_obs()?), infos })
+    }
+
+    fn step_batch(&mut self, r: pb::StepBatchRequest) -> Result<pb::StepBatchResponse> {
+        let n = self.instances.len();
+        let space = self.spec.clone();
+        let actions = convert::required_value(r.actions, "step_batch actions")?;
+        let actions = space.action_space.iterate(&actions, n)?;
+        // Everything is checked before any instance moves.
+        for (i, inst) in self.instances.iter().enumerate() {
+            if !inst.started {
+                return Err(Error::ResetNeeded(format!("instance {i} has not been reset; call reset_batch first")));
+            }
+            if inst.ended && self.autoreset == pb::AutoresetMode::Disabled {
+                return Err(Error::ResetNeeded(format!(
+                    "instance {i} has ended and autoreset is disabled; reset it with reset_batch(reset_mask)"
+                )));
+            }
+        }
+        let mut checked = Vec::with_capacity(n);
+        for (i, a) in actions.into_iter().enumerate() {
+            let (a, clipped) = check_action(&space.action_space, a, self.bounds)
+                .map_err(|e| Error::InvalidAction(format!("instance {i}: {}", e.message().trim_start_matches("invalid action: "))))?;
+            checked.push((a, clipped));
+        }
+        let mut out = pb::StepBatchResponse { observations: None, rewards: Vec::with_capacity(n), terminated: Vec::with_capacity(n), truncated: Vec::with_capacity(n), infos: Vec::with_capacity(n) };
+        let same_step = self.autoreset == pb::AutoresetMode::SameStep;
+        let next_step = matches!(self.autoreset, pb::AutoresetMode::NextStep | pb::AutoresetMode::Unspecified);
+        for (inst, (action, clipped)) in self.instances.iter_mut().zip(checked) {
+            let (obs, reward, term, trunc, mut info) = if next_step && inst.ended {
+                let (obs, info) = inst.env.reset(None, &Dict::new())?;
+                (obs, 0.0, false, false, info)
+            } else {
+                let s = inst.env.step(&action)?;
+                if same_step && (s.terminated || s.truncated) {
+                    let (obs, mut info) = inst.env.reset(None, &Dict::new())?;
+                    info.insert("final_obs", s.observation);
+                    info.insert("final_info", Value::Dict(s.info));
+                    (obs, s.reward, s.terminated, s.truncated, info)
+                } else {
+                    (s.observation, s.reward, s.terminated, s.truncated, s.info)
+                }
+            };
+            if clipped {
+                info.insert("gymwire.clipped", Value::bool(true));
+            }
+            // Under SAME_STEP the instance is already reset; otherwise it stays ended until the
+            // next step (NEXT_STEP) or an explicit reset (DISABLED).
+            inst.ended = (term || trunc) && !same_step;
+            inst.last_obs = Some(obs);
+            out.rewards.push(reward);
+            out.terminated.push(term);
+            out.truncated.push(trunc);
+            out.infos.push(dict_to_pb(info));
+        }
+        out.observations = Some(self.batched_obs()?);
+        Ok(out)
+    }
+
+    fn rollout(&mut self, r: pb::RolloutRequest) -> Result<pb::RolloutResponse> {
+        if r.rollouts.is_empty() {
+            return Err(Error::InvalidArgument("rollout request has no rollouts; send at least one RolloutSpec".into()));
+        }
+        let (dx, du) = (self.spec.observation_space.flatdim(), self.spec.action_space.flatdim());
+        let horizon = r.horizon as usize;
+        let default = r.controller.map(|c| convert::controller_from_pb(c, dx)).transpose()?.map(Arc::new);
+        // Decode and check every rollout before running any.
+        let mut jobs: Vec<(Arc<LinearGaussianController>, RolloutSpec)> = Vec::with_capacity(r.rollouts.len());
+        for (j, s) in r.rollouts.into_iter().enumerate() {
+            let ctx = |e: Error| Error::InvalidArgument(format!("rollout {j}: {}", e.message()));
+            let (spec, own) = convert::rollout_spec_from_pb(s, horizon, du).map_err(ctx)?;
+            let ctrl = match own {
+                Some(c) => Arc::new(convert::controller_from_pb(c, dx).map_err(ctx)?),
+                None => default.clone().ok_or_else(|| {
+                    Error::InvalidArgument(format!("rollout {j} has no controller and the request has no default controller"))
+                })?,
+            };
+            rollout::check_compatible(&self.spec.observation_space, &self.spec.action_space, &ctrl, horizon).map_err(|e| match e {
+                Error::Unsupported(m) => Error::Unsupported(m),
+                other => ctx(other),
+            })?;
+            jobs.push((ctrl, spec));
+        }
+        let n = self.instances.len();
+        let mut per_instance: Vec<Vec<(usize, &(Arc<LinearGaussianController>, RolloutSpec))>> = vec![Vec::new(); n];
+        for (j, job) in jobs.iter().enumerate() {
+            per_instance[j % n].push((j, job));
+        }
+        let run = |inst: &mut Instance, index: usize, list: &[(usize, &(Arc<LinearGaussianController>, RolloutSpec))]| -> Result<Vec<(usize, rollout::Trajectory)>> {
+            let mut out = Vec::with_capacity(list.len());
+            for (j, (ctrl, spec)) in list {
+                let mut t = rollout::rollout(inst.env.as_mut(), ctrl, spec, horizon)?;
+                t.index = index;
+                inst.started = true;
+                inst.ended = t.terminated || t.truncated;
+                inst.last_obs = None;
+                out.push((*j, t));
+            }
+            Ok(out)
+        };
+        let busy = per_instance.iter().filter(|l| !l.is_empty()).count();
+        let mut results: Vec<(usize, rollout::Trajectory)> = if busy <= 1 {
+            let (i, list) = per_instance.iter().enumerate().find(|(_, l)| !l.is_empty()).expect("one rollout at least");
+            run(&mut self.instances[i], i, list)?
+        } else {
+            // Instances run in parallel; each runs its own rollouts in order.
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = self.instances.iter_mut().zip(&per_instance).enumerate()
+                    .filter(|(_, (_, l))| !l.is_empty())
+                    .map(|(i, (inst, list))| scope.spawn(move || run(inst, i, list)))
+                    .collect();
+                let mut all = Vec::new();
+                for h in handles {
+                    all.extend(h.join().map_err(|_| Error::Env("a rollout thread panicked".into()))??);
+                }
+                Ok::<_, Error>(all)
+            })?
+        };
+        results.sort_by_key(|(j, _)| *j);
+        Ok(pb::RolloutResponse { trajectories: results.into_iter().map(|(_, t)| convert::trajectory_to_pb(t)).collect() })
+    }
+}

@@ -1,0 +1,30 @@
+//! Compiles `gymwire/v1/*.proto` with protox (pure Rust; no system protoc) and generates the
+//! prost messages and the tonic service with tonic-prost-build.
+
+use std::path::PathBuf;
+
+const PROTOS: &[&str] = &[
+    "gymwire/v1/tensor.proto",
+    "gymwire/v1/space.proto",
+    "gymwire/v1/env.proto",
+    "gymwire/v1/rollout.proto",
+    "gymwire/v1/service.proto",
+];
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    for p in PROTOS {
+        println!("cargo:rerun-if-changed={p}");
+    }
+    let fds = protox::compile(PROTOS, ["."])?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    // The encoded descriptor set is embedded so tests can check it decodes and clients can
+    // offer reflection later.
+    std::fs::write(out.join("gymwire_v1_descriptor.bin"), prost::Message::encode_to_vec(&fds))?;
+    tonic_prost_build::configure()
+        .build_client(true)
+        .build_server(true)
+        // The channel constructor lives in gymwire-bridge; this crate opens no sockets.
+        .build_transport(false)
+        .compile_fds(fds)?;
+    Ok(())
+}

@@ -1,0 +1,49 @@
+//! gymwire wire protocol v1 and the core types both sides of it share.
+//!
+//! # Layout
+//! - [`pb`]: the generated protobuf messages and tonic service (`proto/gymwire/v1/*.proto`).
+//! - [`dtype`], [`tensor`], [`value`]: element types, raw little-endian tensors, nested values.
+//! - [`space`]: Gymnasium spaces — `contains`, seeded `sample`, `flatten`, batching.
+//! - [`env`]: the [`Env`] trait (Gymnasium's contract), [`EnvSpec`], factories and the registry.
+//! - [`wrappers`]: `TimeLimit` and `OrderEnforcing`, applied by the registry as `gymnasium.make`
+//!   applies them.
+//! - [`validate`]: action validation at the boundary (shape, dtype, NaN/Inf, bounds policy).
+//! - [`controller`], [`rollout`]: time-varying linear-Gaussian controllers and the server-side
+//!   rollout loop.
+//! - [`convert`]: conversions between the generated messages and the types above, validating
+//!   once at the boundary.
+//! - [`error`]: the one error enum and its mapping to gRPC status codes.
+//!
+//! Nothing here opens a socket.
+
+pub mod controller;
+pub mod convert;
+pub mod dtype;
+pub mod env;
+pub mod error;
+pub mod rollout;
+pub mod space;
+pub mod tensor;
+pub mod validate;
+pub mod value;
+pub mod wrappers;
+
+/// The generated protobuf messages and the `EnvService` client and server.
+#[allow(missing_docs, unreachable_pub, clippy::all)]
+pub mod pb {
+    tonic::include_proto!("gymwire.v1");
+
+    /// The encoded `FileDescriptorSet` of `gymwire/v1/*.proto`.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/gymwire_v1_descriptor.bin"));
+}
+
+/// The protocol version this crate speaks.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+pub use dtype::DType;
+pub use env::{Env, EnvFactory, EnvSpec, Registry, Step};
+pub use error::{Code, Error, Result};
+pub use space::{BoxSpace, Space};
+pub use tensor::Tensor;
+pub use value::{Dict, Value};

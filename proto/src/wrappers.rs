@@ -1,0 +1,143 @@
+//! Wrappers applied by [`crate::Registry::make`], as `gymnasium.make` applies its own: time
+//! limits are wrappers, not part of envs.
+
+use crate::env::{Env, EnvSpec, Step};
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+use crate::value::{Dict, Value};
+
+/// `gymnasium.wrappers.TimeLimit`: `truncated = true` once `max_episode_steps` steps ran.
+pub struct TimeLimit<E> {
+    env: E,
+    max_episode_steps: u32,
+    elapsed: u32,
+}
+
+impl<E: Env> TimeLimit<E> {
+    /// Wraps `env`.
+    pub fn new(env: E, max_episode_steps: u32) -> Self {
+        TimeLimit { env, max_episode_steps, elapsed: 0 }
+    }
+}
+
+impl<E: Env> Env for TimeLimit<E> {
+    fn spec(&self) -> &EnvSpec {
+        self.env.spec()
+    }
+    fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
+        let r = self.env.reset(seed, options)?;
+        self.elapsed = 0;
+        Ok(r)
+    }
+    fn step(&mut self, action: &Value) -> Result<Step> {
+        let mut s = self.env.step(action)?;
+        self.elapsed += 1;
+        if self.elapsed >= self.max_episode_steps {
+            s.truncated = true;
+        }
+        Ok(s)
+    }
+    fn render(&mut self) -> Result<Tensor> {
+        self.env.render()
+    }
+    // The step counter is part of the state: restoring a snapshot restores the time left.
+    fn get_state(&self) -> Result<Vec<u8>> {
+        let mut s = self.env.get_state()?;
+        s.extend_from_slice(&self.elapsed.to_le_bytes());
+        Ok(s)
+    }
+    fn set_state(&mut self, state: &[u8]) -> Result<()> {
+        let (inner, tail) = split_tail::<4>(state, "TimeLimit")?;
+        self.env.set_state(inner)?;
+        self.elapsed = u32::from_le_bytes(tail);
+        Ok(())
+    }
+    fn supports_state(&self) -> bool {
+        self.env.supports_state()
+    }
+    fn close(&mut self) {
+        self.env.close()
+    }
+}
+
+/// `gymnasium.wrappers.OrderEnforcing`, slightly stricter: `step` and `render` before the first
+/// `reset` are [`Error::ResetNeeded`], and so is `step` after the episode ended (Gymnasium
+/// leaves that undefined; a remote env, let alone a robot, must not guess).
+pub struct OrderEnforcing<E> {
+    env: E,
+    has_reset: bool,
+    ended: bool,
+}
+
+impl<E: Env> OrderEnforcing<E> {
+    /// Wraps `env`.
+    pub fn new(env: E) -> Self {
+        OrderEnforcing { env, has_reset: false, ended: false }
+    }
+}
+
+impl<E: Env> Env for OrderEnforcing<E> {
+    fn spec(&self) -> &EnvSpec {
+        self.env.spec()
+    }
+    fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
+        let r = self.env.reset(seed, options)?;
+        self.has_reset = true;
+        self.ended = false;
+        Ok(r)
+    }
+    fn step(&mut self, action: &Value) -> Result<Step> {
+        if !self.has_reset {
+            return Err(Error::ResetNeeded("call reset before step".into()));
+        }
+        if self.ended {
+            return Err(Error::ResetNeeded(
+                "the episode has ended (terminated or truncated); call reset before stepping again".into(),
+            ));
+        }
+        let s = self.env.step(action)?;
+        self.ended = s.terminated || s.truncated;
+        Ok(s)
+    }
+    fn render(&mut self) -> Result<Tensor> {
+        if !self.has_reset {
+            return Err(Error::ResetNeeded("call reset before render".into()));
+        }
+        self.env.render()
+    }
+    fn get_state(&self) -> Result<Vec<u8>> {
+        if !self.has_reset {
+            return Err(Error::ResetNeeded("call reset before get_state".into()));
+        }
+        let mut s = self.env.get_state()?;
+        s.push(self.ended as u8);
+        Ok(s)
+    }
+    fn set_state(&mut self, state: &[u8]) -> Result<()> {
+        let (inner, tail) = split_tail::<1>(state, "OrderEnforcing")?;
+        if tail[0] > 1 {
+            return Err(Error::InvalidArgument("state snapshot is corrupt (episode flag)".into()));
+        }
+        self.env.set_state(inner)?;
+        self.has_reset = true;
+        self.ended = tail[0] == 1;
+        Ok(())
+    }
+    fn supports_state(&self) -> bool {
+        self.env.supports_state()
+    }
+    fn close(&mut self) {
+        self.env.close()
+    }
+}
+
+fn split_tail<'a, const N: usize>(state: &'a [u8], who: &str) -> Result<(&'a [u8], [u8; N])> {
+    if state.len() < N {
+        return Err(Error::InvalidArgument(format!(
+            "state snapshot of {} bytes is too short for {who}; pass back what get_state returned",
+            state.len()
+        )));
+    }
+    let (inner, tail) = state.split_at(state.len() - N);
+    Ok((inner, tail.try_into().expect("length checked")))
+}
