@@ -23,6 +23,9 @@ pub struct ServerConfig {
     pub keepalive_interval: Option<Duration>,
     /// How long to wait for a keepalive ack before closing the connection.
     pub keepalive_timeout: Duration,
+    /// On shutdown, how long open sessions may finish their in-flight calls before their
+    /// connections are dropped (a session stream would otherwise hold the server up forever).
+    pub shutdown_grace: Duration,
 }
 
 impl Default for ServerConfig {
@@ -36,6 +39,7 @@ impl Default for ServerConfig {
             session_idle_timeout: Duration::from_secs(600),
             keepalive_interval: Some(Duration::from_secs(30)),
             keepalive_timeout: Duration::from_secs(10),
+            shutdown_grace: Duration::from_secs(5),
         }
     }
 }
@@ -60,6 +64,11 @@ impl ServerConfig {
     /// Sets [`ServerConfig::max_sessions`].
     pub fn with_max_sessions(mut self, n: usize) -> Self {
         self.max_sessions = n;
+        self
+    }
+    /// Sets [`ServerConfig::shutdown_grace`].
+    pub fn with_shutdown_grace(mut self, d: Duration) -> Self {
+        self.shutdown_grace = d;
         self
     }
     /// Sets [`ServerConfig::session_idle_timeout`].

@@ -33,6 +33,9 @@ struct Shared {
     unary: std::sync::Mutex<HashMap<String, Arc<Mutex<UnaryEntry>>>>,
     open_sessions: AtomicUsize,
     next_session: AtomicU64,
+    /// Flips to true when the server begins shutting down; session streams then end with
+    /// UNAVAILABLE after their in-flight request, so graceful shutdown can complete.
+    closing: tokio::sync::watch::Sender<bool>,
 }
 
 impl Shared {
@@ -90,6 +93,7 @@ impl EnvServer {
                 unary: std::sync::Mutex::new(HashMap::new()),
                 open_sessions: AtomicUsize::new(0),
                 next_session: AtomicU64::new(1),
+                closing: tokio::sync::watch::channel(false).0,
             }),
         }
     }
@@ -133,11 +137,19 @@ impl EnvService for EnvServer {
         let mut inbound = request.into_inner();
         let (tx, rx) = mpsc::channel::<Result<pb::SessionResponse, Status>>(64);
         let shared = self.shared.clone();
+        let mut closing = self.shared.closing.subscribe();
         tokio::spawn(async move {
             let _slot = slot;
             let mut session: Option<Session> = None;
             loop {
-                let msg = match inbound.message().await {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    () = async { let _ = closing.wait_for(|c| *c).await; } => {
+                        let _ = tx.send(Err(Status::unavailable("the server is shutting down"))).await;
+                        break;
+                    }
+                };
+                let msg = match next {
                     Ok(Some(m)) => m,
                     Ok(None) => break,
                     Err(status) => {
@@ -282,6 +294,7 @@ pub async fn serve_listener(
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<EnvServiceServer<EnvServer>>().await;
     let server = EnvServer::new(registry, config.clone());
+    let closing = server.shared.closing.clone();
     let reaper = {
         let shared = server.shared.clone();
         let every = (config.session_idle_timeout / 4).max(std::time::Duration::from_millis(100));
@@ -295,15 +308,33 @@ pub async fn serve_listener(
     // With a caller-supplied listener tonic does not set TCP_NODELAY itself; without it every
     // small reply waits for the peer's delayed ACK (~40 ms).
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let result = tonic::transport::Server::builder()
+    let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let serve = tonic::transport::Server::builder()
         .tcp_nodelay(true)
         .http2_keepalive_interval(config.keepalive_interval)
         .http2_keepalive_timeout(Some(config.keepalive_timeout))
         .add_service(health_service)
         .add_service(server.into_service())
-        .serve_with_incoming_shutdown(incoming, shutdown)
-        .await
-        .map_err(|e| BridgeError::Serve(e.to_string()));
+        .serve_with_incoming_shutdown(incoming, async {
+            let _ = stop_rx.await;
+        });
+    tokio::pin!(serve);
+    let result = tokio::select! {
+        r = &mut serve => r,
+        () = shutdown => {
+            // Stop accepting and let in-flight calls finish; sessions still open after the grace
+            // period are cut off.
+            let _ = stop_tx.send(());
+            closing.send_replace(true);
+            match tokio::time::timeout(config.shutdown_grace, &mut serve).await {
+                Ok(r) => r,
+                Err(_) => {
+                    tracing::info!("shutdown grace of {:?} over; dropping open sessions", config.shutdown_grace);
+                    Ok(())
+                }
+            }
+        }
+    };
     reaper.abort();
-    result
+    result.map_err(|e| BridgeError::Serve(e.to_string()))
 }

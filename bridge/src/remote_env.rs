@@ -12,8 +12,8 @@ use crate::grpc_client::{Client, OpenOptions, Session};
 
 /// A one-instance session on a remote server, usable wherever an [`Env`] is.
 ///
-/// It owns a single-threaded tokio runtime to drive its calls, so it is for synchronous code; do
-/// not call it from inside an async task (use [`Session`] there).
+/// It owns a small tokio runtime (one worker thread) to drive its calls, so it is for
+/// synchronous code; do not call it from inside an async task (use [`Session`] there).
 pub struct RemoteEnv {
     runtime: tokio::runtime::Runtime,
     // A mutex only so that `get_state(&self)` can make its network call; there is no contention.
@@ -25,7 +25,12 @@ pub struct RemoteEnv {
 impl RemoteEnv {
     /// Connects to `grpc://HOST:PORT` and opens `opts`.
     pub fn connect(address: &str, opts: &OpenOptions, config: ClientConfig) -> Result<RemoteEnv, BridgeError> {
-        let runtime = tokio::runtime::Builder::new_current_thread()
+        // One background worker keeps the connection serviced between calls (keepalive pings,
+        // GOAWAY); a current-thread runtime would only run inside `block_on`, and a user pausing
+        // between steps would see the server drop the connection.
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .thread_name("gymwire-remote-env")
             .enable_all()
             .build()
             .map_err(|e| BridgeError::Connect { addr: address.to_string(), reason: e.to_string() })?;

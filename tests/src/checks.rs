@@ -516,7 +516,8 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
     let mut s = c.session().await?;
     let trajs = s.rollout(horizon, Some(&ctrl), &[(spec.clone(), None), (spec.clone(), None)]).await.ctx("rollout")?;
     let tr = &trajs[0];
-    if trajs.len() != 2 || trajs[1] != *tr {
+    // The two may run on different instances; everything but the instance index must agree.
+    if trajs.len() != 2 || (gymwire_proto::rollout::Trajectory { index: tr.index, ..trajs[1].clone() }) != *tr {
         return Err("two rollouts with the same reset seed and noise seed differ".into());
     }
     if tr.length == 0 || tr.length > horizon {
@@ -673,10 +674,21 @@ async fn state_snapshot(c: &Ctx) -> R {
     let r1b = s.step(0, &action(c, 1)).await.ctx("step after set_state")?;
     same_step(&r1, &r1b, "step after restoring a snapshot")?;
     let before = s.get_state(0).await.ctx("get_state")?;
-    expect_code(s.set_state(0, b"not a snapshot").await, Code::InvalidArgument, "set_state with garbage")?;
-    let after = s.get_state(0).await.ctx("get_state")?;
-    if before != after {
-        return Err("a refused set_state changed the state".into());
+    // Garbage, and real snapshots one byte short or long (these get past framing checks and
+    // reach the env's own parser).
+    let mut longer = snap.clone();
+    longer.insert(0, 0);
+    let bad: [(&str, Vec<u8>); 3] = [
+        ("garbage", b"not a snapshot".to_vec()),
+        ("a snapshot one byte short", snap[1..].to_vec()),
+        ("a snapshot one byte long", longer),
+    ];
+    for (what, b) in &bad {
+        expect_code(s.set_state(0, b).await, Code::InvalidArgument, &format!("set_state with {what}"))?;
+        let after = s.get_state(0).await.ctx("get_state")?;
+        if before != after {
+            return Err(format!("a refused set_state with {what} changed the state"));
+        }
     }
-    pass(format!("{}-byte snapshots restore exactly; garbage is INVALID_ARGUMENT and changes nothing", snap.len()))
+    pass(format!("{}-byte snapshots restore exactly; garbage, short and long snapshots are INVALID_ARGUMENT and change nothing", snap.len()))
 }

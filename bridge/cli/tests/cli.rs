@@ -1,0 +1,127 @@
+//! The `gymwire` binary across processes: `serve` in one, `check` and `bench` in another, as the
+//! README tells users to run them (with tiny budgets).
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_gymwire");
+
+/// Kills the child on drop, so a failing test leaves no server behind.
+struct Server {
+    child: Child,
+    address: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(env_id: &str, extra: &[&str]) -> Server {
+    let mut child = Command::new(BIN)
+        .args(["serve", env_id, "--listen", "127.0.0.1:0"])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn gymwire serve");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let _ = BufReader::new(stdout).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    let line = rx.recv_timeout(Duration::from_secs(30)).expect("the server printed its address in time");
+    let address = line.trim().rsplit(' ').next().unwrap().to_string();
+    assert!(address.starts_with("grpc://127.0.0.1:"), "{line}");
+    Server { child, address }
+}
+
+/// Runs the binary with a deadline; returns its output.
+fn run(args: &[&str], limit: Duration) -> Output {
+    let mut child = Command::new(BIN).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let deadline = Instant::now() + limit;
+    while child.try_wait().unwrap().is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("gymwire {args:?} did not finish within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+#[test]
+fn serve_then_check_in_another_process_prints_an_all_pass_table_and_stops_on_sigterm() {
+    let mut server = serve("PointMass-v0", &[]);
+    let out = run(&["check", &server.address], Duration::from_secs(120));
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(t.contains("20 passed, 0 failed, 0 skipped"), "{t}");
+    assert_eq!(t.lines().filter(|l| l.starts_with("PASS")).count(), 20, "{t}");
+    // SIGTERM stops it gracefully with exit status 0.
+    let pid = server.child.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "server did not stop after SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{status}");
+}
+
+#[test]
+fn check_local_address_runs_an_in_process_server() {
+    let out = run(&["check", "local:Nav2D-v0", "--filter", "rollout"], Duration::from_secs(60));
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(t.contains("PASS  rollout_matches_stepping") && t.contains("1 passed, 0 failed, 0 skipped"), "{t}");
+}
+
+#[test]
+fn check_against_nothing_fails_with_nonzero_exit() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let out = run(&["check", &format!("grpc://127.0.0.1:{port}"), "--timeout", "2"], Duration::from_secs(60));
+    assert!(!out.status.success());
+    assert!(text(&out).contains("FAIL  connect"), "{}", text(&out));
+}
+
+#[test]
+fn bad_inputs_are_clear_errors() {
+    let out = run(&["serve", "NoSuchEnv-v0", "--listen", "127.0.0.1:0"], Duration::from_secs(30));
+    assert!(!out.status.success());
+    assert!(text(&out).contains("unknown env id \"NoSuchEnv-v0\"; available: PointMass-v0, Nav2D-v0"), "{}", text(&out));
+    let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
+    assert!(!out.status.success());
+    assert!(text(&out).contains("expected grpc://HOST:PORT or local:ENV_ID"), "{}", text(&out));
+    let out = run(&["envs"], Duration::from_secs(30));
+    assert_eq!(String::from_utf8_lossy(&out.stdout), "PointMass-v0\nNav2D-v0\n");
+}
+
+#[test]
+fn bench_runs_with_a_tiny_budget_and_reports_every_measurement() {
+    let server = serve("Nav2D-v0", &["--num-envs", "1"]);
+    let out = run(&["bench", &server.address, "--steps", "200", "--rollouts", "20", "--batch", "1,8", "--json"], Duration::from_secs(120));
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    let last = String::from_utf8_lossy(&out.stdout).lines().last().unwrap().to_string();
+    let j: serde_json::Value = serde_json::from_str(&last).expect("last line is JSON");
+    let names: Vec<String> = j["rows"].as_array().unwrap().iter().map(|r| r["name"].as_str().unwrap().to_string()).collect();
+    for want in ["in-process step", "raw TCP ping-pong", "gRPC session stream step", "gRPC unary step", "N = 1", "N = 8", "server-side rollout, T = 100"] {
+        assert!(names.iter().any(|n| n.contains(want)), "missing {want}: {names:?}");
+    }
+    for r in j["rows"].as_array().unwrap() {
+        assert!(r["p50_us"].as_f64().unwrap() > 0.0, "{r}");
+    }
+}
