@@ -10,8 +10,7 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use tokio::net::TcpListener;
-use tokio::sync::{Mutex, mpsc, oneshot};
-use tokio_stream::wrappers::ReceiverStream;
+use tokio::sync::{Mutex, oneshot};
 use tonic::{Request, Response, Status, Streaming};
 
 use gymwire_proto::pb::env_service_server::{EnvService, EnvServiceServer};
@@ -25,6 +24,7 @@ use crate::session::{Session, handshake};
 struct UnaryEntry {
     session: Session,
     last_used: Instant,
+    slow: bool,
 }
 
 struct Shared {
@@ -118,8 +118,22 @@ fn is_long(req: &Req) -> bool {
     matches!(req, Req::Rollout(_) | Req::Render(_) | Req::StepBatch(_) | Req::ResetBatch(_))
 }
 
-fn respond(session: &mut Session, req: Req) -> Result<Resp, Error> {
-    if is_long(&req) { run_env(|| session.handle(req)) } else { session.handle(req) }
+/// A call longer than this marks its session's env as slow.
+const SLOW_CALL: std::time::Duration = std::time::Duration::from_millis(1);
+
+/// Answers `req`. Long calls of a session whose env has proven slow leave the async worker
+/// (`block_in_place`, about 30 µs here); for fast envs that hand-off would cost more than the
+/// call itself, so they run inline until one takes longer than [`SLOW_CALL`].
+fn respond(session: &mut Session, req: Req, slow: &mut bool) -> Result<Resp, Error> {
+    if *slow && is_long(&req) {
+        return run_env(|| session.handle(req));
+    }
+    let t0 = Instant::now();
+    let r = session.handle(req);
+    if t0.elapsed() > SLOW_CALL {
+        *slow = true;
+    }
+    r
 }
 
 type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::SessionResponse, Status>> + Send>>;
@@ -133,63 +147,19 @@ impl EnvService for EnvServer {
     type SessionStream = SessionStream;
 
     async fn session(&self, request: Request<Streaming<pb::SessionRequest>>) -> Result<Response<SessionStream>, Status> {
-        let slot = self.shared.admit()?;
-        let mut inbound = request.into_inner();
-        let (tx, rx) = mpsc::channel::<Result<pb::SessionResponse, Status>>(64);
-        let shared = self.shared.clone();
-        let mut closing = self.shared.closing.subscribe();
-        tokio::spawn(async move {
-            let _slot = slot;
-            let mut session: Option<Session> = None;
-            loop {
-                let next = tokio::select! {
-                    m = inbound.message() => m,
-                    () = async { let _ = closing.wait_for(|c| *c).await; } => {
-                        let _ = tx.send(Err(Status::unavailable("the server is shutting down"))).await;
-                        break;
-                    }
-                };
-                let msg = match next {
-                    Ok(Some(m)) => m,
-                    Ok(None) => break,
-                    Err(status) => {
-                        // Undecodable or oversized message: the stream cannot continue, say why.
-                        let _ = tx.send(Err(status)).await;
-                        break;
-                    }
-                };
-                let id = msg.id;
-                let (kind, closing) = match (msg.kind, session.as_mut()) {
-                    (None, _) => (Err(Error::InvalidArgument("session request has no call set".into())), false),
-                    (Some(Req::Open(open)), None) => {
-                        let sid = shared.new_id();
-                        match run_env(|| Session::open(&shared.registry, &shared.config, &open, &sid)) {
-                            Ok((s, resp)) => {
-                                session = Some(s);
-                                (Ok(Resp::Open(resp)), false)
-                            }
-                            Err(e) => (Err(e), false),
-                        }
-                    }
-                    (Some(_), None) => (Err(Error::FailedPrecondition("the session is not open; send open first".into())), false),
-                    (Some(req), Some(s)) => {
-                        let closing = matches!(req, Req::Close(_));
-                        (respond(s, req), closing)
-                    }
-                };
-                let kind = match kind {
-                    Ok(k) => k,
-                    Err(e) => Resp::Error(e.into()),
-                };
-                if tx.send(Ok(pb::SessionResponse { id, kind: Some(kind) })).await.is_err() || closing {
-                    break;
-                }
-            }
-            if let Some(mut s) = session {
-                run_env(|| s.close());
-            }
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        let state = StreamState {
+            _slot: self.shared.admit()?,
+            inbound: request.into_inner(),
+            session: None,
+            closing: self.shared.closing.subscribe(),
+            shared: self.shared.clone(),
+            done: false,
+            slow: false,
+        };
+        // The reply stream is polled by the task that writes this HTTP/2 stream, and it reads the
+        // next request itself: no task or channel in between, one wake-up fewer per step.
+        let replies = futures_util::stream::unfold(state, |mut st| async move { st.next().await.map(|r| (r, st)) });
+        Ok(Response::new(Box::pin(replies)))
     }
 
     async fn open_session(&self, request: Request<pb::OpenRequest>) -> Result<Response<pb::OpenResponse>, Status> {
@@ -199,7 +169,7 @@ impl EnvService for EnvServer {
         let (session, resp) = run_env(|| Session::open(&self.shared.registry, &self.shared.config, request.get_ref(), &sid))?;
         // The slot is held as long as the entry exists; forget it here and release on removal.
         std::mem::forget(slot);
-        self.shared.unary.lock().expect("session table").insert(sid, Arc::new(Mutex::new(UnaryEntry { session, last_used: Instant::now() })));
+        self.shared.unary.lock().expect("session table").insert(sid, Arc::new(Mutex::new(UnaryEntry { session, last_used: Instant::now(), slow: false })));
         Ok(Response::new(resp))
     }
 
@@ -217,7 +187,8 @@ impl EnvService for EnvServer {
         let closing = matches!(kind, Req::Close(_));
         let mut guard = entry.lock().await;
         guard.last_used = Instant::now();
-        let resp = respond(&mut guard.session, kind)?;
+        let UnaryEntry { session, slow, .. } = &mut *guard;
+        let resp = respond(session, kind, slow)?;
         drop(guard);
         if closing {
             self.remove_unary(&session_id);
@@ -231,6 +202,61 @@ impl EnvService for EnvServer {
             return Err(Error::NotFound(format!("session {sid:?} is not open")).into());
         }
         Ok(Response::new(pb::CloseSessionResponse {}))
+    }
+}
+
+/// One session stream: reads a request, answers it, until the client closes, sends `close`,
+/// or the server shuts down. Dropping it (client gone) closes the session's envs.
+struct StreamState {
+    _slot: SessionSlot,
+    inbound: Streaming<pb::SessionRequest>,
+    session: Option<Session>,
+    closing: tokio::sync::watch::Receiver<bool>,
+    shared: Arc<Shared>,
+    done: bool,
+    slow: bool,
+}
+
+impl StreamState {
+    async fn next(&mut self) -> Option<Result<pb::SessionResponse, Status>> {
+        if self.done {
+            return None;
+        }
+        let closing = &mut self.closing;
+        let next = tokio::select! {
+            biased;
+            m = self.inbound.message() => m,
+            () = async { let _ = closing.wait_for(|c| *c).await; } => {
+                self.done = true;
+                return Some(Err(Status::unavailable("the server is shutting down")));
+            }
+        };
+        let msg = match next {
+            Ok(Some(m)) => m,
+            Ok(None) => return None,
+            Err(status) => {
+                // Undecodable or oversized message: the stream cannot continue; say why.
+                self.done = true;
+                return Some(Err(status));
+            }
+        };
+        let kind = match (msg.kind, self.session.as_mut()) {
+            (None, _) => Err(Error::InvalidArgument("session request has no call set".into())),
+            (Some(Req::Open(open)), None) => {
+                let sid = self.shared.new_id();
+                run_env(|| Session::open(&self.shared.registry, &self.shared.config, &open, &sid)).map(|(s, resp)| {
+                    self.session = Some(s);
+                    Resp::Open(resp)
+                })
+            }
+            (Some(_), None) => Err(Error::FailedPrecondition("the session is not open; send open first".into())),
+            (Some(req), Some(s)) => {
+                self.done = matches!(req, Req::Close(_));
+                respond(s, req, &mut self.slow)
+            }
+        };
+        let kind = kind.unwrap_or_else(|e| Resp::Error(e.into()));
+        Some(Ok(pb::SessionResponse { id: msg.id, kind: Some(kind) }))
     }
 }
 

@@ -49,6 +49,9 @@ pub fn handshake(registry: &Registry, config: &ServerConfig, req: &pb::Handshake
     })
 }
 
+/// A decoded rollout: its controller and spec.
+type Job = (Arc<LinearGaussianController>, RolloutSpec);
+
 struct Instance {
     env: Box<dyn Env>,
     /// Reset at least once since the session opened.
@@ -65,6 +68,12 @@ pub struct Session {
     instances: Vec<Instance>,
     autoreset: pb::AutoresetMode,
     bounds: ActionBounds,
+}
+
+impl Drop for Session {
+    fn drop(&mut self) {
+        self.close();
+    }
 }
 
 impl Session {
@@ -134,7 +143,7 @@ impl Session {
         }
     }
 
-    /// Closes every instance.
+    /// Closes every instance (idempotent; also done on drop).
     pub fn close(&mut self) {
         for i in &mut self.instances {
             i.env.close();
@@ -286,7 +295,7 @@ impl Session {
         let horizon = r.horizon as usize;
         let default = r.controller.map(|c| convert::controller_from_pb(c, dx)).transpose()?.map(Arc::new);
         // Decode and check every rollout before running any.
-        let mut jobs: Vec<(Arc<LinearGaussianController>, RolloutSpec)> = Vec::with_capacity(r.rollouts.len());
+        let mut jobs: Vec<Job> = Vec::with_capacity(r.rollouts.len());
         for (j, s) in r.rollouts.into_iter().enumerate() {
             let ctx = |e: Error| Error::InvalidArgument(format!("rollout {j}: {}", e.message()));
             let (spec, own) = convert::rollout_spec_from_pb(s, horizon, du).map_err(ctx)?;
@@ -303,11 +312,11 @@ impl Session {
             jobs.push((ctrl, spec));
         }
         let n = self.instances.len();
-        let mut per_instance: Vec<Vec<(usize, &(Arc<LinearGaussianController>, RolloutSpec))>> = vec![Vec::new(); n];
+        let mut per_instance: Vec<Vec<(usize, &Job)>> = vec![Vec::new(); n];
         for (j, job) in jobs.iter().enumerate() {
             per_instance[j % n].push((j, job));
         }
-        let run = |inst: &mut Instance, index: usize, list: &[(usize, &(Arc<LinearGaussianController>, RolloutSpec))]| -> Result<Vec<(usize, rollout::Trajectory)>> {
+        let run = |inst: &mut Instance, index: usize, list: &[(usize, &Job)]| -> Result<Vec<(usize, rollout::Trajectory)>> {
             let mut out = Vec::with_capacity(list.len());
             for (j, (ctrl, spec)) in list {
                 let mut t = rollout::rollout(inst.env.as_mut(), ctrl, spec, horizon)?;

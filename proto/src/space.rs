@@ -562,11 +562,10 @@ impl Space {
                 let mut first: Option<&Tensor> = None;
                 for v in values {
                     let t = v.as_tensor().ok_or_else(|| Error::InvalidArgument(format!("expected a tensor, got a {}", v.describe())))?;
-                    if let Some(f) = first {
-                        if f.dtype() != t.dtype() || f.shape() != t.shape() {
+                    if let Some(f) = first
+                        && (f.dtype() != t.dtype() || f.shape() != t.shape()) {
                             return Err(Error::InvalidArgument("values to stack differ in dtype or shape".into()));
                         }
-                    }
                     first.get_or_insert(t);
                     data.extend_from_slice(t.bytes());
                 }

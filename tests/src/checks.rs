@@ -527,10 +527,9 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
     let mut u = vec![0.0; du];
     for t in 0..tr.length {
         ctrl.act(t, &tr.states[t * dx..(t + 1) * dx], &tr.noise[t * du..(t + 1) * du], &mut u);
-        for i in 0..du {
-            let got = tr.commanded_actions[t * du + i];
-            if (got - u[i]).abs() > 1e-9 * (1.0 + u[i].abs()) {
-                return Err(format!("commanded action [{t}][{i}] = {got}, but K x + k + L eps = {}", u[i]));
+        for (i, (&got, &want)) in tr.commanded_actions[t * du..(t + 1) * du].iter().zip(&u).enumerate() {
+            if (got - want).abs() > 1e-9 * (1.0 + want.abs()) {
+                return Err(format!("commanded action [{t}][{i}] = {got}, but K x + k + L eps = {want}"));
             }
         }
         let clipped: Vec<f64> = (0..du).map(|i| tr.commanded_actions[t * du + i].clamp(b.low()[i], b.high()[i])).collect();

@@ -139,11 +139,10 @@ pub async fn run(address: &str, opts: SuiteOptions) -> Report {
     };
     let ctx = Ctx { address: address.to_string(), client, hs, opts };
     for (name, check) in checks::ALL {
-        if let Some(f) = &ctx.opts.filter {
-            if !name.contains(f.as_str()) {
+        if let Some(f) = &ctx.opts.filter
+            && !name.contains(f.as_str()) {
                 continue;
             }
-        }
         let t = Instant::now();
         // A generous bound per check: a hung server fails the check instead of hanging the run.
         let outcome = match tokio::time::timeout(ctx.opts.timeout * 4, check(&ctx)).await {

@@ -223,12 +223,16 @@ fn time_local(env: &mut dyn Env, action: &Value, n: usize) -> Result<Vec<Duratio
     Ok(d)
 }
 
-/// Ping-pong of `req` bytes out and `resp` bytes back over loopback TCP with TCP_NODELAY, on the
-/// same tokio runtime as the gRPC measurements.
+/// Ping-pong of `req` bytes out and `resp` bytes back over loopback TCP with TCP_NODELAY. The
+/// echo side runs on a runtime of its own, like the in-process env server, so the floor crosses
+/// threads as a gRPC round trip does.
 async fn raw_tcp(req: usize, resp: usize, n: usize) -> Result<Vec<Duration>> {
-    let listener = TcpListener::bind("127.0.0.1:0").await?;
+    let rt = crate::server_runtime()?;
+    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+    listener.set_nonblocking(true)?;
     let addr = listener.local_addr()?;
-    let server = tokio::spawn(async move {
+    let server = rt.spawn(async move {
+        let listener = TcpListener::from_std(listener)?;
         let (mut sock, _) = listener.accept().await?;
         sock.set_nodelay(true)?;
         let mut inb = vec![0u8; req];
@@ -253,5 +257,6 @@ async fn raw_tcp(req: usize, resp: usize, n: usize) -> Result<Vec<Duration>> {
     }
     drop(sock);
     let _ = server.await;
+    rt.shutdown_background();
     Ok(d)
 }

@@ -49,6 +49,10 @@ enum Command {
         /// Largest message accepted, in bytes.
         #[arg(long, default_value_t = 64 << 20)]
         max_message_bytes: usize,
+        /// Async worker threads. One gives the lowest per-step latency; long env calls (rollouts,
+        /// batches, renders) leave the worker while they run, so other sessions go on meanwhile.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
     },
     /// Run the protocol conformance suite against a server; exits non-zero on a failure.
     Check {
@@ -77,7 +81,14 @@ enum Command {
 fn main() -> ExitCode {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
     let cli = Cli::parse();
-    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    // `serve` runs the server on a multi-threaded runtime with `--threads` workers; the client
+    // commands run on the current thread, which measured fastest for one connection (see
+    // docs/bench.md).
+    let runtime = match &cli.command {
+        Command::Serve { threads, .. } => tokio::runtime::Builder::new_multi_thread().worker_threads((*threads).max(1)).enable_all().build(),
+        _ => tokio::runtime::Builder::new_current_thread().enable_all().build(),
+    };
+    let runtime = match runtime {
         Ok(r) => r,
         Err(e) => {
             eprintln!("error: cannot start the async runtime: {e}");
@@ -95,7 +106,7 @@ fn main() -> ExitCode {
 
 async fn run(cmd: Command) -> Result<ExitCode> {
     match cmd {
-        Command::Serve { env_id, listen, num_envs, max_num_envs, action_bounds, max_message_bytes } => {
+        Command::Serve { env_id, listen, num_envs, max_num_envs, action_bounds, max_message_bytes, threads: _ } => {
             let registry = gymwire_envs::registry().only(&env_id)?;
             let mut config = ServerConfig::default()
                 .with_action_bounds(match action_bounds {
@@ -144,13 +155,22 @@ pub(crate) async fn with_server<T>(address: &str, f: impl AsyncFnOnce(String) ->
         Address::Grpc { authority } => Ok((f(authority).await?, address.to_string())),
         Address::Local { env_id } => {
             let registry = gymwire_envs::registry().only(&env_id)?;
-            let server = gymwire_bridge::spawn(registry, ServerConfig::default(), "127.0.0.1:0".parse()?).await?;
+            // The in-process server gets a runtime of its own, as a separate server process
+            // would have, so client and server do not share one thread.
+            let rt = server_runtime()?;
+            let server = rt.spawn(gymwire_bridge::spawn(registry, ServerConfig::default(), "127.0.0.1:0".parse()?)).await??;
             let authority = server.local_addr.to_string();
             let out = f(authority.clone()).await;
             server.shutdown().await?;
+            rt.shutdown_background();
             Ok((out?, format!("{address} (in-process server on grpc://{authority})")))
         }
     }
+}
+
+/// A one-worker runtime for in-process servers (`local:` addresses, the raw TCP echo).
+pub(crate) fn server_runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(1).thread_name("gymwire-local-server").enable_all().build()?)
 }
 
 async fn shutdown_signal() {
