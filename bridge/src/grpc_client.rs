@@ -138,7 +138,11 @@ impl Client {
         let mut ep = Endpoint::from_shared(format!("http://{authority}"))
             .map_err(|e| fail(e.to_string()))?
             .tcp_nodelay(true)
-            .connect_timeout(config.connect_timeout);
+            .connect_timeout(config.connect_timeout)
+            // Enforced here as well as sent as grpc-timeout: a server that never answers must
+            // not hang the client. For the session stream it bounds the open; each reply's wait
+            // is bounded in `Session::recv`.
+            .timeout(config.timeout);
         if let Some(iv) = config.keepalive_interval {
             ep = ep.http2_keep_alive_interval(iv).keep_alive_timeout(Duration::from_secs(10)).keep_alive_while_idle(true);
         }

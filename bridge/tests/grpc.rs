@@ -186,3 +186,25 @@ async fn shutdown_with_an_open_session_finishes_and_the_client_sees_unavailable(
     let e = s.reset(0, None, &Dict::new()).await.unwrap_err();
     assert!(matches!(e.code(), Code::Unavailable | Code::Cancelled | Code::Unknown), "{e}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_that_never_answers_hits_the_client_deadline() {
+    // A TCP listener that accepts and then says nothing: not even the HTTP/2 preface.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let hold = tokio::spawn(async move {
+        let mut socks = Vec::new();
+        while let Ok((s, _)) = listener.accept().await {
+            socks.push(s);
+        }
+    });
+    let config = ClientConfig { timeout: Duration::from_millis(300), connect_timeout: Duration::from_millis(300), ..ClientConfig::default() };
+    let t0 = std::time::Instant::now();
+    let r = match Client::connect(&addr.to_string(), config).await {
+        Ok(c) => c.handshake("").await.map(|_| ()).map_err(|e| e.to_string()),
+        Err(e) => Err(e.to_string()),
+    };
+    assert!(r.is_err(), "a silent server cannot answer");
+    assert!(t0.elapsed() < Duration::from_secs(5), "gave up after {:?}", t0.elapsed());
+    hold.abort();
+}

@@ -135,16 +135,20 @@ pub fn rollout(env: &mut dyn Env, ctrl: &LinearGaussianController, spec: &Rollou
     obs_space.flatten_into(&obs, &mut traj.states[..dx])?;
     traj.reset_info = info;
 
+    // One action value, overwritten in place each step: the loop allocates nothing of its own.
     let mut clipped = vec![0.0; du];
+    let mut action = Value::Tensor(Tensor::from_f64(bx.dtype(), bx.shape().to_vec(), &clipped)?);
     for t in 0..horizon {
         let (x, u) = (&traj.states[t * dx..(t + 1) * dx], &mut traj.commanded_actions[t * du..(t + 1) * du]);
         ctrl.act(t, x, &eps[t * du..(t + 1) * du], u);
         for i in 0..du {
             clipped[i] = u[i].clamp(bx.low()[i], bx.high()[i]);
         }
-        let action = Tensor::from_f64(bx.dtype(), bx.shape().to_vec(), &clipped)?;
-        action.read_f64(&mut traj.applied_actions[t * du..(t + 1) * du]);
-        let step = env.step(&Value::Tensor(action))?;
+        if let Value::Tensor(a) = &mut action {
+            a.write_f64(&clipped)?;
+            a.read_f64(&mut traj.applied_actions[t * du..(t + 1) * du]);
+        }
+        let step = env.step(&action)?;
         obs_space.flatten_into(&step.observation, &mut traj.states[(t + 1) * dx..(t + 2) * dx])?;
         traj.rewards.push(step.reward);
         traj.length = t + 1;

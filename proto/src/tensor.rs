@@ -161,6 +161,20 @@ impl Tensor {
         read_f64(self.dtype, &self.data, out);
     }
 
+    /// Overwrites every element with `values` cast to the dtype, keeping the buffer: the
+    /// allocation-free way to reuse one action tensor across the steps of a rollout.
+    pub fn write_f64(&mut self, values: &[f64]) -> Result<()> {
+        if values.len() != self.numel() {
+            return Err(Error::InvalidArgument(format!(
+                "{} values for a tensor of {} elements",
+                values.len(),
+                self.numel()
+            )));
+        }
+        write_f64(self.dtype, values, &mut self.data);
+        Ok(())
+    }
+
     /// Element `i` as f64.
     pub fn get_f64(&self, i: usize) -> f64 {
         let s = self.dtype.itemsize();
@@ -188,7 +202,7 @@ macro_rules! write_as {
 
 fn read_f64(dtype: DType, bytes: &[u8], out: &mut [f64]) {
     match dtype {
-        DType::Float64 => out.copy_from_slice(&bytemuck::pod_collect_to_vec::<u8, f64>(bytes)),
+        DType::Float64 => read_as!(f64, bytes, out),
         DType::Float32 => read_as!(f32, bytes, out),
         DType::Float16 => {
             for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
