@@ -82,11 +82,13 @@ fn serve_then_check_in_another_process_prints_an_all_pass_table_and_stops_on_sig
 }
 
 #[test]
-fn check_local_address_runs_an_in_process_server() {
-    let out = run(&["check", "local:Nav2D-v0", "--filter", "rollout"], Duration::from_secs(60));
+fn the_readme_main_job_passes_every_check_in_process() {
+    let out = run(&["check", "local:Nav2D-v0"], Duration::from_secs(120));
     let t = text(&out);
     assert!(out.status.success(), "{t}");
-    assert!(t.contains("PASS  rollout_matches_stepping") && t.contains("1 passed, 0 failed, 0 skipped"), "{t}");
+    assert!(t.contains("in-process server on grpc://127.0.0.1:") && t.contains("20 passed, 0 failed, 0 skipped"), "{t}");
+    let out = run(&["check", "local:Nav2D-v0", "--filter", "rollout"], Duration::from_secs(60));
+    assert!(text(&out).contains("1 passed, 0 failed, 0 skipped"), "{}", text(&out));
 }
 
 #[test]
