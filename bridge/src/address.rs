@@ -25,7 +25,8 @@ impl Address {
         let bad = |reason: &str| BridgeError::Address { address: s.to_string(), reason: reason.to_string() };
         if let Some(rest) = s.strip_prefix("grpc://") {
             let rest = rest.trim_end_matches('/');
-            let (host, port) = rest.rsplit_once(':').ok_or_else(|| bad("expected grpc://HOST:PORT, e.g. grpc://127.0.0.1:50051"))?;
+            let (host, port) =
+                rest.rsplit_once(':').ok_or_else(|| bad("expected grpc://HOST:PORT, e.g. grpc://127.0.0.1:50051"))?;
             if host.is_empty() || port.parse::<u16>().is_err() {
                 return Err(bad("expected grpc://HOST:PORT with a port in 0..=65535"));
             }
@@ -56,7 +57,10 @@ mod tests {
 
     #[test]
     fn parses_and_rejects() {
-        assert_eq!(Address::parse("grpc://127.0.0.1:50051").unwrap(), Address::Grpc { authority: "127.0.0.1:50051".into() });
+        assert_eq!(
+            Address::parse("grpc://127.0.0.1:50051").unwrap(),
+            Address::Grpc { authority: "127.0.0.1:50051".into() }
+        );
         assert_eq!(Address::parse("local:Nav2D-v0").unwrap(), Address::Local { env_id: "Nav2D-v0".into() });
         for bad in ["127.0.0.1:50051", "grpc://host", "grpc://h:99999", "local:", "zmq://x"] {
             let e = Address::parse(bad).unwrap_err().to_string();

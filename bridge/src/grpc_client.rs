@@ -55,9 +55,15 @@ impl Handshake {
         let action_bounds = match pb::ActionBoundsPolicy::try_from(h.action_bounds) {
             Ok(pb::ActionBoundsPolicy::ActionBoundsReject) => ActionBounds::Reject,
             Ok(pb::ActionBoundsPolicy::ActionBoundsClip) => ActionBounds::Clip,
-            _ => return Err(Error::InvalidArgument(format!("handshake action_bounds {} is not reject or clip", h.action_bounds))),
+            _ => {
+                return Err(Error::InvalidArgument(format!(
+                    "handshake action_bounds {} is not reject or clip",
+                    h.action_bounds
+                )));
+            }
         };
-        let spec = convert::spec_from_pb(h.spec.ok_or_else(|| Error::InvalidArgument("handshake has no env spec".into()))?)?;
+        let spec =
+            convert::spec_from_pb(h.spec.ok_or_else(|| Error::InvalidArgument("handshake has no env spec".into()))?)?;
         Ok(Handshake {
             protocol_version: h.protocol_version,
             capabilities: h.capabilities,
@@ -144,11 +150,17 @@ impl Client {
             // is bounded in `Session::recv`.
             .timeout(config.timeout);
         if let Some(iv) = config.keepalive_interval {
-            ep = ep.http2_keep_alive_interval(iv).keep_alive_timeout(Duration::from_secs(10)).keep_alive_while_idle(true);
+            ep = ep
+                .http2_keep_alive_interval(iv)
+                .keep_alive_timeout(Duration::from_secs(10))
+                .keep_alive_while_idle(true);
         }
-        let channel = ep.connect().await.map_err(|e| fail(format!("{e} ({})", std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default())))?;
+        let channel = ep.connect().await.map_err(|e| {
+            fail(format!("{e} ({})", std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()))
+        })?;
         let max = config.max_message_bytes;
-        let inner = EnvServiceClient::new(channel.clone()).max_decoding_message_size(max).max_encoding_message_size(max);
+        let inner =
+            EnvServiceClient::new(channel.clone()).max_decoding_message_size(max).max_encoding_message_size(max);
         Ok(Client { inner, channel, config })
     }
 
@@ -186,7 +198,10 @@ impl Client {
         tx.send(pb::SessionRequest { id: 0, kind: Some(Req::Open(opts.to_pb())) }).await.map_err(unavailable)?;
         let call = tokio::time::timeout(self.config.timeout, self.inner.clone().session(ReceiverStream::new(rx)))
             .await
-            .map_err(|_| Error::Remote { code: Code::DeadlineExceeded, message: "opening the session timed out".into() })??;
+            .map_err(|_| Error::Remote {
+                code: Code::DeadlineExceeded,
+                message: "opening the session timed out".into(),
+            })??;
         let mut session = Session {
             link: Link::Stream { tx, rx: call.into_inner() },
             handshake: None,
@@ -277,7 +292,9 @@ macro_rules! expect_resp {
 impl Session {
     fn opened(&mut self, o: pb::OpenResponse) -> Result<()> {
         self.session_id = o.session_id;
-        self.handshake = Some(Handshake::from_pb(o.handshake.ok_or_else(|| Error::InvalidArgument("open reply has no handshake".into()))?)?);
+        self.handshake = Some(Handshake::from_pb(
+            o.handshake.ok_or_else(|| Error::InvalidArgument("open reply has no handshake".into()))?,
+        )?);
         Ok(())
     }
 
@@ -301,11 +318,19 @@ impl Session {
         let id = self.next_id;
         self.next_id += 1;
         match &mut self.link {
-            Link::Stream { tx, .. } => tx.send(pb::SessionRequest { id, kind: Some(kind) }).await.map_err(|_| unavailable("the session stream is closed"))?,
+            Link::Stream { tx, .. } => tx
+                .send(pb::SessionRequest { id, kind: Some(kind) })
+                .await
+                .map_err(|_| unavailable("the session stream is closed"))?,
             Link::Unary { client, ready } => {
-                let req = client.request(pb::CallRequest { session_id: self.session_id.clone(), request: Some(pb::SessionRequest { id, kind: Some(kind) }) });
+                let req = client.request(pb::CallRequest {
+                    session_id: self.session_id.clone(),
+                    request: Some(pb::SessionRequest { id, kind: Some(kind) }),
+                });
                 let r = match client.inner.clone().call(req).await {
-                    Ok(resp) => resp.into_inner().kind.ok_or_else(|| Error::InvalidArgument("reply has no result".into())),
+                    Ok(resp) => {
+                        resp.into_inner().kind.ok_or_else(|| Error::InvalidArgument("reply has no result".into()))
+                    }
                     Err(s) => Err(s.into()),
                 };
                 ready.push_back(r);
@@ -320,11 +345,16 @@ impl Session {
             Link::Stream { rx, .. } => {
                 let msg = tokio::time::timeout(self.timeout, rx.message())
                     .await
-                    .map_err(|_| Error::Remote { code: Code::DeadlineExceeded, message: format!("no reply within {:?}", self.timeout) })??
+                    .map_err(|_| Error::Remote {
+                        code: Code::DeadlineExceeded,
+                        message: format!("no reply within {:?}", self.timeout),
+                    })??
                     .ok_or_else(|| unavailable("the server closed the session stream"))?;
                 msg.kind.ok_or_else(|| Error::InvalidArgument("reply has no result".into()))?
             }
-            Link::Unary { ready, .. } => ready.pop_front().ok_or_else(|| Error::FailedPrecondition("recv without a request in flight".into()))??,
+            Link::Unary { ready, .. } => ready
+                .pop_front()
+                .ok_or_else(|| Error::FailedPrecondition("recv without a request in flight".into()))??,
         };
         match kind {
             Resp::Error(s) => Err(Error::remote(s.code, s.message)),
@@ -340,7 +370,11 @@ impl Session {
 
     /// `env.reset(seed, options)` on instance `index`.
     pub async fn reset(&mut self, index: u32, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
-        let r = expect_resp!(self.call(Req::Reset(pb::ResetRequest { index, seed, options: Some(dict_to_pb(options.clone())) })).await?, Reset, "reset");
+        let r = expect_resp!(
+            self.call(Req::Reset(pb::ResetRequest { index, seed, options: Some(dict_to_pb(options.clone())) })).await?,
+            Reset,
+            "reset"
+        );
         Ok((convert::required_value(r.observation, "reset observation")?, convert::opt_dict_from_pb(r.info)?))
     }
 
@@ -351,7 +385,13 @@ impl Session {
     }
 
     /// `VectorEnv.reset`: `seed` + i per instance (or explicit `seeds`), masked.
-    pub async fn reset_batch(&mut self, seed: Option<u64>, seeds: Vec<u64>, options: &Dict, reset_mask: Vec<bool>) -> Result<(Value, Vec<Dict>)> {
+    pub async fn reset_batch(
+        &mut self,
+        seed: Option<u64>,
+        seeds: Vec<u64>,
+        options: &Dict,
+        reset_mask: Vec<bool>,
+    ) -> Result<(Value, Vec<Dict>)> {
         let req = pb::ResetBatchRequest { seed, seeds, options: Some(dict_to_pb(options.clone())), reset_mask };
         let r = expect_resp!(self.call(Req::ResetBatch(req)).await?, ResetBatch, "reset_batch");
         let infos = r.infos.into_iter().map(convert::dict_from_pb).collect::<Result<_>>()?;
@@ -373,7 +413,12 @@ impl Session {
 
     /// Server-side rollouts of `horizon` steps: each spec runs with its own controller if given,
     /// else `default`. Trajectories come back in spec order.
-    pub async fn rollout(&mut self, horizon: usize, default: Option<&LinearGaussianController>, specs: &[(RolloutSpec, Option<&LinearGaussianController>)]) -> Result<Vec<Trajectory>> {
+    pub async fn rollout(
+        &mut self,
+        horizon: usize,
+        default: Option<&LinearGaussianController>,
+        specs: &[(RolloutSpec, Option<&LinearGaussianController>)],
+    ) -> Result<Vec<Trajectory>> {
         let req = rollout_request(horizon, default, specs);
         let r = expect_resp!(self.call(Req::Rollout(req)).await?, Rollout, "rollout");
         let (dx, du) = (self.spec().observation_space.flatdim(), self.spec().action_space.flatdim());
@@ -393,7 +438,11 @@ impl Session {
 
     /// Restores a snapshot on instance `index`.
     pub async fn set_state(&mut self, index: u32, state: &[u8]) -> Result<()> {
-        expect_resp!(self.call(Req::SetState(pb::SetStateRequest { index, state: state.to_vec() })).await?, SetState, "set_state");
+        expect_resp!(
+            self.call(Req::SetState(pb::SetStateRequest { index, state: state.to_vec() })).await?,
+            SetState,
+            "set_state"
+        );
         Ok(())
     }
 
@@ -421,7 +470,11 @@ pub fn step_from_pb(r: pb::StepResponse) -> Result<Step> {
 }
 
 /// The wire request of a rollout.
-pub fn rollout_request(horizon: usize, default: Option<&LinearGaussianController>, specs: &[(RolloutSpec, Option<&LinearGaussianController>)]) -> pb::RolloutRequest {
+pub fn rollout_request(
+    horizon: usize,
+    default: Option<&LinearGaussianController>,
+    specs: &[(RolloutSpec, Option<&LinearGaussianController>)],
+) -> pb::RolloutRequest {
     let du = default.or(specs.first().and_then(|s| s.1)).map_or(0, |c| c.du());
     pb::RolloutRequest {
         controller: default.map(convert::controller_to_pb),

@@ -25,13 +25,14 @@ struct UnaryEntry {
     session: Session,
     last_used: Instant,
     slow: bool,
+    _slot: SessionSlot,
 }
 
 struct Shared {
     registry: Registry,
     config: ServerConfig,
     unary: std::sync::Mutex<HashMap<String, Arc<Mutex<UnaryEntry>>>>,
-    open_sessions: AtomicUsize,
+    open_sessions: Arc<AtomicUsize>,
     next_session: AtomicU64,
     /// Flips to true when the server begins shutting down; session streams then end with
     /// UNAVAILABLE after their in-flight request, so graceful shutdown can complete.
@@ -40,7 +41,7 @@ struct Shared {
 
 impl Shared {
     /// Reserves a session slot, or says why not.
-    fn admit(self: &Arc<Self>) -> Result<SessionSlot, Error> {
+    fn admit(&self) -> Result<SessionSlot, Error> {
         let n = self.open_sessions.fetch_add(1, Ordering::SeqCst);
         if n >= self.config.max_sessions {
             self.open_sessions.fetch_sub(1, Ordering::SeqCst);
@@ -48,7 +49,7 @@ impl Shared {
                 "this server already holds {n} sessions, its limit; close one or retry later"
             )));
         }
-        Ok(SessionSlot(self.clone()))
+        Ok(SessionSlot(self.open_sessions.clone()))
     }
 
     fn new_id(&self) -> String {
@@ -58,22 +59,20 @@ impl Shared {
     /// Closes unary sessions idle for longer than the timeout and frees their slots.
     fn expire_idle(&self) {
         let timeout = self.config.session_idle_timeout;
-        let mut map = self.unary.lock().expect("session table");
-        let before = map.len();
-        map.retain(|_, e| match e.try_lock() {
+        self.unary.lock().expect("session table").retain(|_, e| match e.try_lock() {
             Ok(g) => g.last_used.elapsed() < timeout,
             Err(_) => true, // in use right now
         });
-        self.open_sessions.fetch_sub(before - map.len(), Ordering::SeqCst);
     }
 }
 
-/// Releases its session slot on drop, however the session ends.
-struct SessionSlot(Arc<Shared>);
+/// One of the server's `max_sessions` places, released on drop however the session ends. It
+/// holds the counter, not `Shared`, because unary entries live inside `Shared`.
+struct SessionSlot(Arc<AtomicUsize>);
 
 impl Drop for SessionSlot {
     fn drop(&mut self) {
-        self.0.open_sessions.fetch_sub(1, Ordering::SeqCst);
+        self.0.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
@@ -91,7 +90,7 @@ impl EnvServer {
                 registry,
                 config,
                 unary: std::sync::Mutex::new(HashMap::new()),
-                open_sessions: AtomicUsize::new(0),
+                open_sessions: Arc::new(AtomicUsize::new(0)),
                 next_session: AtomicU64::new(1),
                 closing: tokio::sync::watch::channel(false).0,
             }),
@@ -140,13 +139,19 @@ type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::SessionR
 
 #[tonic::async_trait]
 impl EnvService for EnvServer {
-    async fn handshake(&self, request: Request<pb::HandshakeRequest>) -> Result<Response<pb::HandshakeResponse>, Status> {
+    async fn handshake(
+        &self,
+        request: Request<pb::HandshakeRequest>,
+    ) -> Result<Response<pb::HandshakeResponse>, Status> {
         Ok(Response::new(handshake(&self.shared.registry, &self.shared.config, request.get_ref())?))
     }
 
     type SessionStream = SessionStream;
 
-    async fn session(&self, request: Request<Streaming<pb::SessionRequest>>) -> Result<Response<SessionStream>, Status> {
+    async fn session(
+        &self,
+        request: Request<Streaming<pb::SessionRequest>>,
+    ) -> Result<Response<SessionStream>, Status> {
         let state = StreamState {
             _slot: self.shared.admit()?,
             inbound: request.into_inner(),
@@ -166,22 +171,26 @@ impl EnvService for EnvServer {
         self.shared.expire_idle();
         let slot = self.shared.admit()?;
         let sid = self.shared.new_id();
-        let (session, resp) = run_env(|| Session::open(&self.shared.registry, &self.shared.config, request.get_ref(), &sid))?;
-        // The slot is held as long as the entry exists; forget it here and release on removal.
-        std::mem::forget(slot);
-        self.shared.unary.lock().expect("session table").insert(sid, Arc::new(Mutex::new(UnaryEntry { session, last_used: Instant::now(), slow: false })));
+        let (session, resp) =
+            run_env(|| Session::open(&self.shared.registry, &self.shared.config, request.get_ref(), &sid))?;
+        let entry = UnaryEntry { session, last_used: Instant::now(), slow: false, _slot: slot };
+        self.shared.unary.lock().expect("session table").insert(sid, Arc::new(Mutex::new(entry)));
         Ok(Response::new(resp))
     }
 
     async fn call(&self, request: Request<pb::CallRequest>) -> Result<Response<pb::SessionResponse>, Status> {
         let pb::CallRequest { session_id, request } = request.into_inner();
         let entry = self.shared.unary.lock().expect("session table").get(&session_id).cloned().ok_or_else(|| {
-            Error::NotFound(format!("session {session_id:?} is not open (closed, expired after idling, or never opened)"))
+            Error::NotFound(format!(
+                "session {session_id:?} is not open (closed, expired after idling, or never opened)"
+            ))
         })?;
         let req = request.ok_or_else(|| Error::InvalidArgument("call has no request".into()))?;
         let kind = match req.kind {
             None => return Err(Error::InvalidArgument("session request has no call set".into()).into()),
-            Some(Req::Open(_)) => return Err(Error::InvalidArgument("open is not allowed in Call; use OpenSession".into()).into()),
+            Some(Req::Open(_)) => {
+                return Err(Error::InvalidArgument("open is not allowed in Call; use OpenSession".into()).into());
+            }
             Some(k) => k,
         };
         let closing = matches!(kind, Req::Close(_));
@@ -196,7 +205,10 @@ impl EnvService for EnvServer {
         Ok(Response::new(pb::SessionResponse { id: req.id, kind: Some(resp) }))
     }
 
-    async fn close_session(&self, request: Request<pb::CloseSessionRequest>) -> Result<Response<pb::CloseSessionResponse>, Status> {
+    async fn close_session(
+        &self,
+        request: Request<pb::CloseSessionRequest>,
+    ) -> Result<Response<pb::CloseSessionResponse>, Status> {
         let sid = &request.get_ref().session_id;
         if !self.remove_unary(sid) {
             return Err(Error::NotFound(format!("session {sid:?} is not open")).into());
@@ -261,18 +273,10 @@ impl StreamState {
 }
 
 impl EnvServer {
+    /// Removes a unary session; its envs close and its slot frees when the entry drops (at
+    /// once, or when an in-flight call on it finishes).
     fn remove_unary(&self, sid: &str) -> bool {
-        let removed = self.shared.unary.lock().expect("session table").remove(sid);
-        match removed {
-            Some(entry) => {
-                if let Ok(mut e) = entry.try_lock() {
-                    e.session.close();
-                }
-                self.shared.open_sessions.fetch_sub(1, Ordering::SeqCst);
-                true
-            }
-            None => false,
-        }
+        self.shared.unary.lock().expect("session table").remove(sid).is_some()
     }
 }
 
@@ -301,7 +305,8 @@ impl RunningServer {
 
 /// Binds `listen` (e.g. `127.0.0.1:0`) and serves `registry` in the background.
 pub async fn spawn(registry: Registry, config: ServerConfig, listen: SocketAddr) -> Result<RunningServer, BridgeError> {
-    let listener = TcpListener::bind(listen).await.map_err(|e| BridgeError::Bind { addr: listen.to_string(), source: e })?;
+    let listener =
+        TcpListener::bind(listen).await.map_err(|e| BridgeError::Bind { addr: listen.to_string(), source: e })?;
     let local_addr = listener.local_addr().map_err(|e| BridgeError::Bind { addr: listen.to_string(), source: e })?;
     let (tx, rx) = oneshot::channel::<()>();
     let task = tokio::spawn(serve_listener(registry, config, listener, async move {

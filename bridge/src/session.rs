@@ -14,7 +14,11 @@ use gymwire_proto::{Dict, Env, EnvSpec, Error, PROTOCOL_VERSION, Registry, Resul
 use crate::config::ServerConfig;
 
 /// The handshake for `env_id` on a server with `registry` and `config`.
-pub fn handshake(registry: &Registry, config: &ServerConfig, req: &pb::HandshakeRequest) -> Result<pb::HandshakeResponse> {
+pub fn handshake(
+    registry: &Registry,
+    config: &ServerConfig,
+    req: &pb::HandshakeRequest,
+) -> Result<pb::HandshakeResponse> {
     if req.protocol_version != 0 && req.protocol_version != PROTOCOL_VERSION {
         return Err(Error::FailedPrecondition(format!(
             "client speaks protocol version {}, this server speaks version {PROTOCOL_VERSION}",
@@ -22,10 +26,11 @@ pub fn handshake(registry: &Registry, config: &ServerConfig, req: &pb::Handshake
         )));
     }
     let spec = registry.get(&req.env_id)?.spec();
-    let mut caps: Vec<String> = ["session", "unary", "batch", "rollout", "autoreset:next_step", "autoreset:same_step", "autoreset:disabled"]
-        .into_iter()
-        .map(String::from)
-        .collect();
+    let mut caps: Vec<String> =
+        ["session", "unary", "batch", "rollout", "autoreset:next_step", "autoreset:same_step", "autoreset:disabled"]
+            .into_iter()
+            .map(String::from)
+            .collect();
     if spec.render_modes.iter().any(|m| m == "rgb_array") {
         caps.push("render".into());
     }
@@ -78,12 +83,19 @@ impl Drop for Session {
 
 impl Session {
     /// Opens a session: makes the instances, answers with the handshake.
-    pub fn open(registry: &Registry, config: &ServerConfig, req: &pb::OpenRequest, session_id: &str) -> Result<(Session, pb::OpenResponse)> {
-        let mut hs = handshake(registry, config, &pb::HandshakeRequest { protocol_version: 0, env_id: req.env_id.clone() })?;
+    pub fn open(
+        registry: &Registry,
+        config: &ServerConfig,
+        req: &pb::OpenRequest,
+        session_id: &str,
+    ) -> Result<(Session, pb::OpenResponse)> {
+        let mut hs =
+            handshake(registry, config, &pb::HandshakeRequest { protocol_version: 0, env_id: req.env_id.clone() })?;
         let n = if req.num_envs == 0 { config.num_envs } else { req.num_envs };
         if n > config.max_num_envs {
             return Err(Error::ResourceExhausted(format!(
-                "asked for {n} env instances; this server allows at most {} per session", config.max_num_envs
+                "asked for {n} env instances; this server allows at most {} per session",
+                config.max_num_envs
             )));
         }
         let autoreset = pb::AutoresetMode::try_from(req.autoreset_mode).map_err(|_| {
@@ -92,7 +104,14 @@ impl Session {
         let render_mode = (!req.render_mode.is_empty()).then_some(req.render_mode.as_str());
         let id = registry.get(&req.env_id)?.spec().id;
         let instances = (0..n)
-            .map(|_| registry.make(&id, render_mode).map(|env| Instance { env, started: false, ended: false, last_obs: None }))
+            .map(|_| {
+                registry.make(&id, render_mode).map(|env| Instance {
+                    env,
+                    started: false,
+                    ended: false,
+                    last_obs: None,
+                })
+            })
             .collect::<Result<Vec<_>>>()?;
         let spec = Arc::new(instances[0].env.spec().clone());
         hs.num_envs = n;
@@ -175,7 +194,8 @@ impl Session {
         }
         if inst.ended {
             return Err(Error::ResetNeeded(format!(
-                "the episode of instance {} has ended (terminated or truncated); call reset before stepping again", r.index
+                "the episode of instance {} has ended (terminated or truncated); call reset before stepping again",
+                r.index
             )));
         }
         let action = convert::required_value(r.action, "step action")?;
@@ -196,7 +216,8 @@ impl Session {
     }
 
     fn batched_obs(&self) -> Result<pb::Value> {
-        let obs: Vec<&Value> = self.instances.iter().map(|i| i.last_obs.as_ref().expect("every instance has an observation")).collect();
+        let obs: Vec<&Value> =
+            self.instances.iter().map(|i| i.last_obs.as_ref().expect("every instance has an observation")).collect();
         Ok(value_to_pb(self.spec.observation_space.concatenate(&obs)?))
     }
 
@@ -204,10 +225,16 @@ impl Session {
         let n = self.instances.len();
         let options = convert::opt_dict_from_pb(r.options)?;
         if !r.seeds.is_empty() && r.seeds.len() != n {
-            return Err(Error::InvalidArgument(format!("{} seeds given for {n} instances; give one per instance or none", r.seeds.len())));
+            return Err(Error::InvalidArgument(format!(
+                "{} seeds given for {n} instances; give one per instance or none",
+                r.seeds.len()
+            )));
         }
         if !r.reset_mask.is_empty() && r.reset_mask.len() != n {
-            return Err(Error::InvalidArgument(format!("reset_mask has {} entries for {n} instances", r.reset_mask.len())));
+            return Err(Error::InvalidArgument(format!(
+                "reset_mask has {} entries for {n} instances",
+                r.reset_mask.len()
+            )));
         }
         let mask = |i: usize| r.reset_mask.is_empty() || r.reset_mask[i];
         if let Some(i) = (0..n).find(|&i| !mask(i) && self.instances[i].last_obs.is_none()) {
@@ -249,11 +276,18 @@ impl Session {
         }
         let mut checked = Vec::with_capacity(n);
         for (i, a) in actions.into_iter().enumerate() {
-            let (a, clipped) = check_action(&space.action_space, a, self.bounds)
-                .map_err(|e| Error::InvalidAction(format!("instance {i}: {}", e.message().trim_start_matches("invalid action: "))))?;
+            let (a, clipped) = check_action(&space.action_space, a, self.bounds).map_err(|e| {
+                Error::InvalidAction(format!("instance {i}: {}", e.message().trim_start_matches("invalid action: ")))
+            })?;
             checked.push((a, clipped));
         }
-        let mut out = pb::StepBatchResponse { observations: None, rewards: Vec::with_capacity(n), terminated: Vec::with_capacity(n), truncated: Vec::with_capacity(n), infos: Vec::with_capacity(n) };
+        let mut out = pb::StepBatchResponse {
+            observations: None,
+            rewards: Vec::with_capacity(n),
+            terminated: Vec::with_capacity(n),
+            truncated: Vec::with_capacity(n),
+            infos: Vec::with_capacity(n),
+        };
         let same_step = self.autoreset == pb::AutoresetMode::SameStep;
         let next_step = matches!(self.autoreset, pb::AutoresetMode::NextStep | pb::AutoresetMode::Unspecified);
         for (inst, (action, clipped)) in self.instances.iter_mut().zip(checked) {
@@ -289,7 +323,9 @@ impl Session {
 
     fn rollout(&mut self, r: pb::RolloutRequest) -> Result<pb::RolloutResponse> {
         if r.rollouts.is_empty() {
-            return Err(Error::InvalidArgument("rollout request has no rollouts; send at least one RolloutSpec".into()));
+            return Err(Error::InvalidArgument(
+                "rollout request has no rollouts; send at least one RolloutSpec".into(),
+            ));
         }
         let (dx, du) = (self.spec.observation_space.flatdim(), self.spec.action_space.flatdim());
         let horizon = r.horizon as usize;
@@ -302,13 +338,17 @@ impl Session {
             let ctrl = match own {
                 Some(c) => Arc::new(convert::controller_from_pb(c, dx).map_err(ctx)?),
                 None => default.clone().ok_or_else(|| {
-                    Error::InvalidArgument(format!("rollout {j} has no controller and the request has no default controller"))
+                    Error::InvalidArgument(format!(
+                        "rollout {j} has no controller and the request has no default controller"
+                    ))
                 })?,
             };
-            rollout::check_compatible(&self.spec.observation_space, &self.spec.action_space, &ctrl, horizon).map_err(|e| match e {
-                Error::Unsupported(m) => Error::Unsupported(m),
-                other => ctx(other),
-            })?;
+            rollout::check_compatible(&self.spec.observation_space, &self.spec.action_space, &ctrl, horizon).map_err(
+                |e| match e {
+                    Error::Unsupported(m) => Error::Unsupported(m),
+                    other => ctx(other),
+                },
+            )?;
             jobs.push((ctrl, spec));
         }
         let n = self.instances.len();
@@ -316,18 +356,19 @@ impl Session {
         for (j, job) in jobs.iter().enumerate() {
             per_instance[j % n].push((j, job));
         }
-        let run = |inst: &mut Instance, index: usize, list: &[(usize, &Job)]| -> Result<Vec<(usize, rollout::Trajectory)>> {
-            let mut out = Vec::with_capacity(list.len());
-            for (j, (ctrl, spec)) in list {
-                let mut t = rollout::rollout(inst.env.as_mut(), ctrl, spec, horizon)?;
-                t.index = index;
-                inst.started = true;
-                inst.ended = t.terminated || t.truncated;
-                inst.last_obs = None;
-                out.push((*j, t));
-            }
-            Ok(out)
-        };
+        let run =
+            |inst: &mut Instance, index: usize, list: &[(usize, &Job)]| -> Result<Vec<(usize, rollout::Trajectory)>> {
+                let mut out = Vec::with_capacity(list.len());
+                for (j, (ctrl, spec)) in list {
+                    let mut t = rollout::rollout(inst.env.as_mut(), ctrl, spec, horizon)?;
+                    t.index = index;
+                    inst.started = true;
+                    inst.ended = t.terminated || t.truncated;
+                    inst.last_obs = None;
+                    out.push((*j, t));
+                }
+                Ok(out)
+            };
         let busy = per_instance.iter().filter(|l| !l.is_empty()).count();
         let mut results: Vec<(usize, rollout::Trajectory)> = if busy <= 1 {
             let (i, list) = per_instance.iter().enumerate().find(|(_, l)| !l.is_empty()).expect("one rollout at least");
@@ -335,7 +376,11 @@ impl Session {
         } else {
             // Instances run in parallel; each runs its own rollouts in order.
             std::thread::scope(|scope| {
-                let handles: Vec<_> = self.instances.iter_mut().zip(&per_instance).enumerate()
+                let handles: Vec<_> = self
+                    .instances
+                    .iter_mut()
+                    .zip(&per_instance)
+                    .enumerate()
                     .filter(|(_, (_, l))| !l.is_empty())
                     .map(|(i, (inst, list))| scope.spawn(move || run(inst, i, list)))
                     .collect();
@@ -347,6 +392,8 @@ impl Session {
             })?
         };
         results.sort_by_key(|(j, _)| *j);
-        Ok(pb::RolloutResponse { trajectories: results.into_iter().map(|(_, t)| convert::trajectory_to_pb(t)).collect() })
+        Ok(pb::RolloutResponse {
+            trajectories: results.into_iter().map(|(_, t)| convert::trajectory_to_pb(t)).collect(),
+        })
     }
 }

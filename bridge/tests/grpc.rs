@@ -63,7 +63,8 @@ fn local_addresses_make_native_envs_and_bad_ones_say_why() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn session_limit_is_resource_exhausted_and_slots_free_on_close() {
     let server = serve("PointMass-v0", ServerConfig::default().with_max_sessions(2)).await;
-    let client = Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
+    let client =
+        Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
     let a = client.open(&OpenOptions::default()).await.unwrap();
     let _b = client.open_unary(&OpenOptions::default()).await.unwrap();
     let e = client.open(&OpenOptions::default()).await.err().unwrap();
@@ -86,11 +87,13 @@ async fn session_limit_is_resource_exhausted_and_slots_free_on_close() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn idle_unary_sessions_expire() {
-    let server = serve("PointMass-v0", ServerConfig::default().with_session_idle_timeout(Duration::from_millis(200))).await;
-    let client = Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
+    let server =
+        serve("PointMass-v0", ServerConfig::default().with_session_idle_timeout(Duration::from_millis(500))).await;
+    let client =
+        Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
     let mut u = client.open_unary(&OpenOptions::default()).await.unwrap();
     u.reset(0, Some(1), &Dict::new()).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(700)).await;
+    tokio::time::sleep(Duration::from_millis(2000)).await;
     let e = u.reset(0, Some(1), &Dict::new()).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound, "{e}");
     assert!(e.to_string().contains("expired"), "{e}");
@@ -100,7 +103,8 @@ async fn idle_unary_sessions_expire() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn same_step_autoreset_returns_the_reset_observation() {
     let server = serve("PointMass-v0", ServerConfig::default()).await;
-    let client = Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
+    let client =
+        Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
     let spec = client.handshake("").await.unwrap().spec;
     let mut v = client.open(&OpenOptions::default().num_envs(2).autoreset(AutoresetMode::SameStep)).await.unwrap();
     let mut single = client.open(&OpenOptions::default()).await.unwrap();
@@ -127,7 +131,8 @@ async fn same_step_autoreset_returns_the_reset_observation() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reset_mask_leaves_other_instances_alone() {
     let server = serve("Nav2D-v0", ServerConfig::default()).await;
-    let client = Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
+    let client =
+        Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
     let spec = client.handshake("").await.unwrap().spec;
     let mut v = client.open(&OpenOptions::default().num_envs(3).autoreset(AutoresetMode::Disabled)).await.unwrap();
     let e = v.reset_batch(Some(0), vec![], &Dict::new(), vec![true, false, true]).await.unwrap_err();
@@ -152,10 +157,20 @@ fn strip_index(mut t: Trajectory) -> Trajectory {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn parallel_rollouts_equal_sequential_ones_in_order() {
     let server = serve("Nav2D-v0", ServerConfig::default()).await;
-    let client = Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
+    let client =
+        Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(T)).await.unwrap();
     let ctrl = LinearGaussianController::constant(100, 4, &[1.0, 0.5], 0.25).unwrap();
     let specs: Vec<(RolloutSpec, Option<&LinearGaussianController>)> = (0..8)
-        .map(|k| (RolloutSpec { reset_seed: Some(k), reset_options: Dict::new().with("condition", Value::i64(k as i64)), noise: Noise::Seed(100 + k) }, None))
+        .map(|k| {
+            (
+                RolloutSpec {
+                    reset_seed: Some(k),
+                    reset_options: Dict::new().with("condition", Value::i64(k as i64)),
+                    noise: Noise::Seed(100 + k),
+                },
+                None,
+            )
+        })
         .collect();
     let mut one = client.open(&OpenOptions::default()).await.unwrap();
     let mut four = client.open(&OpenOptions::default().num_envs(4)).await.unwrap();
@@ -179,10 +194,16 @@ async fn parallel_rollouts_equal_sequential_ones_in_order() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_with_an_open_session_finishes_and_the_client_sees_unavailable() {
     let server = serve("PointMass-v0", ServerConfig::default().with_shutdown_grace(Duration::from_millis(300))).await;
-    let client = Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(Duration::from_secs(5))).await.unwrap();
+    let client =
+        Client::connect(&server.local_addr.to_string(), ClientConfig::default().with_timeout(Duration::from_secs(5)))
+            .await
+            .unwrap();
     let mut s = client.open(&OpenOptions::default()).await.unwrap();
     s.reset(0, Some(0), &Dict::new()).await.unwrap();
-    tokio::time::timeout(Duration::from_secs(10), server.shutdown()).await.expect("shutdown finishes despite the open session").unwrap();
+    tokio::time::timeout(Duration::from_secs(10), server.shutdown())
+        .await
+        .expect("shutdown finishes despite the open session")
+        .unwrap();
     let e = s.reset(0, None, &Dict::new()).await.unwrap_err();
     assert!(matches!(e.code(), Code::Unavailable | Code::Cancelled | Code::Unknown), "{e}");
 }
@@ -198,7 +219,11 @@ async fn a_server_that_never_answers_hits_the_client_deadline() {
             socks.push(s);
         }
     });
-    let config = ClientConfig { timeout: Duration::from_millis(300), connect_timeout: Duration::from_millis(300), ..ClientConfig::default() };
+    let config = ClientConfig {
+        timeout: Duration::from_millis(300),
+        connect_timeout: Duration::from_millis(300),
+        ..ClientConfig::default()
+    };
     let t0 = std::time::Instant::now();
     let r = match Client::connect(&addr.to_string(), config).await {
         Ok(c) => c.handshake("").await.map(|_| ()).map_err(|e| e.to_string()),

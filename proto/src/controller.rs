@@ -25,7 +25,9 @@ impl LinearGaussianController {
             Err(Error::InvalidArgument(format!("controller {what} has {got} entries, expected {want} ({shape})")))
         };
         if horizon == 0 || du == 0 {
-            return Err(Error::InvalidArgument(format!("controller needs T ≥ 1 and dU ≥ 1, got T = {horizon}, dU = {du}")));
+            return Err(Error::InvalidArgument(format!(
+                "controller needs T ≥ 1 and dU ≥ 1, got T = {horizon}, dU = {du}"
+            )));
         }
         if gain.len() != horizon * du * dx {
             return bad("gain K", gain.len(), horizon * du * dx, format!("[T={horizon}, dU={du}, dX={dx}]"));
@@ -38,7 +40,10 @@ impl LinearGaussianController {
         }
         for (name, v) in [("gain K", &gain), ("bias k", &bias), ("chol L", &chol)] {
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(Error::InvalidArgument(format!("controller {name} entry {i} is {}; expected finite", v[i])));
+                return Err(Error::InvalidArgument(format!(
+                    "controller {name} entry {i} is {}; expected finite",
+                    v[i]
+                )));
             }
         }
         for t in 0..horizon {
@@ -124,7 +129,8 @@ mod tests {
     #[test]
     fn act_is_affine_plus_scaled_noise() {
         // T=1, dX=2, dU=2: K=[[1,2],[3,4]], k=[0.5,-0.5], L=[[2,0],[1,1]]
-        let c = LinearGaussianController::new(1, 2, 2, vec![1., 2., 3., 4.], vec![0.5, -0.5], vec![2., 0., 1., 1.]).unwrap();
+        let c = LinearGaussianController::new(1, 2, 2, vec![1., 2., 3., 4.], vec![0.5, -0.5], vec![2., 0., 1., 1.])
+            .unwrap();
         let mut u = [0.0; 2];
         c.act(0, &[1.0, 1.0], &[1.0, -1.0], &mut u);
         assert_eq!(u, [0.5 + 3.0 + 2.0, -0.5 + 7.0 + 1.0 - 1.0]);

@@ -111,7 +111,9 @@ pub fn space_from_pb(s: pb::Space) -> Result<Space> {
                 if t.dtype() != dtype || t.shape() != shape.as_slice() {
                     return Err(Error::InvalidArgument(format!(
                         "Box {which} must have the Box's dtype {dtype} and shape {:?}, got {} {:?}",
-                        shape, t.dtype(), t.shape()
+                        shape,
+                        t.dtype(),
+                        t.shape()
                     )));
                 }
                 Ok(t.to_f64())
@@ -141,7 +143,9 @@ pub fn space_from_pb(s: pb::Space) -> Result<Space> {
                 if items.iter().any(|(k, _)| *k == it.key) {
                     return Err(Error::InvalidArgument(format!("DictSpace key {:?} appears twice", it.key)));
                 }
-                let s = it.space.ok_or_else(|| Error::InvalidArgument(format!("DictSpace key {:?} has no space", it.key)))?;
+                let s = it
+                    .space
+                    .ok_or_else(|| Error::InvalidArgument(format!("DictSpace key {:?} has no space", it.key)))?;
                 items.push((it.key, space_from_pb(s)?));
             }
             Ok(Space::Dict(items))
@@ -152,7 +156,9 @@ pub fn space_from_pb(s: pb::Space) -> Result<Space> {
             if t.min_length > t.max_length || charset.is_empty() {
                 return Err(Error::InvalidArgument(format!(
                     "Text space needs min_length <= max_length and a charset, got {}..{} with {} characters",
-                    t.min_length, t.max_length, charset.len()
+                    t.min_length,
+                    t.max_length,
+                    charset.len()
                 )));
             }
             Ok(Space::Text { min_length: t.min_length as usize, max_length: t.max_length as usize, charset })
@@ -171,7 +177,9 @@ pub fn space_to_pb(s: &Space) -> pb::Space {
             low: Some(tensor_to_pb(Tensor::from_f64(b.dtype(), b.shape().to_vec(), b.low()).expect("valid box"))),
             high: Some(tensor_to_pb(Tensor::from_f64(b.dtype(), b.shape().to_vec(), b.high()).expect("valid box"))),
         }),
-        Space::Discrete { n, start, dtype } => Kind::Discrete(pb::DiscreteSpace { n: *n, start: *start, dtype: dtype.to_pb() as i32 }),
+        Space::Discrete { n, start, dtype } => {
+            Kind::Discrete(pb::DiscreteSpace { n: *n, start: *start, dtype: dtype.to_pb() as i32 })
+        }
         Space::MultiDiscrete(m) => {
             let t = |v: &[i64]| {
                 let f: Vec<f64> = v.iter().map(|&x| x as f64).collect();
@@ -181,7 +189,10 @@ pub fn space_to_pb(s: &Space) -> pb::Space {
         }
         Space::MultiBinary { shape } => Kind::MultiBinary(pb::MultiBinarySpace { shape: shape_to_pb(shape) }),
         Space::Dict(items) => Kind::Dict(pb::DictSpace {
-            items: items.iter().map(|(k, s)| pb::DictSpaceItem { key: k.clone(), space: Some(space_to_pb(s)) }).collect(),
+            items: items
+                .iter()
+                .map(|(k, s)| pb::DictSpaceItem { key: k.clone(), space: Some(space_to_pb(s)) })
+                .collect(),
         }),
         Space::Tuple(items) => Kind::Tuple(pb::TupleSpace { spaces: items.iter().map(space_to_pb).collect() }),
         Space::Text { min_length, max_length, charset } => Kind::Text(pb::TextSpace {
@@ -255,7 +266,10 @@ fn f64_tensor(t: Option<pb::Tensor>, what: &str, shape: &[usize]) -> Result<Vec<
 pub fn controller_from_pb(c: pb::LinearGaussianController, dx: usize) -> Result<LinearGaussianController> {
     let bias_t = tensor_from_pb(c.bias.ok_or_else(|| Error::InvalidArgument("controller bias k is missing".into()))?)?;
     let [t, du] = bias_t.shape() else {
-        return Err(Error::InvalidArgument(format!("controller bias k must have shape [T, dU], got {:?}", bias_t.shape())));
+        return Err(Error::InvalidArgument(format!(
+            "controller bias k must have shape [T, dU], got {:?}",
+            bias_t.shape()
+        )));
     };
     let (t, du) = (*t, *du);
     if bias_t.dtype() != DType::Float64 {
@@ -270,22 +284,38 @@ pub fn controller_from_pb(c: pb::LinearGaussianController, dx: usize) -> Result<
 pub fn controller_to_pb(c: &LinearGaussianController) -> pb::LinearGaussianController {
     let (t, du, dx) = (c.horizon(), c.du(), c.dx());
     let f = |shape: Vec<usize>, v: &[f64]| Some(tensor_to_pb(Tensor::from_slice(shape, v).expect("valid controller")));
-    pb::LinearGaussianController { gain: f(vec![t, du, dx], c.gain()), bias: f(vec![t, du], c.bias()), chol: f(vec![t, du, du], c.chol()) }
+    pb::LinearGaussianController {
+        gain: f(vec![t, du, dx], c.gain()),
+        bias: f(vec![t, du], c.bias()),
+        chol: f(vec![t, du, du], c.chol()),
+    }
 }
 
 /// Decodes a rollout spec (controller override returned separately).
-pub fn rollout_spec_from_pb(s: pb::RolloutSpec, horizon: usize, du: usize) -> Result<(RolloutSpec, Option<pb::LinearGaussianController>)> {
+pub fn rollout_spec_from_pb(
+    s: pb::RolloutSpec,
+    horizon: usize,
+    du: usize,
+) -> Result<(RolloutSpec, Option<pb::LinearGaussianController>)> {
     use pb::rollout_spec::Noise as N;
     let noise = match s.noise {
         None => Noise::Zero,
         Some(N::NoiseSeed(seed)) => Noise::Seed(seed),
         Some(N::NoiseValues(t)) => Noise::Values(f64_tensor(Some(t), "rollout noise", &[horizon, du])?),
     };
-    Ok((RolloutSpec { reset_seed: s.reset_seed, reset_options: opt_dict_from_pb(s.reset_options)?, noise }, s.controller))
+    Ok((
+        RolloutSpec { reset_seed: s.reset_seed, reset_options: opt_dict_from_pb(s.reset_options)?, noise },
+        s.controller,
+    ))
 }
 
 /// Encodes a rollout spec.
-pub fn rollout_spec_to_pb(s: &RolloutSpec, horizon: usize, du: usize, controller: Option<&LinearGaussianController>) -> pb::RolloutSpec {
+pub fn rollout_spec_to_pb(
+    s: &RolloutSpec,
+    horizon: usize,
+    du: usize,
+    controller: Option<&LinearGaussianController>,
+) -> pb::RolloutSpec {
     use pb::rollout_spec::Noise as N;
     pb::RolloutSpec {
         reset_seed: s.reset_seed,
@@ -293,7 +323,9 @@ pub fn rollout_spec_to_pb(s: &RolloutSpec, horizon: usize, du: usize, controller
         noise: match &s.noise {
             Noise::Zero => None,
             Noise::Seed(seed) => Some(N::NoiseSeed(*seed)),
-            Noise::Values(v) => Some(N::NoiseValues(tensor_to_pb(Tensor::from_slice(vec![horizon, du], v).expect("noise shape")))),
+            Noise::Values(v) => {
+                Some(N::NoiseValues(tensor_to_pb(Tensor::from_slice(vec![horizon, du], v).expect("noise shape"))))
+            }
         },
         controller: controller.map(controller_to_pb),
     }
@@ -301,7 +333,9 @@ pub fn rollout_spec_to_pb(s: &RolloutSpec, horizon: usize, du: usize, controller
 
 /// Encodes a trajectory.
 pub fn trajectory_to_pb(t: Trajectory) -> pb::Trajectory {
-    let m = |rows: usize, cols: usize, v: Vec<f64>| Some(tensor_to_pb(Tensor::from_slice(vec![rows, cols], &v).expect("trajectory shape")));
+    let m = |rows: usize, cols: usize, v: Vec<f64>| {
+        Some(tensor_to_pb(Tensor::from_slice(vec![rows, cols], &v).expect("trajectory shape")))
+    };
     pb::Trajectory {
         length: t.length as u32,
         states: m(t.length + 1, t.dx, t.states),
@@ -376,19 +410,34 @@ mod tests {
         }
         let fds = Fds::decode(bytes).expect("descriptor set decodes");
         assert_eq!(fds.file.len(), 5);
-        fds.file.iter().map(|f| format!("{:?} {:?} {:?}", f.name, f.package, f.service.iter().map(|s| s.name.clone()).collect::<Vec<_>>())).collect()
+        fds.file
+            .iter()
+            .map(|f| {
+                format!(
+                    "{:?} {:?} {:?}",
+                    f.name,
+                    f.package,
+                    f.service.iter().map(|s| s.name.clone()).collect::<Vec<_>>()
+                )
+            })
+            .collect()
     }
 
     #[test]
     fn spaces_roundtrip_through_the_wire() {
         let spaces = [
             Space::box_uniform(DType::Float32, vec![3], f64::NEG_INFINITY, f64::INFINITY).unwrap(),
-            Space::Box(BoxSpace::new(DType::Int64, vec![2], vec![i64::MIN as f64, 0.0], vec![i64::MAX as f64, 5.0]).unwrap()),
+            Space::Box(
+                BoxSpace::new(DType::Int64, vec![2], vec![i64::MIN as f64, 0.0], vec![i64::MAX as f64, 5.0]).unwrap(),
+            ),
             Space::Discrete { n: 4, start: -1, dtype: DType::Int64 },
             Space::MultiDiscrete(MultiDiscreteSpace::new(DType::Int32, vec![2], vec![3, 4], vec![0, 1]).unwrap()),
             Space::MultiBinary { shape: vec![2, 2] },
             Space::Dict(vec![("b".into(), Space::discrete(2)), ("a".into(), Space::discrete(3))]),
-            Space::Tuple(vec![Space::discrete(2), Space::Text { min_length: 0, max_length: 3, charset: vec!['x', 'y'] }]),
+            Space::Tuple(vec![
+                Space::discrete(2),
+                Space::Text { min_length: 0, max_length: 3, charset: vec!['x', 'y'] },
+            ]),
         ];
         for s in spaces {
             let bytes = space_to_pb(&s).encode_to_vec();
@@ -404,10 +453,12 @@ mod tests {
         assert!(e.to_string().contains("needs 16 bytes, got 15"), "{e}");
         let e = tensor_from_pb(pb::Tensor { dtype: 0, shape: vec![], data: vec![] }).unwrap_err();
         assert!(e.to_string().contains("not a valid DType"), "{e}");
-        let dup = pb::Dict { items: vec![
-            pb::DictItem { key: "a".into(), value: Some(value_to_pb(Value::i64(1))) },
-            pb::DictItem { key: "a".into(), value: Some(value_to_pb(Value::i64(2))) },
-        ] };
+        let dup = pb::Dict {
+            items: vec![
+                pb::DictItem { key: "a".into(), value: Some(value_to_pb(Value::i64(1))) },
+                pb::DictItem { key: "a".into(), value: Some(value_to_pb(Value::i64(2))) },
+            ],
+        };
         assert!(dict_from_pb(dup).unwrap_err().to_string().contains("appears twice"));
         assert!(value_from_pb(pb::Value { kind: None }).is_err());
     }

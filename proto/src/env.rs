@@ -185,12 +185,13 @@ impl Registry {
         let factory = self.get(id)?;
         let spec = factory.spec();
         if let Some(mode) = render_mode
-            && !spec.render_modes.iter().any(|m| m == mode) {
-                return Err(Error::InvalidArgument(format!(
-                    "render_mode {mode:?} is not offered by {}; available: {:?}",
-                    spec.id, spec.render_modes
-                )));
-            }
+            && !spec.render_modes.iter().any(|m| m == mode)
+        {
+            return Err(Error::InvalidArgument(format!(
+                "render_mode {mode:?} is not offered by {}; available: {:?}",
+                spec.id, spec.render_modes
+            )));
+        }
         let env: Box<dyn Env> = Box::new(OrderEnforcing::new(factory.make(render_mode)?));
         Ok(match spec.max_episode_steps {
             Some(max) => Box::new(TimeLimit::new(env, max)),

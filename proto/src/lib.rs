@@ -34,8 +34,7 @@ pub mod pb {
     tonic::include_proto!("gymwire.v1");
 
     /// The encoded `FileDescriptorSet` of `gymwire/v1/*.proto`.
-    pub const FILE_DESCRIPTOR_SET: &[u8] =
-        include_bytes!(concat!(env!("OUT_DIR"), "/gymwire_v1_descriptor.bin"));
+    pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/gymwire_v1_descriptor.bin"));
 }
 
 /// The protocol version this crate speaks.

@@ -27,12 +27,10 @@ impl Noise {
     pub fn materialize(&self, horizon: usize, du: usize) -> Result<Vec<f64>> {
         match self {
             Noise::Zero => Ok(vec![0.0; horizon * du]),
-            Noise::Values(v) if v.len() == horizon * du => {
-                match v.iter().position(|x| !x.is_finite()) {
-                    Some(i) => Err(Error::InvalidArgument(format!("noise entry {i} is {}; expected finite", v[i]))),
-                    None => Ok(v.clone()),
-                }
-            }
+            Noise::Values(v) if v.len() == horizon * du => match v.iter().position(|x| !x.is_finite()) {
+                Some(i) => Err(Error::InvalidArgument(format!("noise entry {i} is {}; expected finite", v[i]))),
+                None => Ok(v.clone()),
+            },
             Noise::Values(v) => Err(Error::InvalidArgument(format!(
                 "noise has {} entries, expected T·dU = {horizon}·{du} = {}",
                 v.len(),
@@ -94,14 +92,15 @@ pub struct Trajectory {
 
 /// Checks that `ctrl` can drive `env` for `horizon` steps; returns (dX, dU).
 pub fn check_compatible(obs: &Space, act: &Space, ctrl: &LinearGaussianController, horizon: usize) -> Result<()> {
-    let b = act.as_box().ok_or_else(|| {
-        Error::Unsupported(format!("rollouts need a Box action space; this env's is {act}"))
-    })?;
+    let b = act
+        .as_box()
+        .ok_or_else(|| Error::Unsupported(format!("rollouts need a Box action space; this env's is {act}")))?;
     let (dx, du) = (obs.flatdim(), b.numel());
     if ctrl.dx() != dx || ctrl.du() != du {
         return Err(Error::InvalidArgument(format!(
             "controller is for dX = {}, dU = {}; this env has dX = {dx} (flattened {obs}) and dU = {du} ({act})",
-            ctrl.dx(), ctrl.du()
+            ctrl.dx(),
+            ctrl.du()
         )));
     }
     if horizon == 0 || horizon > ctrl.horizon() {
@@ -115,7 +114,12 @@ pub fn check_compatible(obs: &Space, act: &Space, ctrl: &LinearGaussianControlle
 
 /// Runs one rollout: reset, then `u_t = K_t x_t + k_t + L_t eps_t`, clipped to the action Box,
 /// for up to `horizon` steps (fewer if the episode ends).
-pub fn rollout(env: &mut dyn Env, ctrl: &LinearGaussianController, spec: &RolloutSpec, horizon: usize) -> Result<Trajectory> {
+pub fn rollout(
+    env: &mut dyn Env,
+    ctrl: &LinearGaussianController,
+    spec: &RolloutSpec,
+    horizon: usize,
+) -> Result<Trajectory> {
     let (obs_space, act_space) = (env.spec().observation_space.clone(), env.spec().action_space.clone());
     check_compatible(&obs_space, &act_space, ctrl, horizon)?;
     let bx = act_space.as_box().expect("checked");

@@ -26,8 +26,7 @@ impl BoxSpace {
     /// A box with per-element bounds (C order, `numel(shape)` each). Bounds must not be NaN,
     /// `low <= high`, and integer boxes need finite bounds.
     pub fn new(dtype: DType, shape: Vec<usize>, low: Vec<f64>, high: Vec<f64>) -> Result<BoxSpace> {
-        let n = numel(&shape)
-            .ok_or_else(|| Error::InvalidArgument("Box shape overflows".into()))?;
+        let n = numel(&shape).ok_or_else(|| Error::InvalidArgument("Box shape overflows".into()))?;
         if low.len() != n || high.len() != n {
             return Err(Error::InvalidArgument(format!(
                 "Box of shape {} needs {n} low and high bounds, got {} and {}",
@@ -106,7 +105,9 @@ impl MultiDiscreteSpace {
         if nvec.len() != n || start.len() != n {
             return Err(Error::InvalidArgument(format!(
                 "MultiDiscrete of shape {} needs {n} nvec and start entries, got {} and {}",
-                format_shape(&shape), nvec.len(), start.len()
+                format_shape(&shape),
+                nvec.len(),
+                start.len()
             )));
         }
         if let Some(i) = nvec.iter().position(|&k| k <= 0) {
@@ -252,7 +253,11 @@ impl Space {
                         return inv(format!("element {i} is {v}; expected a finite number"));
                     }
                     if first_oob.is_none() && !(b.low[i] <= v && v <= b.high[i]) {
-                        let side = if v < b.low[i] { format!("below low = {}", b.low[i]) } else { format!("above high = {}", b.high[i]) };
+                        let side = if v < b.low[i] {
+                            format!("below low = {}", b.low[i])
+                        } else {
+                            format!("above high = {}", b.high[i])
+                        };
                         first_oob = Some(format!("element {i} = {v} is {side}"));
                     }
                 }
@@ -358,9 +363,7 @@ impl Space {
                 let x: Vec<i8> = (0..numel(shape).unwrap_or(0)).map(|_| rng.random_range(0..2)).collect();
                 Value::Tensor(Tensor::from_slice(shape.clone(), &x).expect("shape"))
             }
-            Space::Dict(items) => {
-                Value::Dict(items.iter().map(|(k, s)| (k.clone(), s.sample(rng))).collect())
-            }
+            Space::Dict(items) => Value::Dict(items.iter().map(|(k, s)| (k.clone(), s.sample(rng))).collect()),
             Space::Tuple(items) => Value::Tuple(items.iter().map(|s| s.sample(rng)).collect()),
             Space::Text { min_length, max_length, charset } => {
                 let len = rng.random_range(*min_length..=*max_length);
@@ -382,7 +385,9 @@ impl Space {
     pub fn flatten_into(&self, value: &Value, out: &mut [f64]) -> Result<()> {
         if out.len() != self.flatdim() {
             return Err(Error::InvalidArgument(format!(
-                "flatten buffer has {} entries, the space needs {}", out.len(), self.flatdim()
+                "flatten buffer has {} entries, the space needs {}",
+                out.len(),
+                self.flatdim()
             )));
         }
         match (self, value) {
@@ -428,9 +433,11 @@ impl Space {
             (Space::Text { max_length, charset, .. }, Value::Text(s)) => {
                 out.fill(charset.len() as f64);
                 for (i, c) in s.chars().enumerate() {
-                    let j = charset.iter().position(|x| *x == c).filter(|_| i < *max_length).ok_or_else(|| {
-                        Error::InvalidArgument(format!("text {s:?} is not in {self}"))
-                    })?;
+                    let j = charset
+                        .iter()
+                        .position(|x| *x == c)
+                        .filter(|_| i < *max_length)
+                        .ok_or_else(|| Error::InvalidArgument(format!("text {s:?} is not in {self}")))?;
                     out[i] = j as f64;
                 }
             }
@@ -446,13 +453,16 @@ impl Space {
     pub fn unflatten(&self, x: &[f64]) -> Result<Value> {
         if x.len() != self.flatdim() {
             return Err(Error::InvalidArgument(format!(
-                "flat vector has {} entries, {self} needs {}", x.len(), self.flatdim()
+                "flat vector has {} entries, {self} needs {}",
+                x.len(),
+                self.flatdim()
             )));
         }
         let one_hot = |block: &[f64]| {
-            block.iter().position(|&v| v != 0.0).ok_or_else(|| {
-                Error::InvalidArgument("one-hot block has no nonzero entry".to_string())
-            })
+            block
+                .iter()
+                .position(|&v| v != 0.0)
+                .ok_or_else(|| Error::InvalidArgument("one-hot block has no nonzero entry".to_string()))
         };
         Ok(match self {
             Space::Box(b) => Value::Tensor(Tensor::from_f64(b.dtype, b.shape.clone(), x)?),
@@ -491,7 +501,10 @@ impl Space {
                 Value::Tuple(v)
             }
             Space::Text { charset, .. } => Value::Text(
-                x.iter().take_while(|&&v| (v as usize) < charset.len() && v >= 0.0).map(|&v| charset[v as usize]).collect(),
+                x.iter()
+                    .take_while(|&&v| (v as usize) < charset.len() && v >= 0.0)
+                    .map(|&v| charset[v as usize])
+                    .collect(),
             ),
         })
     }
@@ -501,12 +514,9 @@ impl Space {
         let tile = |v: &[f64]| v.iter().copied().cycle().take(v.len() * n).collect::<Vec<_>>();
         let with_n = |shape: &[usize]| std::iter::once(n).chain(shape.iter().copied()).collect::<Vec<_>>();
         match self {
-            Space::Box(b) => Space::Box(BoxSpace {
-                dtype: b.dtype,
-                shape: with_n(&b.shape),
-                low: tile(&b.low),
-                high: tile(&b.high),
-            }),
+            Space::Box(b) => {
+                Space::Box(BoxSpace { dtype: b.dtype, shape: with_n(&b.shape), low: tile(&b.low), high: tile(&b.high) })
+            }
             Space::Discrete { n: k, start, dtype } => Space::MultiDiscrete(MultiDiscreteSpace {
                 dtype: *dtype,
                 shape: vec![n],
@@ -537,10 +547,17 @@ impl Space {
             Space::Dict(items) => {
                 let mut d = Dict::new();
                 for (k, s) in items {
-                    let parts = values.iter().map(|v| match v {
-                        Value::Dict(d) => d.get(k).ok_or_else(|| Error::InvalidArgument(format!("value lacks key {k:?}"))),
-                        other => Err(Error::InvalidArgument(format!("expected a Dict, got a {}", other.describe()))),
-                    }).collect::<Result<Vec<_>>>()?;
+                    let parts = values
+                        .iter()
+                        .map(|v| match v {
+                            Value::Dict(d) => {
+                                d.get(k).ok_or_else(|| Error::InvalidArgument(format!("value lacks key {k:?}")))
+                            }
+                            other => {
+                                Err(Error::InvalidArgument(format!("expected a Dict, got a {}", other.describe())))
+                            }
+                        })
+                        .collect::<Result<Vec<_>>>()?;
                     d.insert(k.clone(), s.concatenate(&parts)?);
                 }
                 Ok(Value::Dict(d))
@@ -548,10 +565,17 @@ impl Space {
             Space::Tuple(items) => {
                 let mut out = Vec::with_capacity(items.len());
                 for (i, s) in items.iter().enumerate() {
-                    let parts = values.iter().map(|v| match v {
-                        Value::Tuple(t) if t.len() == items.len() => Ok(&t[i]),
-                        other => Err(Error::InvalidArgument(format!("expected a Tuple of {}, got a {}", items.len(), other.describe()))),
-                    }).collect::<Result<Vec<_>>>()?;
+                    let parts = values
+                        .iter()
+                        .map(|v| match v {
+                            Value::Tuple(t) if t.len() == items.len() => Ok(&t[i]),
+                            other => Err(Error::InvalidArgument(format!(
+                                "expected a Tuple of {}, got a {}",
+                                items.len(),
+                                other.describe()
+                            ))),
+                        })
+                        .collect::<Result<Vec<_>>>()?;
                     out.push(s.concatenate(&parts)?);
                 }
                 Ok(Value::Tuple(out))
@@ -561,11 +585,14 @@ impl Space {
                 let mut data = Vec::new();
                 let mut first: Option<&Tensor> = None;
                 for v in values {
-                    let t = v.as_tensor().ok_or_else(|| Error::InvalidArgument(format!("expected a tensor, got a {}", v.describe())))?;
+                    let t = v
+                        .as_tensor()
+                        .ok_or_else(|| Error::InvalidArgument(format!("expected a tensor, got a {}", v.describe())))?;
                     if let Some(f) = first
-                        && (f.dtype() != t.dtype() || f.shape() != t.shape()) {
-                            return Err(Error::InvalidArgument("values to stack differ in dtype or shape".into()));
-                        }
+                        && (f.dtype() != t.dtype() || f.shape() != t.shape())
+                    {
+                        return Err(Error::InvalidArgument("values to stack differ in dtype or shape".into()));
+                    }
                     first.get_or_insert(t);
                     data.extend_from_slice(t.bytes());
                 }
@@ -600,23 +627,28 @@ impl Space {
                 Ok(out.into_iter().map(Value::Tuple).collect())
             }
             (Space::Text { .. }, Value::Tuple(t)) if t.len() == n => Ok(t.clone()),
-            (Space::Dict(_) | Space::Tuple(_) | Space::Text { .. }, v) => Err(Error::InvalidAction(format!(
-                "got a {}, expected a batch of {n} values of {self}", v.describe()
-            ))),
+            (Space::Dict(_) | Space::Tuple(_) | Space::Text { .. }, v) => {
+                Err(Error::InvalidAction(format!("got a {}, expected a batch of {n} values of {self}", v.describe())))
+            }
             (_, Value::Tensor(t)) => {
                 if t.shape().first() != Some(&n) {
                     return Err(Error::InvalidAction(format!(
                         "batched {} has leading dimension {:?}, expected {n} (one row per instance)",
-                        Value::Tensor(t.clone()).describe(), t.shape().first()
+                        Value::Tensor(t.clone()).describe(),
+                        t.shape().first()
                     )));
                 }
                 let row_shape = t.shape()[1..].to_vec();
                 let row = t.bytes().len() / n.max(1);
-                t.bytes().chunks_exact(row.max(1)).take(n)
+                t.bytes()
+                    .chunks_exact(row.max(1))
+                    .take(n)
                     .map(|c| Tensor::from_bytes(t.dtype(), row_shape.clone(), c.to_vec()).map(Value::Tensor))
                     .collect()
             }
-            (_, v) => Err(Error::InvalidAction(format!("got a {}, expected a batch of {n} values of {self}", v.describe()))),
+            (_, v) => {
+                Err(Error::InvalidAction(format!("got a {}, expected a batch of {n} values of {self}", v.describe())))
+            }
         }
     }
 }
@@ -628,7 +660,9 @@ fn check_dtype_shape(t: &Tensor, dtype: DType, shape: &[usize], exact: bool) -> 
     }
     if t.shape() != shape {
         return Err(Violation::Invalid(format!(
-            "shape is {}, expected {}", format_shape(t.shape()), format_shape(shape)
+            "shape is {}, expected {}",
+            format_shape(t.shape()),
+            format_shape(shape)
         )));
     }
     Ok(())
@@ -644,7 +678,14 @@ fn fmt_bounds(v: &[f64]) -> String {
 impl std::fmt::Display for Space {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Space::Box(b) => write!(f, "Box({}, {}, {}, {})", fmt_bounds(&b.low), fmt_bounds(&b.high), format_shape(&b.shape), b.dtype),
+            Space::Box(b) => write!(
+                f,
+                "Box({}, {}, {}, {})",
+                fmt_bounds(&b.low),
+                fmt_bounds(&b.high),
+                format_shape(&b.shape),
+                b.dtype
+            ),
             Space::Discrete { n, start: 0, .. } => write!(f, "Discrete({n})"),
             Space::Discrete { n, start, .. } => write!(f, "Discrete({n}, start={start})"),
             Space::MultiDiscrete(m) => write!(f, "MultiDiscrete({:?})", m.nvec),
@@ -677,9 +718,18 @@ mod tests {
         Space::Dict(vec![
             ("pos".into(), Space::box_uniform(DType::Float32, vec![2], -1.0, 1.0).unwrap()),
             ("mode".into(), Space::Discrete { n: 3, start: 1, dtype: DType::Int64 }),
-            ("keys".into(), Space::MultiDiscrete(MultiDiscreteSpace::new(DType::Int64, vec![2], vec![2, 3], vec![0, 0]).unwrap())),
+            (
+                "keys".into(),
+                Space::MultiDiscrete(MultiDiscreteSpace::new(DType::Int64, vec![2], vec![2, 3], vec![0, 0]).unwrap()),
+            ),
             ("bits".into(), Space::MultiBinary { shape: vec![3] }),
-            ("rest".into(), Space::Tuple(vec![Space::discrete(2), Space::Text { min_length: 1, max_length: 4, charset: alphanumeric() }])),
+            (
+                "rest".into(),
+                Space::Tuple(vec![
+                    Space::discrete(2),
+                    Space::Text { min_length: 1, max_length: 4, charset: alphanumeric() },
+                ]),
+            ),
         ])
     }
 
@@ -699,12 +749,14 @@ mod tests {
     #[test]
     fn flatten_matches_gymnasium_and_roundtrips() {
         let s = mixed();
-        let v = Value::Dict(Dict::new()
-            .with("pos", Value::Tensor(Tensor::from_slice(vec![2], &[0.5f32, -0.25]).unwrap()))
-            .with("mode", Value::i64(2))
-            .with("keys", Value::Tensor(Tensor::from_slice(vec![2], &[1i64, 2]).unwrap()))
-            .with("bits", Value::Tensor(Tensor::from_slice(vec![3], &[1i8, 0, 1]).unwrap()))
-            .with("rest", Value::Tuple(vec![Value::i64(1), Value::Text("ab".into())])));
+        let v = Value::Dict(
+            Dict::new()
+                .with("pos", Value::Tensor(Tensor::from_slice(vec![2], &[0.5f32, -0.25]).unwrap()))
+                .with("mode", Value::i64(2))
+                .with("keys", Value::Tensor(Tensor::from_slice(vec![2], &[1i64, 2]).unwrap()))
+                .with("bits", Value::Tensor(Tensor::from_slice(vec![3], &[1i8, 0, 1]).unwrap()))
+                .with("rest", Value::Tuple(vec![Value::i64(1), Value::Text("ab".into())])),
+        );
         let x = s.flatten(&v).unwrap();
         // pos(2) + one-hot(3) + one-hot(2)+one-hot(3) + bits(3) + one-hot(2) + text(4)
         assert_eq!(x.len(), s.flatdim());
@@ -726,8 +778,10 @@ mod tests {
     #[test]
     fn violations_say_what_and_where() {
         let b = Space::box_uniform(DType::Float64, vec![2], -1.0, 1.0).unwrap();
-        assert_eq!(b.check_exact(&Value::vector(&[0.0, 2.0])),
-                   Err(Violation::OutOfBounds("element 1 = 2 is above high = 1".into())));
+        assert_eq!(
+            b.check_exact(&Value::vector(&[0.0, 2.0])),
+            Err(Violation::OutOfBounds("element 1 = 2 is above high = 1".into()))
+        );
         let e = b.check_exact(&Value::vector(&[f64::NAN, 0.0])).unwrap_err();
         assert!(matches!(&e, Violation::Invalid(m) if m.contains("NaN")), "{e:?}");
         let e = b.check_exact(&Value::vector(&[0.0])).unwrap_err();

@@ -56,9 +56,9 @@ pub fn format_shape(shape: &[usize]) -> String {
 impl Tensor {
     /// A tensor from raw bytes; errors unless `data` holds exactly `numel(shape)` elements.
     pub fn from_bytes(dtype: DType, shape: Vec<usize>, data: Vec<u8>) -> Result<Tensor> {
-        let n = numel(&shape).and_then(|n| n.checked_mul(dtype.itemsize())).ok_or_else(|| {
-            Error::InvalidArgument(format!("tensor shape {} overflows", shape_str(&shape)))
-        })?;
+        let n = numel(&shape)
+            .and_then(|n| n.checked_mul(dtype.itemsize()))
+            .ok_or_else(|| Error::InvalidArgument(format!("tensor shape {} overflows", shape_str(&shape))))?;
         if data.len() != n {
             return Err(Error::InvalidArgument(format!(
                 "tensor of dtype {dtype} and shape {} needs {n} bytes, got {}",
@@ -131,11 +131,7 @@ impl Tensor {
     /// The elements as a `Vec<T>` (one memcpy); errors if `T` is not the dtype.
     pub fn to_vec<T: Element>(&self) -> Result<Vec<T>> {
         if T::DTYPE != self.dtype {
-            return Err(Error::InvalidArgument(format!(
-                "tensor has dtype {}, expected {}",
-                self.dtype,
-                T::DTYPE
-            )));
+            return Err(Error::InvalidArgument(format!("tensor has dtype {}, expected {}", self.dtype, T::DTYPE)));
         }
         Ok(bytemuck::pod_collect_to_vec(&self.data))
     }

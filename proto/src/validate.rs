@@ -67,8 +67,11 @@ mod tests {
         let s = Space::box_uniform(DType::Float32, vec![2], -1.0, 1.0).unwrap();
         let a = Value::vector(&[0.5f32, 3.0]);
         let e = check_action(&s, a.clone(), ActionBounds::Reject).unwrap_err();
-        assert_eq!(e.to_string(), "invalid action: element 1 = 3 is above high = 1; the action space is \
-            Box(-1.0, 1.0, (2,), float32) and this server rejects out-of-bounds actions");
+        assert_eq!(
+            e.to_string(),
+            "invalid action: element 1 = 3 is above high = 1; the action space is \
+            Box(-1.0, 1.0, (2,), float32) and this server rejects out-of-bounds actions"
+        );
         let (c, clipped) = check_action(&s, a, ActionBounds::Clip).unwrap();
         assert!(clipped);
         assert_eq!(c, Value::vector(&[0.5f32, 1.0]));

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio_stream::StreamExt;
 
-use gymwire_bridge::{ClientConfig, OpenOptions, Session};
+use gymwire_bridge::{ClientConfig, OpenOptions};
 use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::convert::{self, value_to_pb};
 use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
@@ -139,11 +139,25 @@ async fn handshake(c: &Ctx) -> R {
         return Err(format!("env_ids {:?} do not include the described env {:?}", h.env_ids, h.spec.id));
     }
     if h.num_envs == 0 || h.max_num_envs < h.num_envs || h.max_message_bytes == 0 {
-        return Err(format!("inconsistent limits: num_envs {}, max_num_envs {}, max_message_bytes {}", h.num_envs, h.max_num_envs, h.max_message_bytes));
+        return Err(format!(
+            "inconsistent limits: num_envs {}, max_num_envs {}, max_message_bytes {}",
+            h.num_envs, h.max_num_envs, h.max_message_bytes
+        ));
     }
-    let r = c.client.raw().handshake(pb::HandshakeRequest { protocol_version: 99, env_id: String::new() }).await.map_err(Error::from);
+    let r = c
+        .client
+        .raw()
+        .handshake(pb::HandshakeRequest { protocol_version: 99, env_id: String::new() })
+        .await
+        .map_err(Error::from);
     expect_code(r, Code::FailedPrecondition, "handshake with protocol_version 99")?;
-    pass(format!("{}, protocol v{}, env {}, capabilities [{}]", h.server, h.protocol_version, h.spec.id, h.capabilities.join(", ")))
+    pass(format!(
+        "{}, protocol v{}, env {}, capabilities [{}]",
+        h.server,
+        h.protocol_version,
+        h.spec.id,
+        h.capabilities.join(", ")
+    ))
 }
 
 async fn health(c: &Ctx) -> R {
@@ -169,15 +183,26 @@ async fn spaces(c: &Ctx) -> R {
     let mut rng = ChaCha8Rng::seed_from_u64(c.opts.seed);
     for _ in 0..50 {
         let a = spec.action_space.sample(&mut rng);
-        spec.action_space.check_exact(&a).map_err(|v| format!("a sample of the action space is not in it: {}", v.message()))?;
+        spec.action_space
+            .check_exact(&a)
+            .map_err(|v| format!("a sample of the action space is not in it: {}", v.message()))?;
     }
     let mut s = c.session().await?;
     let (obs, _) = s.reset(0, Some(c.opts.seed), &Dict::new()).await.ctx("reset")?;
-    spec.observation_space.check_exact(&obs).map_err(|v| format!("reset observation is not exactly in {}: {}", spec.observation_space, v.message()))?;
+    spec.observation_space
+        .check_exact(&obs)
+        .map_err(|v| format!("reset observation is not exactly in {}: {}", spec.observation_space, v.message()))?;
     let st = s.step(0, &action(c, 0)).await.ctx("step")?;
-    spec.observation_space.check_exact(&st.observation).map_err(|v| format!("step observation is not exactly in {}: {}", spec.observation_space, v.message()))?;
+    spec.observation_space
+        .check_exact(&st.observation)
+        .map_err(|v| format!("step observation is not exactly in {}: {}", spec.observation_space, v.message()))?;
     spec.observation_space.flatten(&st.observation).ctx("flatten")?;
-    pass(format!("obs {} (flatdim {}), action {}; dtypes exact", spec.observation_space, spec.observation_space.flatdim(), spec.action_space))
+    pass(format!(
+        "obs {} (flatdim {}), action {}; dtypes exact",
+        spec.observation_space,
+        spec.observation_space.flatdim(),
+        spec.action_space
+    ))
 }
 
 async fn unknown_env_id(c: &Ctx) -> R {
@@ -272,7 +297,9 @@ async fn terminated_vs_truncated(c: &Ctx) -> R {
     }
     let msg = expect_code(s.step(0, &action(c, 0)).await, Code::FailedPrecondition, "step after the episode ended")?;
     s.reset(0, None, &Dict::new()).await.ctx("reset after the end")?;
-    pass(format!("ended at step {t} with terminated={term}, truncated={trunc}; stepping on: FAILED_PRECONDITION ({msg})"))
+    pass(format!(
+        "ended at step {t} with terminated={term}, truncated={trunc}; stepping on: FAILED_PRECONDITION ({msg})"
+    ))
 }
 
 /// Bad actions for this action space, each with what it is.
@@ -293,9 +320,15 @@ fn bad_actions(c: &Ctx) -> Vec<(String, pb::Value)> {
             let x = t.to_f64();
             let mut longer = x.clone();
             longer.push(0.0);
-            out.push(("a wrong shape".into(), value_to_pb(Value::Tensor(Tensor::from_f64(b.dtype(), vec![longer.len()], &longer).expect("1-d")))));
+            out.push((
+                "a wrong shape".into(),
+                value_to_pb(Value::Tensor(Tensor::from_f64(b.dtype(), vec![longer.len()], &longer).expect("1-d"))),
+            ));
             let other = if b.dtype() == DType::Float32 { DType::Float64 } else { DType::Float32 };
-            out.push((format!("dtype {other} instead of {}", b.dtype()), value_to_pb(Value::Tensor(Tensor::from_f64(other, t.shape().to_vec(), &x).expect("same shape")))));
+            out.push((
+                format!("dtype {other} instead of {}", b.dtype()),
+                value_to_pb(Value::Tensor(Tensor::from_f64(other, t.shape().to_vec(), &x).expect("same shape"))),
+            ));
             let mut data = t.bytes().to_vec();
             data.pop();
             out.push(("a tensor one byte short".into(), tensor(b.dtype(), shape.clone(), data)));
@@ -304,14 +337,23 @@ fn bad_actions(c: &Ctx) -> Vec<(String, pb::Value)> {
                 for (name, v) in [("NaN", f64::NAN), ("+Inf", f64::INFINITY)] {
                     let mut y = x.clone();
                     y[0] = v;
-                    out.push((format!("{name} in element 0"), value_to_pb(Value::Tensor(Tensor::from_f64(b.dtype(), t.shape().to_vec(), &y).expect("shape")))));
+                    out.push((
+                        format!("{name} in element 0"),
+                        value_to_pb(Value::Tensor(Tensor::from_f64(b.dtype(), t.shape().to_vec(), &y).expect("shape"))),
+                    ));
                 }
             }
         }
         Space::Discrete { n, start, dtype } => {
             out.push(("a float64 scalar".into(), value_to_pb(Value::f64(*start as f64))));
-            out.push(("an out-of-range value".into(), value_to_pb(Value::Tensor(Tensor::from_f64(*dtype, vec![], &[(start + n) as f64]).expect("scalar")))));
-            out.push(("shape (1,) instead of ()".into(), value_to_pb(Value::Tensor(Tensor::from_f64(*dtype, vec![1], &[*start as f64]).expect("1-d")))));
+            out.push((
+                "an out-of-range value".into(),
+                value_to_pb(Value::Tensor(Tensor::from_f64(*dtype, vec![], &[(start + n) as f64]).expect("scalar"))),
+            ));
+            out.push((
+                "shape (1,) instead of ()".into(),
+                value_to_pb(Value::Tensor(Tensor::from_f64(*dtype, vec![1], &[*start as f64]).expect("1-d"))),
+            ));
         }
         _ => {}
     }
@@ -329,12 +371,18 @@ async fn invalid_actions(c: &Ctx) -> R {
         let msg = unchanged_after(c, raw_step(v.clone()), Code::InvalidArgument, &format!("step with {what}")).await?;
         seen.push(msg);
     }
-    pass(format!("{} malformed actions rejected with INVALID_ARGUMENT, env state unchanged each time; e.g. {:?}", bad.len(), seen.last().cloned().unwrap_or_default()))
+    pass(format!(
+        "{} malformed actions rejected with INVALID_ARGUMENT, env state unchanged each time; e.g. {:?}",
+        bad.len(),
+        seen.last().cloned().unwrap_or_default()
+    ))
 }
 
 async fn out_of_bounds_action(c: &Ctx) -> R {
     let Space::Box(b) = &c.hs.spec.action_space else { return skip("the action space is not a Box") };
-    let Some(i) = b.high().iter().position(|h| h.is_finite()) else { return skip("the action Box has no finite upper bound") };
+    let Some(i) = b.high().iter().position(|h| h.is_finite()) else {
+        return skip("the action Box has no finite upper bound");
+    };
     let good = action(c, 1);
     let t = good.as_tensor().expect("tensor");
     let mut x = t.to_f64();
@@ -370,7 +418,11 @@ async fn out_of_bounds_action(c: &Ctx) -> R {
 async fn instance_index(c: &Ctx) -> R {
     let mut s = c.session().await?;
     let n = s.handshake().num_envs;
-    let msg = expect_code(s.reset(n + 4, Some(1), &Dict::new()).await, Code::InvalidArgument, "reset of an instance index out of range")?;
+    let msg = expect_code(
+        s.reset(n + 4, Some(1), &Dict::new()).await,
+        Code::InvalidArgument,
+        "reset of an instance index out of range",
+    )?;
     pass(format!("INVALID_ARGUMENT: {msg}"))
 }
 
@@ -385,7 +437,12 @@ async fn oversized_message(c: &Ctx) -> R {
     let payload = Tensor::from_bytes(DType::UInt8, vec![limit + 1024], vec![0u8; limit + 1024]).ctx("payload")?;
     let r = s.call(raw_step(value_to_pb(Value::Tensor(payload)))).await;
     let code = match r {
-        Ok(_) => return Err(format!("a {}-byte message was accepted; the handshake says the limit is {limit}", limit + 1024)),
+        Ok(_) => {
+            return Err(format!(
+                "a {}-byte message was accepted; the handshake says the limit is {limit}",
+                limit + 1024
+            ));
+        }
         Err(e) => e.code(),
     };
     if !matches!(code, Code::ResourceExhausted | Code::OutOfRange | Code::InvalidArgument) {
@@ -415,55 +472,75 @@ async fn malformed_message(c: &Ctx) -> R {
 async fn concurrent_sessions_isolated(c: &Ctx) -> R {
     let (sa, sb) = (c.opts.seed, c.opts.seed + 1);
     let acts: Vec<Value> = (10..20).map(|k| action(c, k)).collect();
-    let drive = |seed: u64| {
-        let acts = acts.clone();
-        async move {
-            let mut s: Session = c.session().await?;
-            s.reset(0, Some(seed), &Dict::new()).await.ctx("reset")?;
-            let mut out = Vec::new();
-            for a in &acts {
-                let st = s.step(0, a).await.ctx("step")?;
-                let done = st.terminated || st.truncated;
-                out.push(st);
-                tokio::task::yield_now().await;
-                if done {
-                    break;
-                }
+    let (mut a, mut b) = (c.session().await?, c.session().await?);
+    a.reset(0, Some(sa), &Dict::new()).await.ctx("reset A")?;
+    b.reset(0, Some(sb), &Dict::new()).await.ctx("reset B")?;
+    // Every round has a step of each session in flight at once, so the two are always
+    // interleaved (however the server schedules them), never one after the other.
+    let (mut ra, mut rb) = (Vec::new(), Vec::new());
+    for act in &acts {
+        a.send(gymwire_bridge::grpc_client::step_request(0, act)).await.ctx("send A")?;
+        b.send(gymwire_bridge::grpc_client::step_request(0, act)).await.ctx("send B")?;
+        for (s, out) in [(&mut a, &mut ra), (&mut b, &mut rb)] {
+            match s.recv().await.ctx("step")? {
+                Resp::Step(st) => out.push(gymwire_bridge::grpc_client::step_from_pb(st).ctx("step reply")?),
+                other => return Err(format!("a step got a non-step reply: {other:?}")),
             }
-            Ok::<_, String>(out)
         }
-    };
-    let (ra, rb) = tokio::join!(drive(sa), drive(sb));
-    let (ra, rb) = (ra?, rb?);
+        if ra.last().is_some_and(|s: &Step| s.terminated || s.truncated)
+            || rb.last().is_some_and(|s: &Step| s.terminated || s.truncated)
+        {
+            break;
+        }
+    }
     let (_, solo_a) = solo(c, sa, &acts).await?;
     let (_, solo_b) = solo(c, sb, &acts).await?;
     for (k, (x, y)) in ra.iter().zip(&solo_a).chain(rb.iter().zip(&solo_b)).enumerate() {
         same_step(x, y, &format!("interleaved step {k} vs the same session alone"))?;
     }
-    pass("two interleaved sessions each match their solo runs")
+    pass(format!("two sessions stepped in lockstep ({} rounds) each match their solo runs", ra.len()))
 }
 
 async fn pipelining(c: &Ctx) -> R {
     let n = 10u64;
     let (tx, rx) = tokio::sync::mpsc::channel(64);
-    let open = pb::OpenRequest { env_id: c.hs.spec.id.clone(), num_envs: 1, autoreset_mode: 0, render_mode: String::new() };
+    let open =
+        pb::OpenRequest { env_id: c.hs.spec.id.clone(), num_envs: 1, autoreset_mode: 0, render_mode: String::new() };
     tx.send(pb::SessionRequest { id: 100, kind: Some(Req::Open(open)) }).await.map_err(|e| e.to_string())?;
-    tx.send(pb::SessionRequest { id: 101, kind: Some(Req::Reset(pb::ResetRequest { index: 0, seed: Some(c.opts.seed), options: None })) }).await.map_err(|e| e.to_string())?;
+    tx.send(pb::SessionRequest {
+        id: 101,
+        kind: Some(Req::Reset(pb::ResetRequest { index: 0, seed: Some(c.opts.seed), options: None })),
+    })
+    .await
+    .map_err(|e| e.to_string())?;
     let acts: Vec<Value> = (0..n).map(|k| action(c, 30 + k)).collect();
     for (k, a) in acts.iter().enumerate() {
-        tx.send(pb::SessionRequest { id: 102 + k as u64, kind: Some(gymwire_bridge::grpc_client::step_request(0, a)) }).await.map_err(|e| e.to_string())?;
+        tx.send(pb::SessionRequest { id: 102 + k as u64, kind: Some(gymwire_bridge::grpc_client::step_request(0, a)) })
+            .await
+            .map_err(|e| e.to_string())?;
     }
-    let mut stream = c.client.raw().session(tokio_stream::wrappers::ReceiverStream::new(rx)).await.map_err(|s| s.to_string())?.into_inner();
+    let mut stream = c
+        .client
+        .raw()
+        .session(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .map_err(|s| s.to_string())?
+        .into_inner();
     let mut steps = Vec::new();
     for want in 100..102 + n {
         let m = stream.next().await.ok_or("the stream ended early")?.map_err(|s| s.to_string())?;
         if m.id != want {
-            return Err(format!("reply id {} where {want} was expected: replies must come one per request, in order", m.id));
+            return Err(format!(
+                "reply id {} where {want} was expected: replies must come one per request, in order",
+                m.id
+            ));
         }
         match m.kind {
             Some(Resp::Open(_)) if want == 100 => {}
             Some(Resp::Reset(_)) if want == 101 => {}
-            Some(Resp::Step(s)) if want >= 102 => steps.push(gymwire_bridge::grpc_client::step_from_pb(s).ctx("step reply")?),
+            Some(Resp::Step(s)) if want >= 102 => {
+                steps.push(gymwire_bridge::grpc_client::step_from_pb(s).ctx("step reply")?)
+            }
             other => return Err(format!("reply {want} has the wrong kind: {other:?}")),
         }
     }
@@ -484,7 +561,10 @@ async fn unary_session(c: &Ctx) -> R {
     same_step(&st, &clean[0], "unary step vs stream step")?;
     let sid = u.session_id().to_string();
     u.close().await.ctx("unary close")?;
-    let call = pb::CallRequest { session_id: sid.clone(), request: Some(pb::SessionRequest { id: 1, kind: Some(gymwire_bridge::grpc_client::step_request(0, &a)) }) };
+    let call = pb::CallRequest {
+        session_id: sid.clone(),
+        request: Some(pb::SessionRequest { id: 1, kind: Some(gymwire_bridge::grpc_client::step_request(0, &a)) }),
+    };
     expect_code(c.client.raw().call(call).await.map_err(Error::from), Code::NotFound, "Call on a closed session")?;
     pass("OpenSession/Call/CloseSession give the stream's results; a closed session is NOT_FOUND")
 }
@@ -498,8 +578,12 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
     let (dx, du) = (obs_space.flatdim(), b.numel());
     let horizon = c.hs.spec.max_episode_steps.map_or(50, |m| (m as usize).min(50));
     let mut rng = ChaCha8Rng::seed_from_u64(c.opts.seed);
-    let mid = |i: usize| if b.low()[i].is_finite() && b.high()[i].is_finite() { 0.5 * (b.low()[i] + b.high()[i]) } else { 0.0 };
-    let scale = |i: usize| if b.low()[i].is_finite() && b.high()[i].is_finite() { 0.25 * (b.high()[i] - b.low()[i]) } else { 1.0 };
+    let mid = |i: usize| {
+        if b.low()[i].is_finite() && b.high()[i].is_finite() { 0.5 * (b.low()[i] + b.high()[i]) } else { 0.0 }
+    };
+    let scale = |i: usize| {
+        if b.low()[i].is_finite() && b.high()[i].is_finite() { 0.25 * (b.high()[i] - b.low()[i]) } else { 1.0 }
+    };
     let gain: Vec<f64> = (0..horizon * du * dx).map(|_| rng.random_range(-0.05..0.05)).collect();
     let bias: Vec<f64> = (0..horizon).flat_map(|_| (0..du).map(mid).collect::<Vec<_>>()).collect();
     let mut chol = vec![0.0; horizon * du * du];
@@ -532,15 +616,22 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
                 return Err(format!("commanded action [{t}][{i}] = {got}, but K x + k + L eps = {want}"));
             }
         }
-        let clipped: Vec<f64> = (0..du).map(|i| tr.commanded_actions[t * du + i].clamp(b.low()[i], b.high()[i])).collect();
+        let clipped: Vec<f64> =
+            (0..du).map(|i| tr.commanded_actions[t * du + i].clamp(b.low()[i], b.high()[i])).collect();
         let cast = Tensor::from_f64(b.dtype(), b.shape().to_vec(), &clipped).ctx("cast")?.to_f64();
         if cast != tr.applied_actions[t * du..(t + 1) * du] {
-            return Err(format!("applied action at step {t} is not the commanded one clipped to the Box and cast to {}", b.dtype()));
+            return Err(format!(
+                "applied action at step {t} is not the commanded one clipped to the Box and cast to {}",
+                b.dtype()
+            ));
         }
     }
     // Stepping the applied actions by hand reproduces the trajectory bit for bit.
     let acts: Vec<Value> = (0..tr.length)
-        .map(|t| Tensor::from_f64(b.dtype(), b.shape().to_vec(), &tr.applied_actions[t * du..(t + 1) * du]).map(Value::Tensor))
+        .map(|t| {
+            Tensor::from_f64(b.dtype(), b.shape().to_vec(), &tr.applied_actions[t * du..(t + 1) * du])
+                .map(Value::Tensor)
+        })
         .collect::<Result<_, _>>()
         .ctx("actions")?;
     let (obs0, steps) = solo(c, c.opts.seed, &acts).await?;
@@ -564,7 +655,10 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
     if again[0].states != tr.states {
         return Err("a rollout with the returned noise given explicitly differs from the seeded one".into());
     }
-    pass(format!("T = {horizon}: {} steps equal hand stepping bit for bit; commanded = K x + k + L eps; applied = clip+cast; seeded and explicit noise agree", tr.length))
+    pass(format!(
+        "T = {horizon}: {} steps equal hand stepping bit for bit; commanded = K x + k + L eps; applied = clip+cast; seeded and explicit noise agree",
+        tr.length
+    ))
 }
 
 fn pad(v: &[f64], n: usize) -> Vec<f64> {
@@ -628,7 +722,9 @@ async fn batch_autoreset(c: &Ctx) -> R {
                 let r = s.step_batch(&batched).await.ctx("step_batch after an end")?;
                 for &i in &ended {
                     if r.rewards[i] != 0.0 || r.terminated[i] || r.truncated[i] {
-                        return Err(format!("NEXT_STEP: the step after instance {i} ended must be its reset (reward 0, flags false)"));
+                        return Err(format!(
+                            "NEXT_STEP: the step after instance {i} ended must be its reset (reward 0, flags false)"
+                        ));
                     }
                 }
             }
@@ -636,7 +732,11 @@ async fn batch_autoreset(c: &Ctx) -> R {
                 s.step_batch(&batched).await.ctx("step_batch after an end")?;
             }
             _ => {
-                expect_code(s.step_batch(&batched).await, Code::FailedPrecondition, "DISABLED: step_batch with an ended instance")?;
+                expect_code(
+                    s.step_batch(&batched).await,
+                    Code::FailedPrecondition,
+                    "DISABLED: step_batch with an ended instance",
+                )?;
                 let mask = (0..n).map(|i| ended.contains(&i)).collect();
                 s.reset_batch(None, vec![], &Dict::new(), mask).await.ctx("reset_batch(reset_mask)")?;
                 s.step_batch(&batched).await.ctx("step_batch after the masked reset")?;
@@ -651,11 +751,14 @@ async fn render(c: &Ctx) -> R {
     if !c.hs.has("render") {
         return skip("the env offers no rgb_array render mode");
     }
-    let mut s = c.open(OpenOptions { render_mode: Some("rgb_array".into()), ..OpenOptions::env(c.hs.spec.id.clone()) }).await?;
+    let mut s =
+        c.open(OpenOptions { render_mode: Some("rgb_array".into()), ..OpenOptions::env(c.hs.spec.id.clone()) }).await?;
     s.reset(0, Some(c.opts.seed), &Dict::new()).await.ctx("reset")?;
     let f = s.render(0).await.ctx("render")?;
     match f.shape() {
-        [h, w, 3] if *h > 0 && *w > 0 && f.dtype() == DType::UInt8 => pass(format!("rgb_array frame uint8 {:?}", f.shape())),
+        [h, w, 3] if *h > 0 && *w > 0 && f.dtype() == DType::UInt8 => {
+            pass(format!("rgb_array frame uint8 {:?}", f.shape()))
+        }
         other => Err(format!("frame is {} {:?}, expected uint8 [H, W, 3]", f.dtype(), other)),
     }
 }
@@ -689,5 +792,8 @@ async fn state_snapshot(c: &Ctx) -> R {
             return Err(format!("a refused set_state with {what} changed the state"));
         }
     }
-    pass(format!("{}-byte snapshots restore exactly; garbage, short and long snapshots are INVALID_ARGUMENT and change nothing", snap.len()))
+    pass(format!(
+        "{}-byte snapshots restore exactly; garbage, short and long snapshots are INVALID_ARGUMENT and change nothing",
+        snap.len()
+    ))
 }

@@ -68,9 +68,18 @@ impl Report {
         let (mut p, mut f, mut k) = (0, 0, 0);
         for c in &self.checks {
             let (tag, note) = match &c.outcome {
-                Outcome::Pass(n) => { p += 1; ("PASS", n) }
-                Outcome::Fail(n) => { f += 1; ("FAIL", n) }
-                Outcome::Skip(n) => { k += 1; ("SKIP", n) }
+                Outcome::Pass(n) => {
+                    p += 1;
+                    ("PASS", n)
+                }
+                Outcome::Fail(n) => {
+                    f += 1;
+                    ("FAIL", n)
+                }
+                Outcome::Skip(n) => {
+                    k += 1;
+                    ("SKIP", n)
+                }
             };
             s.push_str(&format!("{tag}  {:<w$}  {:>7.1} ms  {note}\n", c.name, c.elapsed.as_secs_f64() * 1e3));
         }
@@ -126,23 +135,32 @@ pub async fn run(address: &str, opts: SuiteOptions) -> Report {
     let client = match Client::connect(address, config).await {
         Ok(c) => c,
         Err(e) => {
-            report.checks.push(CheckResult { name: "connect", outcome: Outcome::Fail(e.to_string()), elapsed: t0.elapsed() });
+            report.checks.push(CheckResult {
+                name: "connect",
+                outcome: Outcome::Fail(e.to_string()),
+                elapsed: t0.elapsed(),
+            });
             return report;
         }
     };
     let hs = match client.handshake(&opts.env_id).await {
         Ok(h) => h,
         Err(e) => {
-            report.checks.push(CheckResult { name: "connect", outcome: Outcome::Fail(format!("handshake failed: {e}")), elapsed: t0.elapsed() });
+            report.checks.push(CheckResult {
+                name: "connect",
+                outcome: Outcome::Fail(format!("handshake failed: {e}")),
+                elapsed: t0.elapsed(),
+            });
             return report;
         }
     };
     let ctx = Ctx { address: address.to_string(), client, hs, opts };
     for (name, check) in checks::ALL {
         if let Some(f) = &ctx.opts.filter
-            && !name.contains(f.as_str()) {
-                continue;
-            }
+            && !name.contains(f.as_str())
+        {
+            continue;
+        }
         let t = Instant::now();
         // A generous bound per check: a hung server fails the check instead of hanging the run.
         let outcome = match tokio::time::timeout(ctx.opts.timeout * 4, check(&ctx)).await {

@@ -136,7 +136,10 @@ impl EnvFactory for FlawedFactory {
 
 async fn run_suite(server: gymwire_bridge::RunningServer) -> Report {
     let opts = SuiteOptions { timeout: Duration::from_secs(10), ..Default::default() };
-    let r = tokio::time::timeout(Duration::from_secs(120), gymwire_conformance::run(&server.local_addr.to_string(), opts)).await.unwrap();
+    let r =
+        tokio::time::timeout(Duration::from_secs(120), gymwire_conformance::run(&server.local_addr.to_string(), opts))
+            .await
+            .unwrap();
     server.shutdown().await.unwrap();
     r
 }
@@ -201,11 +204,20 @@ type SessionStream = Pin<Box<dyn Stream<Item = std::result::Result<pb::SessionRe
 
 #[tonic::async_trait]
 impl EnvService for WrongCodes {
-    async fn handshake(&self, r: Request<pb::HandshakeRequest>) -> std::result::Result<Response<pb::HandshakeResponse>, Status> {
-        self.0.handshake(r).await.map_err(|s| if s.code() == tonic::Code::NotFound { Status::internal(s.message()) } else { s })
+    async fn handshake(
+        &self,
+        r: Request<pb::HandshakeRequest>,
+    ) -> std::result::Result<Response<pb::HandshakeResponse>, Status> {
+        self.0
+            .handshake(r)
+            .await
+            .map_err(|s| if s.code() == tonic::Code::NotFound { Status::internal(s.message()) } else { s })
     }
     type SessionStream = SessionStream;
-    async fn session(&self, r: Request<Streaming<pb::SessionRequest>>) -> std::result::Result<Response<SessionStream>, Status> {
+    async fn session(
+        &self,
+        r: Request<Streaming<pb::SessionRequest>>,
+    ) -> std::result::Result<Response<SessionStream>, Status> {
         let inner = self.0.session(r).await?.into_inner();
         let mapped = inner.map(|item| {
             item.map(|mut resp| {
@@ -217,13 +229,19 @@ impl EnvService for WrongCodes {
         });
         Ok(Response::new(Box::pin(mapped)))
     }
-    async fn open_session(&self, r: Request<pb::OpenRequest>) -> std::result::Result<Response<pb::OpenResponse>, Status> {
+    async fn open_session(
+        &self,
+        r: Request<pb::OpenRequest>,
+    ) -> std::result::Result<Response<pb::OpenResponse>, Status> {
         self.0.open_session(r).await
     }
     async fn call(&self, r: Request<pb::CallRequest>) -> std::result::Result<Response<pb::SessionResponse>, Status> {
         self.0.call(r).await.map_err(|s| Status::internal(s.message()))
     }
-    async fn close_session(&self, r: Request<pb::CloseSessionRequest>) -> std::result::Result<Response<pb::CloseSessionResponse>, Status> {
+    async fn close_session(
+        &self,
+        r: Request<pb::CloseSessionRequest>,
+    ) -> std::result::Result<Response<pb::CloseSessionResponse>, Status> {
         self.0.close_session(r).await
     }
 }
@@ -232,24 +250,43 @@ impl EnvService for WrongCodes {
 async fn wrong_status_codes_fail_the_error_checks() {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    let svc = WrongCodes(EnvServer::new(gymwire_envs::registry().only("PointMass-v0").unwrap(), ServerConfig::default()));
+    let svc =
+        WrongCodes(EnvServer::new(gymwire_envs::registry().only("PointMass-v0").unwrap(), ServerConfig::default()));
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let (_reporter, health) = tonic_health::server::health_reporter();
     let task = tokio::spawn(
         tonic::transport::Server::builder()
             .add_service(health)
             .add_service(gymwire_proto::pb::env_service_server::EnvServiceServer::new(svc))
-            .serve_with_incoming_shutdown(tonic::transport::server::TcpIncoming::from(listener), async { let _ = rx.await; }),
+            .serve_with_incoming_shutdown(tonic::transport::server::TcpIncoming::from(listener), async {
+                let _ = rx.await;
+            }),
     );
     let opts = SuiteOptions { timeout: Duration::from_secs(10), ..Default::default() };
-    let r = tokio::time::timeout(Duration::from_secs(120), gymwire_conformance::run(&addr.to_string(), opts)).await.unwrap();
+    let r = tokio::time::timeout(Duration::from_secs(120), gymwire_conformance::run(&addr.to_string(), opts))
+        .await
+        .unwrap();
     let _ = tx.send(());
     task.await.unwrap().unwrap();
-    for name in ["unknown_env_id", "step_before_reset", "terminated_vs_truncated", "invalid_actions", "out_of_bounds_action", "instance_index", "unary_session", "batch_autoreset", "state_snapshot"] {
+    for name in [
+        "unknown_env_id",
+        "step_before_reset",
+        "terminated_vs_truncated",
+        "invalid_actions",
+        "out_of_bounds_action",
+        "instance_index",
+        "unary_session",
+        "batch_autoreset",
+        "state_snapshot",
+    ] {
         assert_fails(&r, name);
     }
     for name in ["handshake", "spaces", "seeded_reset_determinism", "rollout_matches_stepping", "pipelining"] {
-        assert!(matches!(r.outcome(name), Some(Outcome::Pass(_))), "{name} does not depend on error codes:\n{}", r.table());
+        assert!(
+            matches!(r.outcome(name), Some(Outcome::Pass(_))),
+            "{name} does not depend on error codes:\n{}",
+            r.table()
+        );
     }
 }
 

@@ -59,7 +59,8 @@ fn stats(name: impl Into<String>, mut d: Vec<Duration>) -> Stats {
 }
 
 pub(crate) async fn run(args: BenchArgs) -> Result<()> {
-    let ((rows, targets), target) = crate::with_server(&args.address, async |authority: String| bench(&authority, &args).await).await?;
+    let ((rows, targets), target) =
+        crate::with_server(&args.address, async |authority: String| bench(&authority, &args).await).await?;
     println!("gymwire bench {target}");
     println!("machine: {}", machine());
     println!();
@@ -74,7 +75,10 @@ pub(crate) async fn run(args: BenchArgs) -> Result<()> {
         println!("{t}");
     }
     if args.json {
-        let j: Vec<_> = rows.iter().map(|r| serde_json::json!({"name": r.name, "n": r.n, "p50_us": r.p50, "p99_us": r.p99, "mean_us": r.mean})).collect();
+        let j: Vec<_> = rows
+            .iter()
+            .map(|r| serde_json::json!({"name": r.name, "n": r.n, "p50_us": r.p50, "p99_us": r.p99, "mean_us": r.mean}))
+            .collect();
         println!("{}", serde_json::json!({"target": target, "machine": machine(), "rows": j, "targets": targets}));
     }
     Ok(())
@@ -83,7 +87,11 @@ pub(crate) async fn run(args: BenchArgs) -> Result<()> {
 fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
     format!("{cpu}, {cores} cores, {} {}", std::env::consts::OS, std::env::consts::ARCH)
@@ -113,7 +121,8 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     let mut s = client.open(&OpenOptions::env(spec.id.clone())).await?;
     s.reset(0, Some(0), &Dict::new()).await?;
     let st = s.step(0, &action).await?;
-    let req_len = (pb::SessionRequest { id: 1, kind: Some(gymwire_bridge::grpc_client::step_request(0, &action)) }).encoded_len();
+    let req_len =
+        (pb::SessionRequest { id: 1, kind: Some(gymwire_bridge::grpc_client::step_request(0, &action)) }).encoded_len();
     let resp_len = pb::SessionResponse {
         id: 1,
         kind: Some(pb::session_response::Kind::Step(pb::StepResponse {
@@ -164,7 +173,10 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
 
     // Batched steps (NEXT_STEP autoreset keeps every instance running).
     for &n in &args.batch {
-        let mut b = client.open(&OpenOptions::env(spec.id.clone()).num_envs(n)).await.with_context(|| format!("opening {n} instances"))?;
+        let mut b = client
+            .open(&OpenOptions::env(spec.id.clone()).num_envs(n))
+            .await
+            .with_context(|| format!("opening {n} instances"))?;
         b.reset_batch(Some(0), vec![], &Dict::new(), vec![]).await?;
         let acts: Vec<&Value> = (0..n).map(|_| &action).collect();
         let batched = spec.action_space.concatenate(&acts)?;
@@ -180,16 +192,15 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
 
     // Server-side rollout of T = 100 (or the episode limit).
     let horizon = spec.max_episode_steps.map_or(100, |m| (m as usize).min(100));
-    let mut targets = vec![format!(
-        "session-stream step p50 / raw TCP p50 = {:.2} (target ≤ 1.3)",
-        stream_p50 / raw_p50
-    )];
+    let mut targets =
+        vec![format!("session-stream step p50 / raw TCP p50 = {:.2} (target ≤ 1.3)", stream_p50 / raw_p50)];
     if let Space::Box(bx) = &spec.action_space {
         let (dx, du) = (spec.observation_space.flatdim(), bx.numel());
         let ctrl = LinearGaussianController::constant(horizon, dx, &vec![0.0; du], 0.01)?;
         let mut d = Vec::with_capacity(args.rollouts);
         for k in 0..args.rollouts {
-            let spec_k = RolloutSpec { reset_seed: Some(k as u64), reset_options: Dict::new(), noise: Noise::Seed(k as u64) };
+            let spec_k =
+                RolloutSpec { reset_seed: Some(k as u64), reset_options: Dict::new(), noise: Noise::Seed(k as u64) };
             let t0 = Instant::now();
             s.rollout(horizon, Some(&ctrl), &[(spec_k, None)]).await?;
             d.push(t0.elapsed());

@@ -79,13 +79,18 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
     let cli = Cli::parse();
     // `serve` runs the server on a multi-threaded runtime with `--threads` workers; the client
     // commands run on the current thread, which measured fastest for one connection (see
     // docs/bench.md).
     let runtime = match &cli.command {
-        Command::Serve { threads, .. } => tokio::runtime::Builder::new_multi_thread().worker_threads((*threads).max(1)).enable_all().build(),
+        Command::Serve { threads, .. } => {
+            tokio::runtime::Builder::new_multi_thread().worker_threads((*threads).max(1)).enable_all().build()
+        }
         _ => tokio::runtime::Builder::new_current_thread().enable_all().build(),
     };
     let runtime = match runtime {
@@ -116,7 +121,8 @@ async fn run(cmd: Command) -> Result<ExitCode> {
                 .with_max_message_bytes(max_message_bytes);
             config.max_num_envs = max_num_envs;
             config = config.with_num_envs(num_envs);
-            let listener = tokio::net::TcpListener::bind(listen).await.with_context(|| format!("cannot listen on {listen}"))?;
+            let listener =
+                tokio::net::TcpListener::bind(listen).await.with_context(|| format!("cannot listen on {listen}"))?;
             let addr = listener.local_addr()?;
             // Tests and scripts read this line to learn the port.
             println!("gymwire: serving {env_id} on grpc://{addr}");
@@ -158,7 +164,8 @@ pub(crate) async fn with_server<T>(address: &str, f: impl AsyncFnOnce(String) ->
             // The in-process server gets a runtime of its own, as a separate server process
             // would have, so client and server do not share one thread.
             let rt = server_runtime()?;
-            let server = rt.spawn(gymwire_bridge::spawn(registry, ServerConfig::default(), "127.0.0.1:0".parse()?)).await??;
+            let server =
+                rt.spawn(gymwire_bridge::spawn(registry, ServerConfig::default(), "127.0.0.1:0".parse()?)).await??;
             let authority = server.local_addr.to_string();
             let out = f(authority.clone()).await;
             server.shutdown().await?;
@@ -170,7 +177,11 @@ pub(crate) async fn with_server<T>(address: &str, f: impl AsyncFnOnce(String) ->
 
 /// A one-worker runtime for in-process servers (`local:` addresses, the raw TCP echo).
 pub(crate) fn server_runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(1).thread_name("gymwire-local-server").enable_all().build()?)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("gymwire-local-server")
+        .enable_all()
+        .build()?)
 }
 
 async fn shutdown_signal() {

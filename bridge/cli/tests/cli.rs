@@ -86,7 +86,10 @@ fn the_readme_main_job_passes_every_check_in_process() {
     let out = run(&["check", "local:Nav2D-v0"], Duration::from_secs(120));
     let t = text(&out);
     assert!(out.status.success(), "{t}");
-    assert!(t.contains("in-process server on grpc://127.0.0.1:") && t.contains("20 passed, 0 failed, 0 skipped"), "{t}");
+    assert!(
+        t.contains("in-process server on grpc://127.0.0.1:") && t.contains("20 passed, 0 failed, 0 skipped"),
+        "{t}"
+    );
     let out = run(&["check", "local:Nav2D-v0", "--filter", "rollout"], Duration::from_secs(60));
     assert!(text(&out).contains("1 passed, 0 failed, 0 skipped"), "{}", text(&out));
 }
@@ -103,7 +106,11 @@ fn check_against_nothing_fails_with_nonzero_exit() {
 fn bad_inputs_are_clear_errors() {
     let out = run(&["serve", "NoSuchEnv-v0", "--listen", "127.0.0.1:0"], Duration::from_secs(30));
     assert!(!out.status.success());
-    assert!(text(&out).contains("unknown env id \"NoSuchEnv-v0\"; available: PointMass-v0, Nav2D-v0"), "{}", text(&out));
+    assert!(
+        text(&out).contains("unknown env id \"NoSuchEnv-v0\"; available: PointMass-v0, Nav2D-v0"),
+        "{}",
+        text(&out)
+    );
     let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
     assert!(!out.status.success());
     assert!(text(&out).contains("expected grpc://HOST:PORT or local:ENV_ID"), "{}", text(&out));
@@ -114,13 +121,25 @@ fn bad_inputs_are_clear_errors() {
 #[test]
 fn bench_runs_with_a_tiny_budget_and_reports_every_measurement() {
     let server = serve("Nav2D-v0", &["--num-envs", "1"]);
-    let out = run(&["bench", &server.address, "--steps", "200", "--rollouts", "20", "--batch", "1,8", "--json"], Duration::from_secs(120));
+    let out = run(
+        &["bench", &server.address, "--steps", "200", "--rollouts", "20", "--batch", "1,8", "--json"],
+        Duration::from_secs(120),
+    );
     let t = text(&out);
     assert!(out.status.success(), "{t}");
     let last = String::from_utf8_lossy(&out.stdout).lines().last().unwrap().to_string();
     let j: serde_json::Value = serde_json::from_str(&last).expect("last line is JSON");
-    let names: Vec<String> = j["rows"].as_array().unwrap().iter().map(|r| r["name"].as_str().unwrap().to_string()).collect();
-    for want in ["in-process step", "raw TCP ping-pong", "gRPC session stream step", "gRPC unary step", "N = 1", "N = 8", "server-side rollout, T = 100"] {
+    let names: Vec<String> =
+        j["rows"].as_array().unwrap().iter().map(|r| r["name"].as_str().unwrap().to_string()).collect();
+    for want in [
+        "in-process step",
+        "raw TCP ping-pong",
+        "gRPC session stream step",
+        "gRPC unary step",
+        "N = 1",
+        "N = 8",
+        "server-side rollout, T = 100",
+    ] {
         assert!(names.iter().any(|n| n.contains(want)), "missing {want}: {names:?}");
     }
     for r in j["rows"].as_array().unwrap() {

@@ -17,10 +17,11 @@
 //! task metric), `obstacle_penetration` and `collided`.
 
 use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
-use gymwire_proto::{Dict, Env, EnvFactory, EnvSpec, Error, Result, Step, Tensor, Value};
+use gymwire_proto::{Dict, EnvSpec, Value};
 
-use crate::point_mass::{self, Body, DT, HORIZON, integrate};
+use crate::point_mass::{PointMassEnv, Task, base_spec};
 use crate::render::Canvas;
 
 /// The Nav2D true cost and its parameters.
@@ -80,122 +81,66 @@ fn sample_start<R: Rng>(rng: &mut R) -> [f64; 2] {
     [rng.random_range(START_REGION[0][0]..START_REGION[0][1]), rng.random_range(START_REGION[1][0]..START_REGION[1][1])]
 }
 
-/// `Nav2D-v0`.
-pub struct Nav2D {
-    spec: EnvSpec,
-    body: Body,
-    cost: NavCost,
+/// The `Nav2D-v0` task: the true cost, the 32 fixed starts, the start region.
+#[derive(Clone, Debug)]
+pub struct Nav2DTask {
+    /// The true cost.
+    pub cost: NavCost,
     conditions: [[f64; 2]; NUM_CONDITIONS],
-    render: bool,
 }
 
-/// Makes [`Nav2D`] instances.
-pub struct Nav2DFactory;
-
-fn spec() -> EnvSpec {
-    let c = NavCost::default();
-    let metadata = serde_json::json!({
-        "state_layout": ["px", "py", "vx", "vy"],
-        "integrator": "exact zero-order-hold double integrator: p' = p + dt v + dt^2/2 a, v' = v + dt a",
-        "cost": {
-            "type": "nav2d",
-            "formula": "w_goal*|p-goal|^2 + w_obstacle*max(0, radius-|p-obstacle|)^2 + w_action*|u|^2",
-            "goal": c.goal, "obstacle": c.obstacle, "radius": c.radius,
-            "w_goal": c.w_goal, "w_obstacle": c.w_obstacle, "w_action": c.w_action,
-            "reward": "-cost",
-        },
-        "start_region": START_REGION,
-        "conditions": conditions(),
-        "metric": "distance_to_goal",
-    });
-    EnvSpec {
-        id: "Nav2D-v0".into(),
-        observation_space: point_mass::state_space(),
-        action_space: point_mass::action_space(),
-        dt: DT,
-        max_episode_steps: Some(HORIZON),
-        render_modes: vec!["rgb_array".into()],
-        render_fps: 1.0 / DT,
-        metadata: metadata.as_object().expect("object").clone(),
-        reward_threshold: None,
-        nondeterministic: false,
+impl Default for Nav2DTask {
+    fn default() -> Self {
+        Nav2DTask { cost: NavCost::default(), conditions: conditions() }
     }
 }
 
-impl EnvFactory for Nav2DFactory {
+impl Task for Nav2DTask {
     fn spec(&self) -> EnvSpec {
-        spec()
+        let c = &self.cost;
+        base_spec(
+            "Nav2D-v0",
+            serde_json::json!({
+                "state_layout": ["px", "py", "vx", "vy"],
+                "integrator": "exact zero-order-hold double integrator: p' = p + dt v + dt^2/2 a, v' = v + dt a",
+                "cost": {
+                    "type": "nav2d",
+                    "formula": "w_goal*|p-goal|^2 + w_obstacle*max(0, radius-|p-obstacle|)^2 + w_action*|u|^2",
+                    "goal": c.goal, "obstacle": c.obstacle, "radius": c.radius,
+                    "w_goal": c.w_goal, "w_obstacle": c.w_obstacle, "w_action": c.w_action,
+                    "reward": "-cost",
+                },
+                "start_region": START_REGION,
+                "conditions": self.conditions,
+                "metric": "distance_to_goal",
+            }),
+        )
     }
-    fn make(&self, render_mode: Option<&str>) -> Result<Box<dyn Env>> {
-        Ok(Box::new(Nav2D {
-            spec: spec(),
-            body: Body::new(),
-            cost: NavCost::default(),
-            conditions: conditions(),
-            render: render_mode == Some("rgb_array"),
-        }))
+    fn cost(&self, x: &[f64; 4], u: &[f64; 2]) -> f64 {
+        self.cost.cost(x, u)
     }
-}
-
-impl Nav2D {
-    fn info(&self) -> Dict {
-        let pen = self.cost.penetration(&self.body.x);
+    fn conditions(&self) -> &[[f64; 2]] {
+        &self.conditions
+    }
+    fn sample_start(&self, rng: &mut ChaCha8Rng) -> [f64; 2] {
+        sample_start(rng)
+    }
+    fn info(&self, x: &[f64; 4]) -> Dict {
+        let pen = self.cost.penetration(x);
         Dict::new()
-            .with("distance_to_goal", Value::f64(self.cost.distance_to_goal(&self.body.x)))
+            .with("distance_to_goal", Value::f64(self.cost.distance_to_goal(x)))
             .with("obstacle_penetration", Value::f64(pen))
             .with("collided", Value::bool(pen > 0.0))
     }
-}
-
-impl Env for Nav2D {
-    fn spec(&self) -> &EnvSpec {
-        &self.spec
-    }
-
-    fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
-        let initial = Body::initial_state_option(options)?;
-        let condition = Body::index_option(options, "condition", NUM_CONDITIONS)?;
-        self.body.reseed(seed);
-        self.body.x = match (initial, condition) {
-            (Some(x), _) => x,
-            (None, Some(c)) => [self.conditions[c][0], self.conditions[c][1], 0.0, 0.0],
-            (None, None) => {
-                let p = sample_start(&mut self.body.rng);
-                [p[0], p[1], 0.0, 0.0]
-            }
-        };
-        Ok((self.body.observation(), self.info()))
-    }
-
-    fn step(&mut self, action: &Value) -> Result<Step> {
-        let u = Body::read_action(action)?;
-        let c = self.cost.cost(&self.body.x, &u);
-        self.body.x = integrate(&self.body.x, &u);
-        Ok(Step { observation: self.body.observation(), reward: -c, terminated: false, truncated: false, info: self.info() })
-    }
-
-    fn render(&mut self) -> Result<Tensor> {
-        if !self.render {
-            return Err(Error::FailedPrecondition("render needs render_mode=\"rgb_array\" at make time".into()));
-        }
-        let mut c = Canvas::new(128, 128, [-1.5, 1.5]);
-        c.rect(START_REGION, [225, 225, 235]);
-        c.disk(self.cost.obstacle, self.cost.radius, [200, 60, 50]);
-        c.disk(self.cost.goal, 0.06, [40, 160, 60]);
-        c.disk([self.body.x[0], self.body.x[1]], 0.05, [30, 80, 200]);
-        Ok(c.into_tensor())
-    }
-
-    fn get_state(&self) -> Result<Vec<u8>> {
-        Ok(self.body.state())
-    }
-    fn set_state(&mut self, state: &[u8]) -> Result<()> {
-        self.body.restore(state)
-    }
-    fn supports_state(&self) -> bool {
-        true
+    fn draw(&self, canvas: &mut Canvas) {
+        canvas.rect(START_REGION, [225, 225, 235]);
+        canvas.disk(self.cost.obstacle, self.cost.radius, [200, 60, 50]);
+        canvas.disk(self.cost.goal, 0.06, [40, 160, 60]);
     }
 }
+
+/// `Nav2D-v0`.
+pub type Nav2D = PointMassEnv<Nav2DTask>;
 
 #[cfg(test)]
 mod tests {

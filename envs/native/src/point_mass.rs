@@ -22,9 +22,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use gymwire_proto::{
-    DType, Dict, Env, EnvFactory, EnvSpec, Error, Result, Space, Step, Tensor, Value,
-};
+use gymwire_proto::{DType, Dict, Env, EnvFactory, EnvSpec, Error, Result, Space, Step, Tensor, Value};
 
 use crate::render::Canvas;
 
@@ -123,10 +121,12 @@ impl Body {
     /// Reads the `initial_state` option, if present.
     pub(crate) fn initial_state_option(options: &Dict) -> Result<Option<[f64; 4]>> {
         let Some(v) = options.get("initial_state") else { return Ok(None) };
-        let bad = || Error::InvalidArgument(format!(
-            "reset option initial_state must be 4 finite numbers [px, py, vx, vy], got a {}",
-            v.describe()
-        ));
+        let bad = || {
+            Error::InvalidArgument(format!(
+                "reset option initial_state must be 4 finite numbers [px, py, vx, vy], got a {}",
+                v.describe()
+            ))
+        };
         let t = v.as_tensor().filter(|t| t.numel() == 4).ok_or_else(bad)?;
         let x = t.to_f64();
         if x.iter().any(|v| !v.is_finite()) {
@@ -150,7 +150,10 @@ impl Body {
     pub(crate) fn read_action(action: &Value) -> Result<[f64; 2]> {
         match action.as_tensor() {
             Some(t) if t.numel() == 2 && t.dtype() == DType::Float64 => Ok([t.get_f64(0), t.get_f64(1)]),
-            _ => Err(Error::InvalidAction(format!("expected a float64 tensor of shape (2,), got a {}", action.describe()))),
+            _ => Err(Error::InvalidAction(format!(
+                "expected a float64 tensor of shape (2,), got a {}",
+                action.describe()
+            ))),
         }
     }
 }
@@ -165,60 +168,66 @@ pub(crate) fn action_space() -> Space {
     Space::box_uniform(DType::Float64, vec![2], -ACTION_LIMIT, ACTION_LIMIT).expect("valid box")
 }
 
-/// `PointMass-v0`.
-pub struct PointMass {
-    spec: EnvSpec,
-    body: Body,
-    render: bool,
+/// What distinguishes one point-mass env from another: its id and metadata, true cost, starts,
+/// info and scene. [`PointMassEnv`] does the rest (dynamics, options, seeding, snapshots).
+pub trait Task: Send + Sync + 'static {
+    /// The spec (id, metadata); spaces and timing come from [`base_spec`].
+    fn spec(&self) -> EnvSpec;
+    /// The true cost `c(x, u)`; reward is `−c`.
+    fn cost(&self, x: &[f64; 4], u: &[f64; 2]) -> f64;
+    /// Start positions selectable with the `condition` reset option.
+    fn conditions(&self) -> &[[f64; 2]];
+    /// A random start position when no option chooses one.
+    fn sample_start(&self, rng: &mut ChaCha8Rng) -> [f64; 2];
+    /// `info` at state `x` (the task metric at least).
+    fn info(&self, x: &[f64; 4]) -> Dict;
+    /// Draws the static scene (goal, obstacles) under the point mass.
+    fn draw(&self, canvas: &mut Canvas);
 }
 
-/// Makes [`PointMass`] instances.
-pub struct PointMassFactory;
-
-fn spec() -> EnvSpec {
-    let metadata = serde_json::json!({
-        "state_layout": ["px", "py", "vx", "vy"],
-        "integrator": "exact zero-order-hold double integrator: p' = p + dt v + dt^2/2 a, v' = v + dt a",
-        "cost": {
-            "type": "quadratic",
-            "target": [0.0, 0.0, 0.0, 0.0],
-            "state_weights": [1.0, 1.0, 0.0, 0.0],
-            "action_weight": ACTION_WEIGHT,
-            "reward": "-cost",
-        },
-        "conditions": CONDITIONS,
-        "metric": "distance",
-    });
+/// The spec fields every point-mass env shares: spaces, dt, time limit, render modes.
+pub fn base_spec(id: &str, metadata: serde_json::Value) -> EnvSpec {
     EnvSpec {
-        id: "PointMass-v0".into(),
+        id: id.into(),
         observation_space: state_space(),
         action_space: action_space(),
         dt: DT,
         max_episode_steps: Some(HORIZON),
         render_modes: vec!["rgb_array".into()],
         render_fps: 1.0 / DT,
-        metadata: metadata.as_object().expect("object").clone(),
+        metadata: metadata.as_object().cloned().unwrap_or_default(),
         reward_threshold: None,
         nondeterministic: false,
     }
 }
 
-impl EnvFactory for PointMassFactory {
+/// A point-mass env for task `T`.
+pub struct PointMassEnv<T: Task> {
+    spec: EnvSpec,
+    task: T,
+    body: Body,
+    render: bool,
+}
+
+/// Makes [`PointMassEnv`] instances of a task.
+pub struct TaskFactory<T>(pub T);
+
+impl<T: Task + Clone> EnvFactory for TaskFactory<T> {
     fn spec(&self) -> EnvSpec {
-        spec()
+        self.0.spec()
     }
     fn make(&self, render_mode: Option<&str>) -> Result<Box<dyn Env>> {
-        Ok(Box::new(PointMass { spec: spec(), body: Body::new(), render: render_mode == Some("rgb_array") }))
+        let task = self.0.clone();
+        Ok(Box::new(PointMassEnv {
+            spec: task.spec(),
+            task,
+            body: Body::new(),
+            render: render_mode == Some("rgb_array"),
+        }))
     }
 }
 
-impl PointMass {
-    fn info(&self) -> Dict {
-        Dict::new().with("distance", Value::f64(self.body.x[0].hypot(self.body.x[1])))
-    }
-}
-
-impl Env for PointMass {
+impl<T: Task> Env for PointMassEnv<T> {
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }
@@ -226,24 +235,33 @@ impl Env for PointMass {
     fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
         // Parse every option before touching state: a bad option changes nothing.
         let initial = Body::initial_state_option(options)?;
-        let condition = Body::index_option(options, "condition", CONDITIONS.len())?;
+        let condition = Body::index_option(options, "condition", self.task.conditions().len())?;
         self.body.reseed(seed);
         self.body.x = match (initial, condition) {
             (Some(x), _) => x,
-            (None, Some(c)) => [CONDITIONS[c][0], CONDITIONS[c][1], 0.0, 0.0],
+            (None, Some(c)) => {
+                let p = self.task.conditions()[c];
+                [p[0], p[1], 0.0, 0.0]
+            }
             (None, None) => {
-                let rng = &mut self.body.rng;
-                [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), 0.0, 0.0]
+                let p = self.task.sample_start(&mut self.body.rng);
+                [p[0], p[1], 0.0, 0.0]
             }
         };
-        Ok((self.body.observation(), self.info()))
+        Ok((self.body.observation(), self.task.info(&self.body.x)))
     }
 
     fn step(&mut self, action: &Value) -> Result<Step> {
         let u = Body::read_action(action)?;
-        let c = cost(&self.body.x, &u);
+        let c = self.task.cost(&self.body.x, &u);
         self.body.x = integrate(&self.body.x, &u);
-        Ok(Step { observation: self.body.observation(), reward: -c, terminated: false, truncated: false, info: self.info() })
+        Ok(Step {
+            observation: self.body.observation(),
+            reward: -c,
+            terminated: false,
+            truncated: false,
+            info: self.task.info(&self.body.x),
+        })
     }
 
     fn render(&mut self) -> Result<Tensor> {
@@ -251,7 +269,7 @@ impl Env for PointMass {
             return Err(Error::FailedPrecondition("render needs render_mode=\"rgb_array\" at make time".into()));
         }
         let mut c = Canvas::new(128, 128, [-1.5, 1.5]);
-        c.disk([0.0, 0.0], 0.06, [40, 160, 60]);
+        self.task.draw(&mut c);
         c.disk([self.body.x[0], self.body.x[1]], 0.05, [30, 80, 200]);
         Ok(c.into_tensor())
     }
@@ -267,6 +285,49 @@ impl Env for PointMass {
     }
 }
 
+/// The `PointMass-v0` task: reach the origin, quadratic cost.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PointMassTask;
+
+impl Task for PointMassTask {
+    fn spec(&self) -> EnvSpec {
+        base_spec(
+            "PointMass-v0",
+            serde_json::json!({
+                "state_layout": ["px", "py", "vx", "vy"],
+                "integrator": "exact zero-order-hold double integrator: p' = p + dt v + dt^2/2 a, v' = v + dt a",
+                "cost": {
+                    "type": "quadratic",
+                    "target": [0.0, 0.0, 0.0, 0.0],
+                    "state_weights": [1.0, 1.0, 0.0, 0.0],
+                    "action_weight": ACTION_WEIGHT,
+                    "reward": "-cost",
+                },
+                "conditions": CONDITIONS,
+                "metric": "distance",
+            }),
+        )
+    }
+    fn cost(&self, x: &[f64; 4], u: &[f64; 2]) -> f64 {
+        cost(x, u)
+    }
+    fn conditions(&self) -> &[[f64; 2]] {
+        &CONDITIONS
+    }
+    fn sample_start(&self, rng: &mut ChaCha8Rng) -> [f64; 2] {
+        [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)]
+    }
+    fn info(&self, x: &[f64; 4]) -> Dict {
+        Dict::new().with("distance", Value::f64(x[0].hypot(x[1])))
+    }
+    fn draw(&self, canvas: &mut Canvas) {
+        canvas.disk([0.0, 0.0], 0.06, [40, 160, 60]);
+    }
+}
+
+/// `PointMass-v0`.
+pub type PointMass = PointMassEnv<PointMassTask>;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -278,7 +339,8 @@ mod tests {
         let u = [2.0, -3.0];
         let y = integrate(&x, &u);
         for i in 0..4 {
-            let lin: f64 = (0..4).map(|j| a[i * 4 + j] * x[j]).sum::<f64>() + (0..2).map(|j| b[i * 2 + j] * u[j]).sum::<f64>();
+            let lin: f64 =
+                (0..4).map(|j| a[i * 4 + j] * x[j]).sum::<f64>() + (0..2).map(|j| b[i * 2 + j] * u[j]).sum::<f64>();
             assert!((lin - y[i]).abs() < 1e-14);
         }
     }
