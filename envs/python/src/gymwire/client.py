@@ -1,0 +1,310 @@
+"""Clients: :class:`RemoteEnv`, a ``gymnasium.Env`` whose physics runs in a gymwire server, and
+:class:`RemoteVectorEnv`, a ``gymnasium.vector.VectorEnv`` over the batched protocol.
+
+Both talk over one bidirectional session stream. Seeding follows Gymnasium: ``reset(seed=s)``
+seeds the local ``np_random`` (as ``check_env`` requires) and the remote env alike.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import grpc
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from gymwire import codec
+from gymwire.errors import GymwireError, InvalidArgument, Unavailable, from_status
+from gymwire.v1 import env_pb2, rollout_pb2, service_pb2, service_pb2_grpc
+
+_OVER_THE_WIRE_RENDER_MODES = ("rgb_array", "depth_array")
+
+
+def _authority(address: str) -> str:
+    if address.startswith("grpc://"):
+        return address[len("grpc://") :].rstrip("/")
+    if "://" in address:
+        raise InvalidArgument(f"address {address!r}: expected grpc://HOST:PORT or HOST:PORT")
+    return address
+
+
+class _Stream:
+    """One session stream: requests go in through a queue, replies come back in order."""
+
+    def __init__(self, address: str, max_message_bytes: int = 64 << 20) -> None:
+        self.address = address
+        self.channel = grpc.insecure_channel(
+            _authority(address),
+            options=[
+                ("grpc.max_receive_message_length", max_message_bytes),
+                ("grpc.max_send_message_length", max_message_bytes),
+                ("grpc.keepalive_time_ms", 30_000),
+            ],
+        )
+        self.stub = service_pb2_grpc.EnvServiceStub(self.channel)
+        self._requests: queue.SimpleQueue[service_pb2.SessionRequest | None] = queue.SimpleQueue()
+        self._replies: Iterator[service_pb2.SessionResponse] = self.stub.Session(iter(self._requests.get, None))
+        self._next_id = 1
+        self._lock = threading.Lock()
+        self.closed = False
+
+    def call(self, **kind: Any) -> Any:
+        """Sends one request and returns the reply's payload; an error reply raises."""
+        with self._lock:
+            if self.closed:
+                raise Unavailable("the session is closed")
+            rid = self._next_id
+            self._next_id += 1
+            self._requests.put(service_pb2.SessionRequest(id=rid, **kind))
+            try:
+                resp = next(self._replies)
+            except StopIteration:
+                self.closed = True
+                raise Unavailable(f"{self.address} closed the session stream") from None
+            except grpc.RpcError as e:
+                self.closed = True
+                raise from_status(e.code(), e.details() or str(e)) from None
+        which = resp.WhichOneof("kind")
+        if which == "error":
+            raise from_status(resp.error.code, resp.error.message)
+        return getattr(resp, which)
+
+    def close(self) -> None:
+        if not self.closed:
+            try:
+                self.call(close=env_pb2.CloseRequest())
+            except GymwireError:
+                pass
+            self.closed = True
+        self._requests.put(None)
+        self.channel.close()
+
+
+class RemoteEnv(gym.Env):
+    """A Gymnasium env served by a gymwire server (``gymwire-serve`` or ``gymwire serve``).
+
+    Args:
+        address: ``grpc://HOST:PORT`` or ``HOST:PORT``.
+        env_id: the env on a multi-env server; empty for its default.
+        render_mode: ``"rgb_array"`` or ``"depth_array"`` if the remote env offers it.
+
+    Attributes:
+        remote_spec: the server's description of the env (id, max_episode_steps, dt, metadata).
+        handshake: the raw handshake reply.
+
+    Raises:
+        gymwire.errors.GymwireError: the server refused (e.g. ``NotFound`` for an unknown env id).
+    """
+
+    # What can cross the wire; each instance narrows it to what its remote env offers.
+    # gymnasium.make checks a render_mode against this class attribute before construction.
+    metadata = {"render_modes": list(_OVER_THE_WIRE_RENDER_MODES)}
+
+    def __init__(self, address: str, env_id: str = "", render_mode: str | None = None) -> None:
+        self._stream = _Stream(address)
+        try:
+            opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=1, render_mode=render_mode or ""))
+        except BaseException:
+            self._stream.close()
+            raise
+        hs = opened.handshake
+        self.handshake = hs
+        spec = hs.spec
+        self.observation_space = codec.space_from_pb(spec.observation_space)
+        self.action_space = codec.space_from_pb(spec.action_space)
+        self.remote_spec = {
+            "id": spec.id,
+            "max_episode_steps": spec.max_episode_steps if spec.HasField("max_episode_steps") else None,
+            "dt": spec.dt,
+            "metadata": json.loads(spec.metadata_json or "{}"),
+            "capabilities": list(hs.capabilities),
+        }
+        self.metadata = {
+            **self.remote_spec["metadata"],
+            "render_modes": [m for m in spec.render_modes if m in _OVER_THE_WIRE_RENDER_MODES],
+            "render_fps": spec.render_fps or None,
+        }
+        self.render_mode = render_mode
+        # A spec of our own: check_env and copies (spec.make) open new sessions to the same env.
+        # The server applies the time limit, so the local spec has none.
+        self.spec = gym.envs.registration.EnvSpec(
+            id="gymwire/Remote-v0",
+            entry_point="gymwire.client:RemoteEnv",
+            kwargs={"address": address, "env_id": spec.id},
+            nondeterministic=spec.nondeterministic,
+            disable_env_checker=True,
+        )
+        self._closed = False
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """``env.reset``: seeds the local RNG and the remote env, returns (obs, info)."""
+        super().reset(seed=seed)
+        req = env_pb2.ResetRequest(index=0, options=codec.dict_to_pb(options or {}))
+        if seed is not None:
+            req.seed = int(seed)
+        r = self._stream.call(reset=req)
+        return codec.from_wire(self.observation_space, r.observation), codec.dict_from_pb(r.info)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """``env.step``: the action is converted to the action space's dtype before sending."""
+        a = codec.to_space_dtype(self.action_space, action)
+        r = self._stream.call(step=env_pb2.StepRequest(index=0, action=codec.value_to_pb(a)))
+        obs = codec.from_wire(self.observation_space, r.observation)
+        return obs, float(r.reward), bool(r.terminated), bool(r.truncated), codec.dict_from_pb(r.info)
+
+    def render(self) -> np.ndarray | None:
+        """The remote frame, or ``None`` without a render mode (as Gymnasium envs do)."""
+        if self.render_mode is None:
+            gym.logger.warn("RemoteEnv.render() called without a render_mode; pass render_mode at construction")
+            return None
+        return codec.tensor_from_pb(self._stream.call(render=env_pb2.RenderRequest(index=0)).frame)
+
+    def get_state(self) -> bytes:
+        """An opaque snapshot of the remote env (MuJoCo envs)."""
+        return self._stream.call(get_state=env_pb2.GetStateRequest(index=0)).state
+
+    def set_state(self, state: bytes) -> None:
+        """Restores a snapshot from :meth:`get_state`."""
+        self._stream.call(set_state=env_pb2.SetStateRequest(index=0, state=state))
+
+    def rollout(
+        self,
+        K: np.ndarray,
+        k: np.ndarray,
+        L: np.ndarray,
+        *,
+        horizon: int | None = None,
+        reset_seed: int | None = None,
+        reset_options: dict[str, Any] | None = None,
+        noise: np.ndarray | None = None,
+        noise_seed: int | None = None,
+    ) -> dict[str, Any]:
+        """Runs ``u_t = K_t x_t + k_t + L_t eps_t`` on the server next to the physics.
+
+        Args:
+            K: gains, [T, dU, dX]. k: biases, [T, dU]. L: lower-triangular Cholesky factors,
+                [T, dU, dU].
+            horizon: steps (default T).
+            reset_seed, reset_options: for the episode's reset.
+            noise: explicit eps, [T, dU]; or ``noise_seed`` to let the server draw it; neither
+                runs the mean.
+
+        Returns:
+            ``states`` [n+1, dX], ``commanded_actions``, ``applied_actions`` and ``noise`` [n, dU],
+            ``rewards`` [n], ``terminated``, ``truncated``, ``reset_info``, ``final_info``.
+        """
+        f = lambda a: codec.tensor_to_pb(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
+        ctrl = rollout_pb2.LinearGaussianController(gain=f(K), bias=f(k), chol=f(L))
+        spec = rollout_pb2.RolloutSpec(reset_options=codec.dict_to_pb(reset_options or {}))
+        if reset_seed is not None:
+            spec.reset_seed = int(reset_seed)
+        if noise is not None:
+            spec.noise_values.CopyFrom(f(noise))
+        elif noise_seed is not None:
+            spec.noise_seed = int(noise_seed)
+        req = rollout_pb2.RolloutRequest(controller=ctrl, rollouts=[spec], horizon=int(horizon or np.shape(k)[0]))
+        t = self._stream.call(rollout=req).trajectories[0]
+        return {
+            "states": codec.tensor_from_pb(t.states),
+            "commanded_actions": codec.tensor_from_pb(t.commanded_actions),
+            "applied_actions": codec.tensor_from_pb(t.applied_actions),
+            "noise": codec.tensor_from_pb(t.noise),
+            "rewards": np.asarray(t.rewards, dtype=np.float64),
+            "terminated": t.terminated,
+            "truncated": t.truncated,
+            "reset_info": codec.dict_from_pb(t.reset_info),
+            "final_info": codec.dict_from_pb(t.final_info),
+        }
+
+    def close(self) -> None:
+        """Closes the remote session (idempotent)."""
+        if not getattr(self, "_closed", True):
+            self._closed = True
+            self._stream.close()
+
+
+_AUTORESET = {
+    AutoresetMode.NEXT_STEP: env_pb2.AUTORESET_MODE_NEXT_STEP,
+    AutoresetMode.SAME_STEP: env_pb2.AUTORESET_MODE_SAME_STEP,
+    AutoresetMode.DISABLED: env_pb2.AUTORESET_MODE_DISABLED,
+}
+
+
+class RemoteVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` instances on a gymwire server, stepped with one message per batch.
+
+    Args:
+        address: ``grpc://HOST:PORT`` or ``HOST:PORT``.
+        num_envs: instances.
+        env_id: the env on a multi-env server; empty for its default.
+        autoreset_mode: Gymnasium's autoreset mode, applied by the server.
+    """
+
+    def __init__(self, address: str, num_envs: int, env_id: str = "",
+                 autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP) -> None:
+        self._stream = _Stream(address)
+        try:
+            opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=num_envs,
+                                                                autoreset_mode=_AUTORESET[autoreset_mode]))
+        except BaseException:
+            self._stream.close()
+            raise
+        spec = opened.handshake.spec
+        self.num_envs = num_envs
+        self.single_observation_space = codec.space_from_pb(spec.observation_space)
+        self.single_action_space = codec.space_from_pb(spec.action_space)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self.metadata = {"autoreset_mode": autoreset_mode, **json.loads(spec.metadata_json or "{}")}
+        self.render_mode = None
+        self._closed = False
+
+    def _infos(self, infos: list[Any]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for i, d in enumerate(infos):
+            info = codec.dict_from_pb(d)
+            if info:
+                out = self._add_info(out, info, i)
+        return out
+
+    def reset(self, *, seed: int | list[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """``VectorEnv.reset``; ``options["reset_mask"]`` resets only the masked instances."""
+        super().reset(seed=seed if isinstance(seed, int) else None)
+        opts = dict(options or {})
+        mask = opts.pop("reset_mask", None)
+        req = env_pb2.ResetBatchRequest(options=codec.dict_to_pb(opts))
+        if isinstance(seed, int):
+            req.seed = seed
+        elif seed is not None:
+            if len(seed) != self.num_envs or any(s is None for s in seed):
+                raise InvalidArgument(f"seed must be an int or a list of {self.num_envs} ints")
+            req.seeds.extend(int(s) for s in seed)
+        if mask is not None:
+            req.reset_mask.extend(bool(m) for m in np.asarray(mask).reshape(-1))
+        r = self._stream.call(reset_batch=req)
+        return codec.from_wire(self.observation_space, r.observations), self._infos(r.infos)
+
+    def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """``VectorEnv.step`` with batched actions."""
+        a = codec.to_space_dtype(self.action_space, actions)
+        r = self._stream.call(step_batch=env_pb2.StepBatchRequest(actions=codec.value_to_pb(a)))
+        return (
+            codec.from_wire(self.observation_space, r.observations),
+            np.asarray(r.rewards, dtype=np.float64),
+            np.asarray(r.terminated, dtype=np.bool_),
+            np.asarray(r.truncated, dtype=np.bool_),
+            self._infos(r.infos),
+        )
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Closes the remote session."""
+        if not self._closed:
+            self._closed = True
+            self._stream.close()
+

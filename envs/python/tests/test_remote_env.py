@@ -1,0 +1,196 @@
+"""RemoteEnv is a real gymnasium.Env: check_env passes with no warning the local env does not
+also give; results are bit-identical to the local env; bad input is refused with the right
+exception and changes nothing."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import gymwire
+from gymwire import errors
+
+sys.path.insert(0, str(Path(__file__).parent))  # for dict_env
+
+from conftest import running  # noqa: E402
+
+ENVS = ["Reacher-v5", "Pusher-v5", "InvertedPendulum-v5", "CartPole-v1", "dict_env:DictObsEnv",
+        "gymwire/Reacher3Link-v0", "gymwire/PegInsertion-v0"]
+
+
+def _make_local(env: str) -> gym.Env:
+    if ":" in env:
+        import importlib
+
+        module, name = env.split(":")
+        return getattr(importlib.import_module(module), name)()
+    return gym.make(env)
+
+
+def _warnings_of(fn) -> set[str]:
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        fn()
+    return {str(x.message) for x in w}
+
+
+@pytest.mark.parametrize("env_id", ENVS)
+def test_check_env_gives_no_warning_the_local_env_does_not(env_id: str) -> None:
+    local = _make_local(env_id)
+    # The local env's "human" render mode needs a display, which a headless machine lacks; the
+    # remote env offers only the modes that cross the wire, so its render checks all run.
+    local_warnings = _warnings_of(lambda: check_env(local.unwrapped, skip_render_check=True))
+    local.close()
+    with running(env_id) as address:
+        remote = gymwire.RemoteEnv(address)
+        remote_warnings = _warnings_of(lambda: check_env(remote))
+        remote.close()
+    assert remote_warnings <= local_warnings, remote_warnings - local_warnings
+
+
+@pytest.mark.parametrize("env_id", ["Reacher-v5", "CartPole-v1", "dict_env:DictObsEnv"])
+def test_remote_equals_local_bit_for_bit(env_id: str) -> None:
+    local = _make_local(env_id)
+    with running(env_id) as address:
+        remote = gymwire.RemoteEnv(address)
+        o1, _ = local.reset(seed=7)
+        o2, _ = remote.reset(seed=7)
+        assert gym.utils.env_checker.data_equivalence(o1, o2, exact=True)
+        local.action_space.seed(3)
+        for _ in range(30):
+            a = local.action_space.sample()
+            r1, r2 = local.step(a), remote.step(a)
+            assert gym.utils.env_checker.data_equivalence(r1[0], r2[0], exact=True)
+            # Same values; RemoteEnv returns Python float and bools whatever the env returned.
+            assert float(r1[1]) == r2[1] and (bool(r1[2]), bool(r1[3])) == r2[2:4]
+            assert type(r2[1]) is float and type(r2[2]) is bool and type(r2[3]) is bool
+            if r1[2] or r1[3]:
+                break
+        remote.close()
+    local.close()
+
+
+def test_dtypes_are_kept_and_actions_converted() -> None:
+    with running("Reacher-v5") as address:
+        env = gymwire.RemoteEnv(address)
+        obs, _ = env.reset(seed=0)
+        assert obs.dtype == np.float64 and env.action_space.dtype == np.float32
+        # A float64 list is converted to the float32 Box before it is sent.
+        obs, *_ = env.step([0.1, -0.1])
+        assert obs.dtype == np.float64
+        env.close()
+
+
+def test_step_before_reset_and_after_the_end_raise_reset_needed() -> None:
+    with running("CartPole-v1") as address:
+        env = gymwire.RemoteEnv(address)
+        with pytest.raises(gym.error.ResetNeeded):
+            env.step(0)
+        env.reset(seed=0)
+        done = False
+        while not done:
+            _, _, term, trunc, _ = env.step(0)
+            done = term or trunc
+        with pytest.raises(errors.ResetNeeded, match="episode of instance 0 has ended"):
+            env.step(0)
+        env.close()
+
+
+def test_unknown_env_id_is_not_found_naming_the_served_id() -> None:
+    with running("CartPole-v1") as address:
+        with pytest.raises(errors.NotFound, match="available: CartPole-v1"):
+            gymwire.RemoteEnv(address, env_id="Nope-v0")
+
+
+def test_bad_actions_are_refused_and_change_nothing() -> None:
+    from gymwire import codec
+    from gymwire.v1 import env_pb2
+
+    with running("Reacher-v5") as address:
+        env = gymwire.RemoteEnv(address)
+        clean = gymwire.RemoteEnv(address)
+        env.reset(seed=4)
+        clean.reset(seed=4)
+        bad = [
+            np.zeros(2, np.float64),  # float64 into a float32 Box
+            np.zeros(3, np.float32),  # wrong shape
+            np.array([np.nan, 0], np.float32),
+            np.array([5.0, 0], np.float32),  # out of bounds under the reject policy
+        ]
+        for a in bad:
+            with pytest.raises(errors.InvalidArgument):
+                env._stream.call(step=env_pb2.StepRequest(index=0, action=codec.value_to_pb(a)))
+        a = np.array([0.3, -0.2], np.float32)
+        assert gym.utils.env_checker.data_equivalence(env.step(a)[:4], clean.step(a)[:4], exact=True)
+        env.close()
+        clean.close()
+
+
+def test_clip_policy_clips_and_flags() -> None:
+    with running("Reacher-v5", action_bounds="clip") as address:
+        env = gymwire.RemoteEnv(address)
+        env.reset(seed=1)
+        *_, info = env.step(np.array([5.0, 0.0], np.float32))
+        assert info["gymwire.clipped"]
+        env.close()
+
+
+def test_server_side_rollout_equals_hand_stepping() -> None:
+    with running("Reacher-v5") as address:
+        env = gymwire.RemoteEnv(address)
+        T, du, dx = 50, 2, 10
+        rng = np.random.default_rng(0)
+        K = rng.normal(scale=0.05, size=(T, du, dx))
+        k = np.zeros((T, du))
+        L = np.tile(np.eye(du) * 0.5, (T, 1, 1))
+        r = env.rollout(K, k, L, reset_seed=11, noise_seed=5)
+        again = env.rollout(K, k, L, reset_seed=11, noise_seed=5)
+        assert np.array_equal(r["states"], again["states"]), "deterministic given the seeds"
+        u = np.einsum("tij,tj->ti", K, r["states"][:-1]) + k + np.einsum("tij,tj->ti", L, r["noise"])
+        np.testing.assert_allclose(r["commanded_actions"], u, rtol=1e-12, atol=1e-12)
+        assert np.array_equal(r["applied_actions"], np.clip(u, -1, 1).astype(np.float32).astype(np.float64))
+        obs, _ = env.reset(seed=11)
+        assert np.array_equal(obs, r["states"][0])
+        for t, a in enumerate(r["applied_actions"]):
+            obs, rew, *_ = env.step(a.astype(np.float32))
+            assert np.array_equal(obs, r["states"][t + 1]) and rew == r["rewards"][t]
+        env.close()
+
+
+def test_snapshots_restore_exactly() -> None:
+    with running("Reacher-v5") as address:
+        env = gymwire.RemoteEnv(address)
+        env.reset(seed=2)
+        env.step(np.array([0.1, 0.1], np.float32))
+        snap = env.get_state()
+        a = np.array([0.5, -0.5], np.float32)
+        first = env.step(a)
+        env.set_state(snap)
+        assert gym.utils.env_checker.data_equivalence(first[:4], env.step(a)[:4], exact=True)
+        with pytest.raises(errors.InvalidArgument, match="malformed"):
+            env.set_state(snap[:-8])
+        env.close()
+
+
+def test_render_over_the_wire() -> None:
+    with running("Reacher-v5") as address:
+        env = gymwire.RemoteEnv(address, render_mode="rgb_array")
+        env.reset(seed=0)
+        frame = env.render()
+        assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+        assert env.metadata["render_modes"] == ["rgb_array", "depth_array"]
+        env.close()
+
+
+def test_make_through_the_registry() -> None:
+    with running("CartPole-v1") as address:
+        env = gym.make("gymwire/Remote-v0", address=address)
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        env.close()
