@@ -1,5 +1,15 @@
 #!/usr/bin/env bash
-# Every test of the project, from a fresh clone. Called by .ci/run and by the README.
+# Every test of the project, from a fresh clone: creates .venv (Python >= 3.10), installs the
+# Python package with its pinned test dependencies from PyPI, runs pytest, then the Rust tests
+# (which include the cross-language ones driving the Python server). Called by .ci/run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+python=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$python" -m venv .venv
+fi
+.venv/bin/python -m pip install --quiet --disable-pip-version-check -e "envs/python[test]"
+# MuJoCo renders headless through EGL.
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+(cd envs/python && ../../.venv/bin/python -m pytest -q)
 cargo test --workspace --locked
