@@ -20,12 +20,12 @@ use gymwire_proto::{Dict, Env, Space, Value};
 pub(crate) struct BenchArgs {
     /// grpc://HOST:PORT, or local:ENV_ID for an in-process server.
     address: String,
-    /// Timed per-step round trips per measurement.
-    #[arg(long, default_value_t = 3000)]
-    steps: usize,
-    /// Timed rollouts.
-    #[arg(long, default_value_t = 200)]
-    rollouts: usize,
+    /// Timed per-step round trips per measurement (at least 10: the first tenth is warm-up).
+    #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u32).range(10..))]
+    steps: u32,
+    /// Timed rollouts (at least 10).
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u32).range(10..))]
+    rollouts: u32,
     /// Batch sizes for batched stepping.
     #[arg(long, value_delimiter = ',', default_value = "1,8,64")]
     batch: Vec<u32>,
@@ -108,7 +108,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     let local = gymwire_envs::registry().make(&spec.id, None).ok();
     let inproc_mean = match local {
         Some(mut env) => {
-            let d = time_local(env.as_mut(), &action, args.steps * 10)?;
+            let d = time_local(env.as_mut(), &action, args.steps as usize * 10)?;
             let s = stats(format!("in-process step ({})", spec.id), d);
             let m = s.mean;
             rows.push(s);
@@ -134,7 +134,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
         })),
     }
     .encoded_len();
-    let raw = raw_tcp(req_len, resp_len, args.steps).await?;
+    let raw = raw_tcp(req_len, resp_len, args.steps as usize).await?;
     let raw_p50 = {
         let s = stats(format!("raw TCP ping-pong ({req_len} B → {resp_len} B)"), raw);
         let p = s.p50;
@@ -143,7 +143,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     };
 
     // Session stream, one step per round trip.
-    let mut d = Vec::with_capacity(args.steps);
+    let mut d = Vec::with_capacity(args.steps as usize);
     for _ in 0..args.steps {
         let t0 = Instant::now();
         let st = s.step(0, &action).await?;
@@ -159,7 +159,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     // Unary calls on a server-held session.
     let mut u = client.open_unary(&OpenOptions::env(spec.id.clone())).await?;
     u.reset(0, Some(0), &Dict::new()).await?;
-    let mut d = Vec::with_capacity(args.steps);
+    let mut d = Vec::with_capacity(args.steps as usize);
     for _ in 0..args.steps {
         let t0 = Instant::now();
         let st = u.step(0, &action).await?;
@@ -180,7 +180,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
         b.reset_batch(Some(0), vec![], &Dict::new(), vec![]).await?;
         let acts: Vec<&Value> = (0..n).map(|_| &action).collect();
         let batched = spec.action_space.concatenate(&acts)?;
-        let iters = (args.steps / (n as usize).max(1)).max(200);
+        let iters = (args.steps as usize / (n as usize).max(1)).max(200);
         let mut d = Vec::with_capacity(iters);
         for _ in 0..iters {
             let t0 = Instant::now();
@@ -197,7 +197,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     if let Space::Box(bx) = &spec.action_space {
         let (dx, du) = (spec.observation_space.flatdim(), bx.numel());
         let ctrl = LinearGaussianController::constant(horizon, dx, &vec![0.0; du], 0.01)?;
-        let mut d = Vec::with_capacity(args.rollouts);
+        let mut d = Vec::with_capacity(args.rollouts as usize);
         for k in 0..args.rollouts {
             let spec_k =
                 RolloutSpec { reset_seed: Some(k as u64), reset_options: Dict::new(), noise: Noise::Seed(k as u64) };

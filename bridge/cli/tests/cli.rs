@@ -114,6 +114,9 @@ fn bad_inputs_are_clear_errors() {
     let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
     assert!(!out.status.success());
     assert!(text(&out).contains("expected grpc://HOST:PORT or local:ENV_ID"), "{}", text(&out));
+    let out = run(&["bench", "local:PointMass-v0", "--rollouts", "0"], Duration::from_secs(30));
+    assert!(!out.status.success());
+    assert!(text(&out).contains("--rollouts"), "{}", text(&out));
     let out = run(&["envs"], Duration::from_secs(30));
     assert_eq!(String::from_utf8_lossy(&out.stdout), "PointMass-v0\nNav2D-v0\n");
 }

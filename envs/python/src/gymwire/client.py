@@ -55,12 +55,16 @@ class _Stream:
 
     def call(self, **kind: Any) -> Any:
         """Sends one request and returns the reply's payload; an error reply raises."""
+        return self.send(service_pb2.SessionRequest(**kind))
+
+    def send(self, req: service_pb2.SessionRequest) -> Any:
+        """Sends a prepared request (its id is set here) and returns the reply's payload."""
         with self._lock:
             if self.closed:
                 raise Unavailable("the session is closed")
-            rid = self._next_id
+            req.id = self._next_id
             self._next_id += 1
-            self._requests.put(service_pb2.SessionRequest(id=rid, **kind))
+            self._requests.put(req)
             try:
                 resp = next(self._replies)
             except StopIteration:
@@ -152,8 +156,10 @@ class RemoteEnv(gym.Env):
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """``env.step``: the action is converted to the action space's dtype before sending."""
-        a = codec.to_space_dtype(self.action_space, action)
-        r = self._stream.call(step=env_pb2.StepRequest(index=0, action=codec.value_to_pb(a)))
+        req = service_pb2.SessionRequest()
+        # Filled in place: a submessage passed to a constructor is copied.
+        codec.fill_value(req.step.action, codec.to_space_dtype(self.action_space, action))
+        r = self._stream.send(req)
         obs = codec.from_wire(self.observation_space, r.observation)
         return obs, float(r.reward), bool(r.terminated), bool(r.truncated), codec.dict_from_pb(r.info)
 

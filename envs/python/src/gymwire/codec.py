@@ -11,6 +11,8 @@ become NumPy scalars).
 
 from __future__ import annotations
 
+import math
+import struct
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -34,7 +36,12 @@ _PB_TO_NUMPY: dict[int, np.dtype] = {
     tensor_pb2.DTYPE_FLOAT32: np.dtype("<f4"),
     tensor_pb2.DTYPE_FLOAT64: np.dtype("<f8"),
 }
-_NUMPY_TO_PB: dict[str, int] = {dt.str.lstrip("<|=>"): pb for pb, dt in _PB_TO_NUMPY.items()}
+# Keyed by dtype object: a dict lookup is the whole cost on the hot path (native-order dtypes
+# compare and hash equal to their little-endian spelling on this little-endian wire).
+_NUMPY_TO_PB: dict[np.dtype, int] = {dt: pb for pb, dt in _PB_TO_NUMPY.items()}
+_F64 = tensor_pb2.DTYPE_FLOAT64
+_I64 = tensor_pb2.DTYPE_INT64
+_BOOL = tensor_pb2.DTYPE_BOOL
 
 
 def dtype_to_pb(dtype: np.dtype | type) -> int:
@@ -43,11 +50,13 @@ def dtype_to_pb(dtype: np.dtype | type) -> int:
     Raises:
         InvalidArgument: the dtype has no wire equivalent (e.g. complex, object).
     """
-    dt = np.dtype(dtype)
-    key = dt.str.lstrip("<|=>")
-    if key not in _NUMPY_TO_PB:
-        raise InvalidArgument(f"dtype {dt} cannot travel on the wire; expected bool, (u)int8..64 or float16/32/64")
-    return _NUMPY_TO_PB[key]
+    pb = _NUMPY_TO_PB.get(dtype) if isinstance(dtype, np.dtype) else None
+    if pb is None:
+        dt = np.dtype(dtype).newbyteorder("<")
+        pb = _NUMPY_TO_PB.get(dt)
+        if pb is None:
+            raise InvalidArgument(f"dtype {dt} cannot travel on the wire; expected bool, (u)int8..64 or float16/32/64")
+    return pb
 
 
 def dtype_from_pb(n: int) -> np.dtype:
@@ -66,11 +75,12 @@ def dtype_from_pb(n: int) -> np.dtype:
 
 def tensor_to_pb(a: np.ndarray | np.generic) -> tensor_pb2.Tensor:
     """Encodes an array (one memcpy into the message)."""
-    arr = np.asarray(a)
+    arr = a if isinstance(a, np.ndarray) else np.asarray(a)
     pb = dtype_to_pb(arr.dtype)
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
-    return tensor_pb2.Tensor(dtype=pb, shape=arr.shape, data=np.ascontiguousarray(arr).tobytes())
+    # tobytes() writes C order whatever the array's layout.
+    return tensor_pb2.Tensor(dtype=pb, shape=arr.shape, data=arr.tobytes())
 
 
 def tensor_from_pb(t: tensor_pb2.Tensor) -> np.ndarray:
@@ -80,14 +90,14 @@ def tensor_from_pb(t: tensor_pb2.Tensor) -> np.ndarray:
         InvalidArgument: unknown dtype or a byte count that does not match the shape.
     """
     dt = dtype_from_pb(t.dtype)
-    shape = tuple(int(d) for d in t.shape)
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    shape = tuple(t.shape)
+    n = math.prod(shape)
     if len(t.data) != n * dt.itemsize:
         raise InvalidArgument(
             f"tensor of dtype {dt} and shape {shape} needs {n * dt.itemsize} bytes, got {len(t.data)}"
         )
     arr = np.frombuffer(t.data, dtype=dt).reshape(shape).copy()
-    if dt == np.bool_ and n and np.frombuffer(t.data, dtype=np.uint8).max() > 1:
+    if t.dtype == _BOOL and n and max(t.data) > 1:
         raise InvalidArgument("bool tensor has bytes other than 0 and 1")
     return arr
 
@@ -99,28 +109,64 @@ def value_to_pb(x: Any) -> tensor_pb2.Value:
     tensors; str becomes text; mappings become dicts (``None`` entries are dropped: the schema
     has no null); lists and tuples become tuples. Anything else travels as its ``repr`` text.
     """
-    if isinstance(x, (np.ndarray, np.generic)):
-        return tensor_pb2.Value(tensor=tensor_to_pb(x))
-    if isinstance(x, bool):
-        return tensor_pb2.Value(tensor=tensor_to_pb(np.bool_(x)))
-    if isinstance(x, int):
-        return tensor_pb2.Value(tensor=tensor_to_pb(np.int64(x)))
-    if isinstance(x, float):
-        return tensor_pb2.Value(tensor=tensor_to_pb(np.float64(x)))
-    if isinstance(x, str):
-        return tensor_pb2.Value(text=x)
-    if isinstance(x, Mapping):
-        return tensor_pb2.Value(dict=dict_to_pb(x))
-    if isinstance(x, (list, tuple)):
-        return tensor_pb2.Value(tuple=tensor_pb2.TupleValue(items=[value_to_pb(v) for v in x]))
-    return tensor_pb2.Value(text=repr(x))
+    out = tensor_pb2.Value()
+    fill_value(out, x)
+    return out
+
+
+def fill_value(out: tensor_pb2.Value, x: Any) -> None:
+    """:func:`value_to_pb` into an existing message (nested messages are filled in place:
+    protobuf copies a submessage passed to a constructor, which costs more than the encoding)."""
+    # Python and NumPy scalars (most info entries) are packed directly: no array round trip.
+    if isinstance(x, (float, np.float64)):
+        t = out.tensor
+        t.dtype, t.data = _F64, struct.pack("<d", x)
+    elif isinstance(x, np.ndarray):
+        t = out.tensor
+        arr = x if x.dtype.byteorder != ">" else x.astype(x.dtype.newbyteorder("<"))
+        t.dtype = dtype_to_pb(arr.dtype)
+        t.shape.extend(arr.shape)
+        t.data = arr.tobytes()  # C order whatever the layout
+    elif isinstance(x, np.generic):
+        t = out.tensor
+        t.dtype, t.data = dtype_to_pb(x.dtype), x.tobytes()
+    elif isinstance(x, bool):
+        t = out.tensor
+        t.dtype, t.data = _BOOL, b"\x01" if x else b"\x00"
+    elif isinstance(x, int):
+        t = out.tensor
+        t.dtype, t.data = _I64, struct.pack("<q", x)
+    elif isinstance(x, str):
+        out.text = x
+    elif isinstance(x, Mapping):
+        fill_dict(out.dict, x)
+    elif isinstance(x, (list, tuple)):
+        items = out.tuple.items
+        for v in x:
+            fill_value(items.add(), v)
+        if not x:
+            out.tuple.SetInParent()
+    else:
+        out.text = repr(x)
 
 
 def dict_to_pb(d: Mapping[str, Any]) -> tensor_pb2.Dict:
     """Encodes a mapping with string keys, in order, dropping ``None`` values."""
-    return tensor_pb2.Dict(
-        items=[tensor_pb2.DictItem(key=str(k), value=value_to_pb(v)) for k, v in d.items() if v is not None]
-    )
+    out = tensor_pb2.Dict()
+    fill_dict(out, d)
+    return out
+
+
+def fill_dict(out: tensor_pb2.Dict, d: Mapping[str, Any]) -> None:
+    """:func:`dict_to_pb` into an existing message."""
+    items = out.items
+    for k, v in d.items():
+        if v is not None:
+            item = items.add()
+            item.key = str(k)
+            fill_value(item.value, v)
+    if not d:
+        out.SetInParent()
 
 
 def value_from_pb(v: tensor_pb2.Value) -> Any:
@@ -295,6 +341,10 @@ def check_exact(space: spaces.Space, x: Any) -> None:
     """
     if isinstance(space, spaces.Box):
         _check_array(x, space.dtype, space.shape)
+        # One comparison answers the common case: NaN fails it, and so does ±Inf unless the
+        # bound is infinite, which only a finite-bounds Box can rule out.
+        if (x >= space.low).all() and (x <= space.high).all() and (_bounded(space) or np.isfinite(x).all()):
+            return
         if np.issubdtype(space.dtype, np.floating) and not np.all(np.isfinite(x)):
             i = int(np.flatnonzero(~np.isfinite(x))[0])
             raise InvalidArgument(f"element {i} is {x.reshape(-1)[i]}; expected a finite number")
@@ -347,6 +397,18 @@ def check_exact(space: spaces.Space, x: Any) -> None:
             raise InvalidArgument(f"{x!r} is not in {space}")
         return
     raise InvalidArgument(f"{space} is not supported on the wire")
+
+
+_BOUNDED: dict[int, tuple[spaces.Box, bool]] = {}
+
+
+def _bounded(space: spaces.Box) -> bool:
+    # Box.is_bounded() costs more than the whole check; a space's bounds never change. The
+    # space is kept in the entry so its id cannot be reused while cached.
+    hit = _BOUNDED.get(id(space))
+    if hit is None or hit[0] is not space:
+        hit = _BOUNDED[id(space)] = (space, bool(space.is_bounded()))
+    return hit[1]
 
 
 def _check_array(x: Any, dtype: np.dtype, shape: Sequence[int]) -> None:

@@ -93,7 +93,11 @@ class Session:
         if kind == "open":
             raise FailedPrecondition("the session is already open")
         handler = getattr(self, f"_{kind}")
-        return service_pb2.SessionResponse(id=req.id, **{kind: handler(getattr(req, kind))})
+        resp = service_pb2.SessionResponse(id=req.id)
+        # CopyFrom into the oneof field rather than a constructor keyword: same copy, but it
+        # keeps the response's construction in one place for every kind.
+        getattr(resp, kind).CopyFrom(handler(getattr(req, kind)))
+        return resp
 
     def close(self) -> None:
         """Closes every instance (idempotent)."""
@@ -150,13 +154,10 @@ class Session:
         inst.last_obs = obs
         if clipped:
             info = {**info, "gymwire.clipped": True}
-        return env_pb2.StepResponse(
-            observation=codec.value_to_pb(obs),
-            reward=float(reward),
-            terminated=bool(terminated),
-            truncated=bool(truncated),
-            info=codec.dict_to_pb(info),
-        )
+        out = env_pb2.StepResponse(reward=float(reward), terminated=bool(terminated), truncated=bool(truncated))
+        codec.fill_value(out.observation, obs)
+        codec.fill_dict(out.info, info)
+        return out
 
     def _render(self, r: env_pb2.RenderRequest) -> env_pb2.RenderResponse:
         inst = self._instance(r.index)
