@@ -483,15 +483,17 @@ def supports_state(env: gym.Env) -> bool:
 
 
 def mujoco_snapshot(inst: Instance) -> bytes:
-    """The full state of a MuJoCo env: qpos, qvel, act, time, body positions (tasks move bodies
+    """The full state of a MuJoCo env: qpos, qvel, act, the solver warm start, time, body positions (tasks move bodies
     such as a hole between episodes), the env's RNG, the TimeLimit's step count and the episode
     flag. Layout: ``GWS1``, a u32 header length, a JSON header, raw float64 arrays."""
     env = inst.env
     if not supports_state(env):
         raise Unimplemented(f"get_state needs a MuJoCo env; {type(env.unwrapped).__name__} is not one")
     u = env.unwrapped
-    arrays = {"qpos": u.data.qpos, "qvel": u.data.qvel, "act": u.data.act, "time": np.array([u.data.time]),
-              "body_pos": u.model.body_pos.reshape(-1)}
+    # qacc_warmstart seeds MuJoCo's constraint solver: without it a restored state in contact
+    # replays only to round-off, not bit for bit.
+    arrays = {"qpos": u.data.qpos, "qvel": u.data.qvel, "act": u.data.act, "qacc_warmstart": u.data.qacc_warmstart,
+              "time": np.array([u.data.time]), "body_pos": u.model.body_pos.reshape(-1)}
     tl = _time_limit(env)
     header = {
         "arrays": [[k, int(v.size)] for k, v in arrays.items()],
@@ -520,8 +522,8 @@ def restore_mujoco_snapshot(inst: Instance, state: bytes) -> None:
     except (ValueError, KeyError, TypeError):
         raise InvalidArgument(bad.format("header")) from None
     u = env.unwrapped
-    want = {"qpos": u.data.qpos.size, "qvel": u.data.qvel.size, "act": u.data.act.size, "time": 1,
-            "body_pos": u.model.body_pos.size}
+    want = {"qpos": u.data.qpos.size, "qvel": u.data.qvel.size, "act": u.data.act.size,
+            "qacc_warmstart": u.data.qacc_warmstart.size, "time": 1, "body_pos": u.model.body_pos.size}
     if dict(names) != want or len(names) != len(want):
         raise InvalidArgument(bad.format(f"arrays {names}, this env needs {sorted(want.items())}"))
     body = state[8 + hlen :]
@@ -545,6 +547,8 @@ def restore_mujoco_snapshot(inst: Instance, state: bytes) -> None:
     import mujoco  # only MuJoCo envs get here
 
     mujoco.mj_forward(u.model, u.data)
+    # After mj_forward, which overwrites the warm start with its own solution.
+    u.data.qacc_warmstart[:] = vals["qacc_warmstart"]
     u.np_random = rng
     tl = _time_limit(env)
     if tl is not None and header.get("elapsed_steps") is not None:
