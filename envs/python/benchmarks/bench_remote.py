@@ -93,6 +93,23 @@ def bench_env(env_id: str, steps: int, rollouts: int) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     local = gym.make(env_id)
     rows["in-process step"] = stats(time_steps(local, steps * 4))
+    # The throughput baseline for T = 100 rollouts: whole in-process episodes, reset included,
+    # the same work a rollout does next to the physics.
+    local.action_space.seed(0)
+    acts = [local.action_space.sample() for _ in range(100)]
+    d, n_steps = [], 0
+    for e in range(max(rollouts // 2, 10)):
+        t0 = time.perf_counter()
+        local.reset(seed=e)
+        for i, a in enumerate(acts):
+            _, _, term, trunc, _ = local.step(a)
+            if term or trunc:
+                break
+        d.append(time.perf_counter() - t0)
+        n_steps = i + 1  # episodes are as long as the time limit allows, at most 100
+    ep = stats(d)
+    ep["steps_per_s"] = n_steps / (ep["p50"] * 1e-6)
+    rows[f"in-process episode, reset + {n_steps} steps"] = ep
     box = local.action_space
     dx, du = gym.spaces.flatdim(local.observation_space), int(np.prod(box.shape))
     low, high = box.low.reshape(-1).astype(float), box.high.reshape(-1).astype(float)
@@ -115,10 +132,11 @@ def bench_env(env_id: str, steps: int, rollouts: int) -> dict[str, Any]:
             d = []
             for _ in range(max(rollouts // k, 10)):
                 t0 = time.perf_counter()
-                stream.call(rollout=req)
+                reply = stream.call(rollout=req)
                 d.append(time.perf_counter() - t0)
             s = stats(d)
-            s["steps_per_s"] = 100 * k / (s["p50"] * 1e-6)
+            # Steps actually run (an env's time limit may end rollouts before T).
+            s["steps_per_s"] = sum(t.length for t in reply.trajectories) / (s["p50"] * 1e-6)
             rows[f"server-side rollouts, T = 100, {k} per request on {n} instance(s)"] = s
             if n > 1:
                 stream.close()
@@ -166,19 +184,22 @@ def main() -> int:
         rows = bench_env(env_id, a.steps, a.rollouts)
         results[env_id] = rows
         inproc = rows["in-process step"]
+        episode = next(v for k, v in rows.items() if k.startswith("in-process episode"))
         print(f"\n### {env_id}\n\n| measurement | p50 µs | p99 µs | mean µs | vs in-process |\n|---|---:|---:|---:|---:|")
         for name, s in rows.items():
             if "error" in s:
                 print(f"| {name} | failed: {s['error']} | | | |")
                 continue
-            extra = f"{s['steps_per_s'] / (1e6 / inproc['mean']):.2f}× throughput" if "steps_per_s" in s else f"{s['p50'] / inproc['p50']:.1f}× p50"
+            extra = (f"{s['steps_per_s'] / episode['steps_per_s']:.2f}× throughput" if "steps_per_s" in s
+                     else f"{s['p50'] / inproc['p50']:.1f}× p50")
             print(f"| {name} | {s['p50']:.1f} | {s['p99']:.1f} | {s['mean']:.1f} | {extra} |")
         rl = rows.get("RLMesh RemoteEnv step (peer)", {})
         gw = rows["gymwire RemoteEnv step (Python client)"]
         if "p50" in rl:
             print(f"\nRemoteEnv step p50 is {rl['p50'] / gw['p50']:.1f}× faster than RLMesh's (target ≥ 3×)")
         one = rows["server-side rollouts, T = 100, 1 per request on 1 instance(s)"]
-        print(f"server-side rollout throughput = {one['steps_per_s'] / (1e6 / inproc['mean']):.2f}× in-process stepping (target ≥ 0.9×)")
+        print(f"server-side rollout throughput = {one['steps_per_s'] / episode['steps_per_s']:.2f}× in-process episodes "
+              f"(target ≥ 0.9×); {one['steps_per_s'] / (1e6 / inproc['mean']):.2f}× bare env.step")
     print(f"\nmachine: {machine}")
     if a.json:
         a.json.write_text(json.dumps({"machine": machine, "results": results}, indent=2))

@@ -423,22 +423,30 @@ def rollout(
     Box and cast to its dtype; stops early when the episode ends."""
     dx, du = c.K.shape[2], c.K.shape[1]
     states = np.empty((horizon + 1, dx))
-    commanded = np.empty((horizon, du))
-    applied = np.empty((horizon, du))
     rewards: list[float] = []
-    obs, reset_info = _env_call(env.reset, seed=seed, options=options or None)
-    states[0] = spaces.flatten(obs_space, obs)
+    # The open-loop part k_t + L_t eps_t does not depend on the state: computed for all t at once,
+    # the loop is left with one matrix-vector product per step. Its sums are in a different
+    # order than K x + k + L eps evaluated at once, which is why clients compare commanded
+    # actions with a tolerance.
+    commanded = c.k[:horizon] + np.einsum("tij,tj->ti", c.L[:horizon], eps)
+    applied = np.empty((horizon, du))
     low, high = box.low.reshape(-1).astype(np.float64), box.high.reshape(-1).astype(np.float64)
+    # A flat Box observation is copied straight into the state row; anything else is flattened.
+    flat_box = isinstance(obs_space, spaces.Box) and obs_space.shape == (dx,)
+    shape, dtype = box.shape, box.dtype
+    obs, reset_info = _env_call(env.reset, seed=seed, options=options or None)
+    states[0] = obs if flat_box else spaces.flatten(obs_space, obs)
     terminated = truncated = False
     info: dict[str, Any] = {}
     n = 0
     for t in range(horizon):
-        u = c.K[t] @ states[t] + c.k[t] + c.L[t] @ eps[t]
-        commanded[t] = u
-        a = np.clip(u, low, high).astype(box.dtype).reshape(box.shape)
+        u = commanded[t]
+        u += c.K[t] @ states[t]
+        # A fresh array each step: an env may keep the action it was given.
+        a = np.minimum(np.maximum(u, low), high).astype(dtype).reshape(shape)
         applied[t] = a.reshape(-1)
         obs, reward, terminated, truncated, info = _env_call(env.step, a)
-        states[t + 1] = spaces.flatten(obs_space, obs)
+        states[t + 1] = obs if flat_box else spaces.flatten(obs_space, obs)
         rewards.append(float(reward))
         n = t + 1
         if terminated or truncated:
