@@ -84,3 +84,11 @@ def test_bad_arguments_are_clear_errors(args: list[str], message: str) -> None:
     assert r.returncode != 0
     assert message in r.stderr, r.stderr
     assert time.monotonic() - t0 < 60
+
+
+def test_kwargs_the_env_rejects_are_a_clear_error() -> None:
+    exe = Path(sys.executable).with_name("gymwire-serve")
+    r = subprocess.run([str(exe), "CartPole-v1", "--kwargs", '{"no_such_arg": 1}', "--listen", "127.0.0.1:0"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+    assert "making CartPole-v1 with {'no_such_arg': 1} failed" in r.stderr, r.stderr

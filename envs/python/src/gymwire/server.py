@@ -27,7 +27,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import gymwire
 from gymwire import codec
-from gymwire.errors import FailedPrecondition, GymwireError, InvalidArgument, NotFound, ResourceExhausted
+from gymwire.errors import EnvFailure, FailedPrecondition, GymwireError, InvalidArgument, NotFound, ResourceExhausted
 from gymwire.session import PROTOCOL_VERSION, ServerOptions, Session, supports_state
 from gymwire.v1 import env_pb2, service_pb2, service_pb2_grpc
 
@@ -85,7 +85,13 @@ class EnvSource:
         # Only an explicit mode is passed: gymnasium.make forwards even None to the
         # constructor, and envs without rendering often take no render_mode argument.
         extra = {} if render_mode is None else {"render_mode": render_mode}
-        return gym.make(self.target, **extra, **self.kwargs)
+        try:
+            return gym.make(self.target, **extra, **self.kwargs)
+        except GymwireError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a failing constructor becomes a status naming it
+            name = self.target if isinstance(self.target, str) else self.target.id
+            raise EnvFailure(f"making {name} with {self.kwargs or 'no kwargs'} failed: {type(e).__name__}: {e}") from None
 
 
 def _jsonable(x: Any) -> Any:
