@@ -1,0 +1,282 @@
+//! The policy step run as trajectory optimization under unknown dynamics (GPS's
+//! `AlgorithmTrajOpt`): per iteration and per condition, fit the dynamics to the new samples
+//! (with the GMM prior), adapt the step size from the last step's predicted and actual
+//! improvement, and run the KL-constrained MaxEnt LQR under the cost.
+//!
+//! Guided cost learning calls [`TrajOptAlgorithm::iteration`] with the learned cost of this
+//! iteration and the one before (the step size is judged with the cost the last step
+//! optimized); `gcl optimize` calls it with the task's true cost for both.
+
+use crate::cost::{Cost, TrajCost};
+use crate::dynamics::{
+    DynamicsFitConfig, DynamicsPriorGmm, DynamicsPriorGmmConfig, LinearGaussianDynamics, fit_dynamics,
+};
+use crate::error::{Error, Result};
+use crate::policy::LinearGaussianPolicy;
+use crate::sample::SampleSet;
+use crate::traj_opt::{StepSizeConfig, TrajOptConfig, TrajOptLqr, estimate_cost, step_adjust};
+
+/// Settings of the loop; defaults are GPS's.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AlgorithmConfig {
+    /// The LQR and its η search (ν, kl_step, η bracket).
+    pub traj_opt: TrajOptConfig,
+    /// Bounds of `step_mult`.
+    pub step_size: StepSizeConfig,
+    /// Regularization of the dynamics fit.
+    pub dynamics: DynamicsFitConfig,
+    /// The GMM prior of the dynamics.
+    pub prior: DynamicsPriorGmmConfig,
+    /// η of the first step (GPS: 1).
+    pub initial_eta: f64,
+    /// `step_mult` of the first step (GPS: 1).
+    pub initial_step_mult: f64,
+}
+
+impl Default for AlgorithmConfig {
+    fn default() -> Self {
+        AlgorithmConfig {
+            traj_opt: TrajOptConfig::default(),
+            step_size: StepSizeConfig::default(),
+            dynamics: DynamicsFitConfig::default(),
+            prior: DynamicsPriorGmmConfig::default(),
+            initial_eta: 1.0,
+            initial_step_mult: 1.0,
+        }
+    }
+}
+
+/// What one iteration did for one condition.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ConditionReport {
+    /// Mean over this iteration's samples of `Σ_t c(x_t, u_t)` under the cost.
+    pub sample_cost: f64,
+    /// `KL(p_new ‖ p_old)` of the new controller, summed over time.
+    pub kl: f64,
+    /// `ε_tot = kl_step · step_mult · T`.
+    pub kl_target: f64,
+    /// η of the new controller.
+    pub eta: f64,
+    /// `step_mult` the step used.
+    pub step_mult: f64,
+    /// Dual iterations of the η search.
+    pub dual_iterations: usize,
+    /// The η search hit the KL target within 10%.
+    pub converged: bool,
+    /// `previous − new_predicted` expected cost (none in the first iteration).
+    pub predicted_improvement: Option<f64>,
+    /// `previous − new_actual` expected cost (none in the first iteration).
+    pub actual_improvement: Option<f64>,
+    /// Entropy of the new controller's action noise, summed over time.
+    pub entropy: f64,
+}
+
+/// One condition's state between iterations.
+#[derive(Clone, Debug)]
+pub struct ConditionState {
+    /// The controller the next samples are drawn from.
+    pub policy: LinearGaussianPolicy,
+    /// η to start the next search from.
+    pub eta: f64,
+    /// The step-size multiplier.
+    pub step_mult: f64,
+    /// The dynamics prior, fed with every iteration's samples.
+    pub prior: DynamicsPriorGmm,
+    /// The controller, fitted dynamics and cost model of the last iteration's samples (what
+    /// the step-size rule compares against).
+    pub last: Option<(LinearGaussianPolicy, LinearGaussianDynamics, TrajCost)>,
+}
+
+/// The loop's state: one [`ConditionState`] per condition.
+#[derive(Clone, Debug)]
+pub struct TrajOptAlgorithm {
+    /// Settings.
+    pub config: AlgorithmConfig,
+    conditions: Vec<ConditionState>,
+    iteration: usize,
+}
+
+impl TrajOptAlgorithm {
+    /// Starts from one initial controller per condition; all must share (T, dX, dU).
+    pub fn new(config: AlgorithmConfig, policies: Vec<LinearGaussianPolicy>) -> Result<Self> {
+        let first = policies
+            .first()
+            .ok_or_else(|| Error::InvalidArgument("no conditions: need at least one initial controller".into()))?;
+        let dims = (first.horizon(), first.dx(), first.du());
+        if let Some((i, p)) = policies.iter().enumerate().find(|(_, p)| (p.horizon(), p.dx(), p.du()) != dims) {
+            return Err(Error::InvalidArgument(format!(
+                "initial controller {i} is for (T, dX, dU) = {:?}; controller 0 is for {dims:?}",
+                (p.horizon(), p.dx(), p.du())
+            )));
+        }
+        if !(config.initial_eta > 0.0 && config.initial_step_mult > 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "initial η and step_mult must be > 0; got {} and {}",
+                config.initial_eta, config.initial_step_mult
+            )));
+        }
+        let conditions = policies
+            .into_iter()
+            .map(|policy| ConditionState {
+                policy,
+                eta: config.initial_eta,
+                step_mult: config.initial_step_mult,
+                prior: DynamicsPriorGmm::new(config.prior),
+                last: None,
+            })
+            .collect();
+        Ok(TrajOptAlgorithm { config, conditions, iteration: 0 })
+    }
+
+    /// Resumes from saved per-condition states at iteration `iteration`.
+    pub fn from_states(config: AlgorithmConfig, conditions: Vec<ConditionState>, iteration: usize) -> Result<Self> {
+        let policies = conditions.iter().map(|c| c.policy.clone()).collect();
+        Self::new(config, policies)?;
+        Ok(TrajOptAlgorithm { config, conditions, iteration })
+    }
+
+    /// Iterations run so far.
+    pub fn iteration_count(&self) -> usize {
+        self.iteration
+    }
+
+    /// The per-condition states.
+    pub fn conditions(&self) -> &[ConditionState] {
+        &self.conditions
+    }
+
+    /// The current controller of every condition (what to sample next).
+    pub fn policies(&self) -> Vec<&LinearGaussianPolicy> {
+        self.conditions.iter().map(|c| &c.policy).collect()
+    }
+
+    /// One iteration on `samples[m]`, the samples of condition m drawn from its current
+    /// controller: dynamics fit, step-size update judged with `previous_cost` (the cost the
+    /// last step optimized; `None`: `cost`), and the policy step under `cost`.
+    ///
+    /// Conditions run in parallel on scoped threads. Either every condition advances or, on an
+    /// error, none does: the state is as before the call.
+    pub fn iteration(
+        &mut self,
+        samples: &[SampleSet],
+        cost: &(dyn Cost + Sync),
+        previous_cost: Option<&(dyn Cost + Sync)>,
+    ) -> Result<Vec<ConditionReport>> {
+        if samples.len() != self.conditions.len() {
+            return Err(Error::dim("sample sets (one per condition)", samples.len(), self.conditions.len()));
+        }
+        let p0 = &self.conditions[0].policy;
+        let dims = (p0.horizon(), p0.dx(), p0.du());
+        for (m, s) in samples.iter().enumerate() {
+            if (s.horizon(), s.dx(), s.du()) != dims {
+                return Err(Error::InvalidArgument(format!(
+                    "samples of condition {m} are (T, dX, dU) = {:?}; the controllers are {dims:?}",
+                    (s.horizon(), s.dx(), s.du())
+                )));
+            }
+        }
+        cost.check_dims(dims.1, dims.2)?;
+        let config = self.config;
+        let results: Vec<Result<(ConditionState, ConditionReport)>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = self
+                .conditions
+                .iter()
+                .zip(samples)
+                .enumerate()
+                .map(|(m, (state, s))| {
+                    scope.spawn(move || {
+                        condition_iteration(&config, state, s, cost, previous_cost).map_err(|e| in_condition(m, e))
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| Err(Error::InvalidArgument("a policy-step thread panicked".into())))
+                })
+                .collect()
+        });
+        let mut next = Vec::with_capacity(results.len());
+        let mut reports = Vec::with_capacity(results.len());
+        for r in results {
+            let (s, rep) = r?;
+            next.push(s);
+            reports.push(rep);
+        }
+        self.conditions = next;
+        self.iteration += 1;
+        Ok(reports)
+    }
+}
+
+/// Says which condition failed, keeping the error's kind.
+fn in_condition(m: usize, e: Error) -> Error {
+    match e {
+        Error::InvalidArgument(s) => Error::InvalidArgument(format!("condition {m}: {s}")),
+        Error::NonFinite { what, at, value } => Error::NonFinite { what: format!("condition {m}: {what}"), at, value },
+        Error::NotPositiveDefinite { what } => Error::NotPositiveDefinite { what: format!("condition {m}: {what}") },
+        other => other,
+    }
+}
+
+/// GPS `_update_dynamics`, `_update_step_size` and `_update_trajectories` for one condition,
+/// on a copy of its state.
+fn condition_iteration(
+    config: &AlgorithmConfig,
+    state: &ConditionState,
+    samples: &SampleSet,
+    cost: &(dyn Cost + Sync),
+    previous_cost: Option<&(dyn Cost + Sync)>,
+) -> Result<(ConditionState, ConditionReport)> {
+    let mut next = state.clone();
+    next.prior.update(samples)?;
+    let dynamics = fit_dynamics(samples, Some(&next.prior), &config.dynamics)?;
+
+    let derivs = cost.eval_samples(samples)?;
+    let sample_cost = derivs.iter().map(|d| d.total()).sum::<f64>() / samples.len() as f64;
+    let traj_cost = TrajCost::from_derivs(&derivs, samples)?;
+
+    // Step size (GPS `_stepadjust`): all three expectations under the cost the last step
+    // optimized, quadratized around the samples each set of dynamics came from.
+    let (mut predicted, mut actual) = (None, None);
+    if let Some((last_policy, last_dynamics, last_cost)) = &state.last {
+        let judged = match previous_cost {
+            Some(p) => TrajCost::from_samples(p, samples)?,
+            None => traj_cost.clone(),
+        };
+        let previous: f64 = estimate_cost(last_policy, last_dynamics, last_cost)?.iter().sum();
+        let new_predicted: f64 = estimate_cost(&state.policy, last_dynamics, last_cost)?.iter().sum();
+        let new_actual: f64 = estimate_cost(&state.policy, &dynamics, &judged)?.iter().sum();
+        let adj = step_adjust(state.step_mult, previous, new_predicted, new_actual, &config.step_size);
+        if !adj.step_mult.is_finite() {
+            return Err(Error::NonFinite {
+                what: "step_mult".into(),
+                at: format!("expected costs previous {previous}, predicted {new_predicted}, actual {new_actual}"),
+                value: adj.step_mult,
+            });
+        }
+        next.step_mult = adj.step_mult;
+        predicted = Some(adj.predicted_improvement);
+        actual = Some(adj.actual_improvement);
+    }
+
+    let p = &state.policy;
+    let mut solver = TrajOptLqr::new(config.traj_opt, p.horizon(), p.dx(), p.du());
+    let r = solver.update(p, &dynamics, &traj_cost, state.eta, next.step_mult)?;
+    let report = ConditionReport {
+        sample_cost,
+        kl: r.kl,
+        kl_target: r.kl_target,
+        eta: r.eta,
+        step_mult: next.step_mult,
+        dual_iterations: r.iterations,
+        converged: r.converged,
+        predicted_improvement: predicted,
+        actual_improvement: actual,
+        entropy: r.policy.entropy(),
+    };
+    next.last = Some((state.policy.clone(), dynamics, traj_cost));
+    next.policy = r.policy;
+    next.eta = r.eta;
+    Ok((next, report))
+}

@@ -1,0 +1,789 @@
+//! A Gaussian mixture fitted by EM (GPS's `utility/gmm.py`), used as the dynamics prior.
+//!
+//! Points are the rows of an `[N, D]` matrix. The work of an EM iteration is two kinds of product:
+//!
+//! - **E-step as one GEMM.** `(x − μ)ᵀ P (x − μ)` (P = Σ⁻¹) is linear in the lifted features
+//!   `φ(x̃) = [x̃_j x̃_l (j ≤ l), x̃, 1]` of the centred point `x̃ = x − c`, so all N × K
+//!   Mahalanobis terms are `Φ [N, F] × C [F, K]` with `F = D(D+1)/2 + D + 1`: half the FLOPs of
+//!   K whitenings `(X − 1μᵀ) L⁻ᵀ` (the symmetric half of P only) and one well-shaped product
+//!   instead of K thin ones. Φ is built once per fit; C from the factors after each M-step.
+//!   Centring at the data mean keeps the cancellation between the three terms small.
+//! - **M-step on the points that matter.** Responsibilities in D ≈ 60 are sharply peaked: a point
+//!   is within e⁻⁶⁰ of the best cluster for one or two clusters only. Normalized weights below
+//!   [`W_SKIP`] are skipped in the means and scatters; the mass they carry is below 1e-21 of the
+//!   cluster's, under f64 rounding.
+
+use nalgebra::{DMatrix, DMatrixView, DVector, Dyn};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::NiwPrior;
+use crate::error::{Error, Result, check_finite};
+use crate::linalg::{add_scaled, cholesky_in_place, copy_transpose, gemm_nt, logsumexp, lower_inverse, symmetrize};
+
+/// Normalized responsibilities at or below this are left out of the M-step (see the module doc:
+/// a cluster that keeps its mass has ≥ 1e-4/K of it, so the left-out part is < N·1e-25/(1e-4/K)
+/// relative, far below rounding).
+const W_SKIP: f64 = 1e-25;
+
+/// `exp(v)` for `v > −745`, else 0 without calling `exp` (most entries of a peaked posterior).
+fn exp_or_zero(v: f64) -> f64 {
+    if v > -745.0 { v.exp() } else { 0.0 }
+}
+
+/// Number of lifted features for dimension d: the pairs j ≤ l, the linear terms and the constant.
+fn lifted_width(d: usize) -> usize {
+    d * (d + 1) / 2 + d + 1
+}
+
+/// `out ← φ(pts − 1cᵀ)` row by row (`[n, lifted_width(D)]`): first the products `x̃_j x̃_l` for
+/// `l ≤ j` (l outer), then `x̃`, then 1. `xt` is `[n, D]` scratch for the centred points.
+fn lift_into(pts: &DMatrix<f64>, c: &DVector<f64>, xt: &mut DMatrix<f64>, out: &mut DMatrix<f64>) {
+    let (n, d) = pts.shape();
+    for j in 0..d {
+        let (src, dst) = (&pts.as_slice()[j * n..(j + 1) * n], &mut xt.as_mut_slice()[j * n..(j + 1) * n]);
+        for (o, v) in dst.iter_mut().zip(src) {
+            *o = v - c[j];
+        }
+    }
+    let x = xt.as_slice();
+    let o = out.as_mut_slice();
+    let mut f = 0;
+    for l in 0..d {
+        let xl = &x[l * n..(l + 1) * n];
+        for j in l..d {
+            let xj = &x[j * n..(j + 1) * n];
+            for ((v, a), b) in o[f * n..(f + 1) * n].iter_mut().zip(xl).zip(xj) {
+                *v = a * b;
+            }
+            f += 1;
+        }
+    }
+    o[f * n..(f + d) * n].copy_from_slice(x);
+    o[(f + d) * n..(f + d + 1) * n].fill(1.0);
+}
+
+/// Row-wise log-sum-exp of the column-major `[n, k]` slice `v`, into `out` (`[n]`).
+fn row_logsumexp(v: &[f64], n: usize, k: usize, max: &mut [f64], out: &mut [f64]) {
+    max.fill(f64::NEG_INFINITY);
+    for c in 0..k {
+        for (m, x) in max.iter_mut().zip(&v[c * n..(c + 1) * n]) {
+            *m = m.max(*x);
+        }
+    }
+    out.fill(0.0);
+    for c in 0..k {
+        for ((s, m), x) in out.iter_mut().zip(max.iter()).zip(&v[c * n..(c + 1) * n]) {
+            *s += exp_or_zero(x - m);
+        }
+    }
+    for (s, m) in out.iter_mut().zip(max.iter()) {
+        *s = if *m == f64::NEG_INFINITY { *m } else { m + s.ln() };
+    }
+}
+
+/// `ln Σ exp(v)` skipping the `exp` of entries more than 745 below the maximum.
+fn logsumexp_sparse(v: &[f64]) -> f64 {
+    let m = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if m == f64::NEG_INFINITY {
+        return m;
+    }
+    m + v.iter().map(|x| exp_or_zero(x - m)).sum::<f64>().ln()
+}
+
+/// EM settings. Defaults are GPS's where GPS has one.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GmmConfig {
+    /// Most EM iterations (GPS `max_iterations`, 100).
+    pub max_iterations: usize,
+    /// Stop when the log-likelihood changes by less than this (GPS: 1e-2, absolute).
+    pub tol: f64,
+    /// Added to every covariance's diagonal after each M-step (GPS: 1e-6).
+    pub reg: f64,
+    /// Seed of the k-means++ initialization.
+    pub seed: u64,
+    /// Start from the previous fit when K and D are unchanged (GPS `warmstart`, true).
+    pub warmstart: bool,
+}
+
+impl Default for GmmConfig {
+    fn default() -> Self {
+        GmmConfig { max_iterations: 100, tol: 1e-2, reg: 1e-6, seed: 0, warmstart: true }
+    }
+}
+
+/// A K-component Gaussian mixture over `R^D`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Gmm {
+    mu: Vec<DVector<f64>>,
+    sigma: Vec<DMatrix<f64>>,
+    logmass: Vec<f64>,
+    /// L_k⁻ᵀ for Σ_k = L_k L_kᵀ, cached for the E-step.
+    chol_inv_t: Vec<DMatrix<f64>>,
+    /// Σ_i log (L_k)_ii = ½ log det Σ_k.
+    half_logdet: Vec<f64>,
+    /// The centre c of the lifted E-step (the mean of the last fit's data), `[D]`.
+    center: DVector<f64>,
+    /// Column k: `[P_jl (j ≥ l, off-diagonal doubled); −2 P μ̃; μ̃ᵀ P μ̃]` with P = Σ_k⁻¹ and
+    /// μ̃ = μ_k − c, so that `φ(x̃)·coef_k = (x − μ_k)ᵀ P (x − μ_k)`. `[lifted_width(D), K]`.
+    coef: DMatrix<f64>,
+    /// `same_as[k] = j ≤ k`: cluster k has exactly the parameters of cluster j (rebooted
+    /// clusters all hold the equal-weight fit), so its factors and E-step column are j's.
+    same_as: Vec<usize>,
+    /// Column of `coef` holding each cluster's distances (distinct parameter sets only).
+    coef_col: Vec<usize>,
+    n_fit: usize,
+    log_likelihoods: Vec<f64>,
+}
+
+impl Gmm {
+    /// An empty mixture; [`update`](Self::update) fits it.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// K
+    pub fn num_clusters(&self) -> usize {
+        self.mu.len()
+    }
+    /// Component means μ_k, `[D]` each.
+    pub fn means(&self) -> &[DVector<f64>] {
+        &self.mu
+    }
+    /// Component covariances Σ_k, `[D, D]` each.
+    pub fn covariances(&self) -> &[DMatrix<f64>] {
+        &self.sigma
+    }
+    /// Mixing weights π_k.
+    pub fn weights(&self) -> Vec<f64> {
+        self.logmass.iter().map(|l| l.exp()).collect()
+    }
+    /// Log mixing weights log π_k.
+    pub fn log_weights(&self) -> &[f64] {
+        &self.logmass
+    }
+
+    /// A fitted mixture from its parameters: means `[D]`, covariances `[D, D]` (symmetric
+    /// positive definite) and log weights, one per cluster, as if fitted to `n_fit` points (the
+    /// N of [`inference`](Self::inference)). A later [`update`](Self::update) warm-starts from it.
+    pub fn from_parts(
+        mu: Vec<DVector<f64>>,
+        sigma: Vec<DMatrix<f64>>,
+        log_weights: Vec<f64>,
+        n_fit: usize,
+    ) -> Result<Self> {
+        let k = mu.len();
+        if k == 0 {
+            return Err(Error::InvalidArgument("a GMM needs K ≥ 1 clusters, got 0".into()));
+        }
+        let d = mu[0].len();
+        if sigma.len() != k || log_weights.len() != k {
+            return Err(Error::InvalidArgument(format!(
+                "GMM parts: {k} means, {} covariances and {} weights; expected the same number",
+                sigma.len(),
+                log_weights.len()
+            )));
+        }
+        for c in 0..k {
+            if mu[c].len() != d || sigma[c].shape() != (d, d) {
+                return Err(Error::dim(format!("GMM cluster {c} dimension"), mu[c].len(), d));
+            }
+            check_finite(&format!("GMM cluster {c} mean"), mu[c].as_slice())?;
+            check_finite(&format!("GMM cluster {c} covariance"), sigma[c].as_slice())?;
+        }
+        check_finite("GMM log weights", &log_weights)?;
+        let mut g = Gmm {
+            mu,
+            sigma,
+            logmass: log_weights,
+            chol_inv_t: vec![DMatrix::zeros(d, d); k],
+            half_logdet: vec![0.0; k],
+            center: DVector::zeros(d),
+            coef: DMatrix::zeros(0, 0),
+            same_as: (0..k).collect(),
+            coef_col: Vec::new(),
+            n_fit,
+            log_likelihoods: Vec::new(),
+        };
+        // Centre at the mixture mean: the fit's data mean, up to the last M-step.
+        let total: f64 = g.logmass.iter().map(|l| l.exp()).sum();
+        for c in 0..k {
+            g.center.axpy(g.logmass[c].exp() / total, &g.mu[c], 1.0);
+        }
+        g.refresh_factors()?;
+        Ok(g)
+    }
+    /// Number of points of the last fit.
+    pub fn num_points(&self) -> usize {
+        self.n_fit
+    }
+    /// Total log-likelihood of the data at each EM iteration of the last fit, before that
+    /// iteration's M-step (so entry i is the likelihood of the parameters after i M-steps).
+    pub fn log_likelihoods(&self) -> &[f64] {
+        &self.log_likelihoods
+    }
+
+    /// Runs EM on the rows of `data` with `k` clusters, warm-started from the current fit when
+    /// allowed and compatible, else initialized by k-means++ and a few Lloyd steps.
+    pub fn update(&mut self, data: &DMatrix<f64>, k: usize, config: &GmmConfig) -> Result<()> {
+        let (n, d) = data.shape();
+        if k == 0 {
+            return Err(Error::InvalidArgument("a GMM needs K ≥ 1 clusters, got 0".into()));
+        }
+        if n < k {
+            return Err(Error::TooFewSamples { what: format!("a {k}-cluster GMM"), got: n, need: k });
+        }
+        check_finite("GMM data", data.as_slice())?;
+        let warm = config.warmstart && self.mu.len() == k && self.mu.first().is_some_and(|m| m.len() == d);
+        if !warm {
+            self.init_kmeans(data, k, config)?;
+        }
+        self.n_fit = n;
+        self.log_likelihoods.clear();
+        // Centre the lifted E-step at the data mean (the factors stay; only the coefficients move).
+        self.center = data.row_sum().transpose() / n as f64;
+        self.refresh_coefs();
+
+        let mut xt = DMatrix::zeros(n, d);
+        let mut phi = DMatrix::zeros(n, lifted_width(d));
+        lift_into(data, &self.center, &mut xt, &mut phi);
+        let mut logobs = DMatrix::zeros(n, k);
+        let mut dist = DMatrix::zeros(0, 0);
+        let mut w = DMatrix::zeros(n, k);
+        let mut buf = vec![0.0; n * d];
+        // The fit to all points with equal weights, which every rebooted cluster gets.
+        let mut uniform = None;
+        let mut row_max = vec![0.0; n];
+        let mut row_lse = vec![0.0; n];
+        let mut prevll = f64::NEG_INFINITY;
+        for _ in 0..config.max_iterations {
+            self.estep_lifted(&phi, &mut dist, &mut logobs);
+            row_logsumexp(logobs.as_slice(), n, k, &mut row_max, &mut row_lse);
+            let ll: f64 = row_lse.iter().sum();
+            if !ll.is_finite() {
+                return Err(Error::NonFinite {
+                    what: "GMM log-likelihood".into(),
+                    at: format!("EM iteration {}", self.log_likelihoods.len()),
+                    value: ll,
+                });
+            }
+            self.log_likelihoods.push(ll);
+            if (ll - prevll).abs() < config.tol {
+                break;
+            }
+            prevll = ll;
+            // Responsibilities log w_ik = log p(x_i, k) − log p(x_i), then per-cluster normalized.
+            for c in 0..k {
+                let col = &mut logobs.as_mut_slice()[c * n..(c + 1) * n];
+                for (v, l) in col.iter_mut().zip(&row_lse) {
+                    *v -= l;
+                }
+                self.logmass[c] = logsumexp_sparse(col);
+            }
+            let total = logsumexp(&self.logmass);
+            let min_mass = (1.0 / k as f64) * 1e-4;
+            for c in 0..k {
+                let lse = self.logmass[c];
+                self.logmass[c] -= total;
+                // Reboot clusters that lost their mass: refit them to all points equally (GPS).
+                let reboot = self.logmass[c].exp() < min_mass;
+                let (src, dst) = (&logobs.as_slice()[c * n..(c + 1) * n], &mut w.as_mut_slice()[c * n..(c + 1) * n]);
+                for (o, v) in dst.iter_mut().zip(src) {
+                    *o = if reboot { 1.0 / n as f64 } else { exp_or_zero(v - lse) };
+                }
+            }
+            self.mstep(data, &w, &mut buf, &mut uniform, config.reg)?;
+        }
+        Ok(())
+    }
+
+    /// k-means++ seeding, five Lloyd steps, then each cluster's mean and covariance (falling back
+    /// to the global covariance for clusters with fewer than two points), uniform mass.
+    fn init_kmeans(&mut self, data: &DMatrix<f64>, k: usize, config: &GmmConfig) -> Result<()> {
+        let (n, d) = data.shape();
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        let mut centers = DMatrix::zeros(k, d);
+        centers.row_mut(0).copy_from(&data.row(rng.random_range(0..n)));
+        let mut d2 = vec![f64::INFINITY; n];
+        for c in 1..k {
+            for (i, di) in d2.iter_mut().enumerate() {
+                *di = di.min((data.row(i) - centers.row(c - 1)).norm_squared());
+            }
+            let tot: f64 = d2.iter().sum();
+            let pick = if tot > 0.0 {
+                let mut r = rng.random_range(0.0..tot);
+                d2.iter()
+                    .position(|&v| {
+                        r -= v;
+                        r < 0.0
+                    })
+                    .unwrap_or(n - 1)
+            } else {
+                rng.random_range(0..n)
+            };
+            centers.row_mut(c).copy_from(&data.row(pick));
+        }
+        let sqn: Vec<f64> = (0..n).map(|i| data.row(i).norm_squared()).collect();
+        let mut g = DMatrix::zeros(n, k);
+        let mut assign = vec![0usize; n];
+        for _ in 0..5 {
+            // ‖x − c‖² = ‖x‖² − 2 x·c + ‖c‖², with x·c from one product.
+            gemm_nt(&mut g, 1.0, data, &centers, 0.0);
+            let cn: Vec<f64> = (0..k).map(|c| centers.row(c).norm_squared()).collect();
+            for i in 0..n {
+                let mut best = (f64::INFINITY, 0);
+                for c in 0..k {
+                    let v = sqn[i] - 2.0 * g[(i, c)] + cn[c];
+                    if v < best.0 {
+                        best = (v, c);
+                    }
+                }
+                assign[i] = best.1;
+            }
+            let mut counts = vec![0usize; k];
+            let mut sums = DMatrix::zeros(k, d);
+            for i in 0..n {
+                counts[assign[i]] += 1;
+                let mut r = sums.row_mut(assign[i]);
+                r += data.row(i);
+            }
+            for c in 0..k {
+                if counts[c] > 0 {
+                    centers.row_mut(c).copy_from(&(sums.row(c) / counts[c] as f64));
+                }
+            }
+        }
+        let global_mu: DVector<f64> = data.row_sum().transpose() / n as f64;
+        let global = scatter(data, &global_mu) / n as f64;
+        self.mu.clear();
+        self.sigma.clear();
+        for c in 0..k {
+            let members: Vec<usize> = (0..n).filter(|&i| assign[i] == c).collect();
+            if members.len() < 2 {
+                self.mu.push(centers.row(c).transpose());
+                self.sigma.push(&global + DMatrix::identity(d, d) * config.reg);
+            } else {
+                let sub = data.select_rows(&members);
+                let m: DVector<f64> = sub.row_sum().transpose() / members.len() as f64;
+                let s = scatter(&sub, &m) / members.len() as f64 + DMatrix::identity(d, d) * config.reg;
+                self.mu.push(m);
+                self.sigma.push(s);
+            }
+        }
+        self.logmass = vec![-(k as f64).ln(); k];
+        self.chol_inv_t = vec![DMatrix::zeros(d, d); k];
+        self.half_logdet = vec![0.0; k];
+        self.center = global_mu;
+        self.same_as = (0..k).collect();
+        self.refresh_factors()
+    }
+
+    /// Recomputes L_k⁻ᵀ, ½ log det Σ_k and the E-step coefficients.
+    fn refresh_factors(&mut self) -> Result<()> {
+        let d = self.mu[0].len();
+        let mut l = DMatrix::zeros(d, d);
+        let mut inv = DMatrix::zeros(d, d);
+        for c in 0..self.sigma.len() {
+            let j = self.same_as[c];
+            if j != c {
+                self.half_logdet[c] = self.half_logdet[j];
+                let (a, b) = self.chol_inv_t.split_at_mut(c);
+                b[0].copy_from(&a[j]);
+                continue;
+            }
+            l.copy_from(&self.sigma[c]);
+            if !cholesky_in_place(&mut l) {
+                return Err(Error::NotPositiveDefinite { what: format!("GMM covariance of cluster {c}") });
+            }
+            self.half_logdet[c] = (0..d).map(|i| l[(i, i)].ln()).sum();
+            lower_inverse(&l, &mut inv);
+            copy_transpose(&mut self.chol_inv_t[c], &inv);
+        }
+        self.refresh_coefs();
+        Ok(())
+    }
+
+    /// The columns of `coef` from the factors, the means and the centre.
+    fn refresh_coefs(&mut self) {
+        let (k, d) = (self.mu.len(), self.mu[0].len());
+        let fw = lifted_width(d);
+        self.coef_col.clear();
+        let mut uniq = Vec::with_capacity(k);
+        for c in 0..k {
+            let j = self.same_as[c];
+            if j == c {
+                self.coef_col.push(uniq.len());
+                uniq.push(c);
+            } else {
+                let col = self.coef_col[j];
+                self.coef_col.push(col);
+            }
+        }
+        if self.coef.shape() != (fw, uniq.len()) {
+            self.coef = DMatrix::zeros(fw, uniq.len());
+        }
+        let mut p = DMatrix::zeros(d, d);
+        let mut mt = DVector::zeros(d);
+        let mut pm = DVector::zeros(d);
+        for (u, &c) in uniq.iter().enumerate() {
+            // P = L⁻ᵀ L⁻¹
+            gemm_nt(&mut p, 1.0, &self.chol_inv_t[c], &self.chol_inv_t[c], 0.0);
+            mt.copy_from(&self.mu[c]);
+            mt -= &self.center;
+            pm.gemv(1.0, &p, &mt, 0.0);
+            let col = &mut self.coef.as_mut_slice()[u * fw..(u + 1) * fw];
+            let mut f = 0;
+            for l in 0..d {
+                col[f] = p[(l, l)];
+                for j in l + 1..d {
+                    col[f + j - l] = p[(j, l)] + p[(l, j)];
+                }
+                f += d - l;
+            }
+            for j in 0..d {
+                col[f + j] = -2.0 * pm[j];
+            }
+            col[f + d] = mt.dot(&pm);
+        }
+    }
+
+    /// `logobs[i, k] = log π_k + log N(x_i; μ_k, Σ_k)` from the lifted points `phi`
+    /// (`[n, lifted_width(D)]`, centred at `self.center`); `dist` is scratch for the squared
+    /// distances of the distinct clusters, `[n, columns of coef]`.
+    fn estep_lifted(&self, phi: &DMatrix<f64>, dist: &mut DMatrix<f64>, logobs: &mut DMatrix<f64>) {
+        let n = phi.nrows();
+        let d = self.mu[0].len();
+        let cst = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
+        if dist.shape() != (n, self.coef.ncols()) {
+            *dist = DMatrix::zeros(n, self.coef.ncols());
+        }
+        dist.gemm(1.0, phi, &self.coef, 0.0);
+        for c in 0..self.mu.len() {
+            let base = self.logmass[c] - self.half_logdet[c] - cst;
+            let u = self.coef_col[c];
+            let (src, dst) = (&dist.as_slice()[u * n..(u + 1) * n], &mut logobs.as_mut_slice()[c * n..(c + 1) * n]);
+            for (o, v) in dst.iter_mut().zip(src) {
+                // Round-off can leave a tiny negative squared distance.
+                *o = base - 0.5 * v.max(0.0);
+            }
+        }
+    }
+
+    /// Weighted means and covariances from column-normalized responsibilities `w` `[N, K]`,
+    /// skipping weights ≤ [`W_SKIP`]; `buf` is `N·D` scratch.
+    ///
+    /// Clusters whose weights are the reboot's `1/N` everywhere all get the equal-weight fit,
+    /// computed once per [`update`](Self::update) into `uniform` and shared (with their factors).
+    fn mstep(
+        &mut self,
+        data: &DMatrix<f64>,
+        w: &DMatrix<f64>,
+        buf: &mut [f64],
+        uniform: &mut Option<(DVector<f64>, DMatrix<f64>)>,
+        reg: f64,
+    ) -> Result<()> {
+        let (n, d) = data.shape();
+        let x = data.as_slice();
+        let mut idx: Vec<usize> = Vec::with_capacity(n);
+        let mut sw: Vec<f64> = Vec::with_capacity(n);
+        let mut first_reboot = None;
+        let uw = 1.0 / n as f64;
+        for c in 0..self.mu.len() {
+            let wc = &w.as_slice()[c * n..(c + 1) * n];
+            self.same_as[c] = c;
+            if wc.iter().all(|&v| v == uw) {
+                let (mu, sigma) = uniform.get_or_insert_with(|| {
+                    let mu: DVector<f64> = data.row_sum().transpose() * uw;
+                    let mut sigma = scatter(data, &mu) * uw;
+                    symmetrize(&mut sigma);
+                    for i in 0..d {
+                        sigma[(i, i)] += reg;
+                    }
+                    (mu, sigma)
+                });
+                self.mu[c].copy_from(mu);
+                self.sigma[c].copy_from(sigma);
+                self.same_as[c] = *first_reboot.get_or_insert(c);
+                continue;
+            }
+            idx.clear();
+            idx.extend((0..n).filter(|&i| wc[i] > W_SKIP));
+            let m = idx.len();
+            let mu = &mut self.mu[c];
+            for j in 0..d {
+                let col = &x[j * n..(j + 1) * n];
+                mu[j] = idx.iter().map(|&i| wc[i] * col[i]).sum();
+            }
+            sw.clear();
+            sw.extend(idx.iter().map(|&i| wc[i].sqrt()));
+            // Rows √w_i (x_i − μ) of the active points, column-major [m, D].
+            for j in 0..d {
+                let (col, mj) = (&x[j * n..(j + 1) * n], mu[j]);
+                for ((o, &i), s) in buf[j * m..(j + 1) * m].iter_mut().zip(&idx).zip(&sw) {
+                    *o = (col[i] - mj) * s;
+                }
+            }
+            let sigma = &mut self.sigma[c];
+            scatter_rows(&buf[..m * d], m, d, sigma);
+            symmetrize(sigma);
+            for i in 0..d {
+                sigma[(i, i)] += reg;
+            }
+        }
+        self.refresh_factors()
+    }
+
+    /// [`inference`](Self::inference) for each run of `group` consecutive rows of `pts` (the
+    /// dynamics fit's N samples at each of T steps), with one E-step over all rows and the
+    /// mixture moments of all groups as one product `W [G, K] × [K, D²]`.
+    pub(crate) fn inference_groups(&self, pts: &DMatrix<f64>, group: usize) -> Result<Vec<NiwPrior>> {
+        let logobs = self.logobs(pts)?;
+        let (n, k) = logobs.shape();
+        if group == 0 || !n.is_multiple_of(group) {
+            return Err(Error::InvalidArgument(format!("{n} query points do not split into groups of {group}")));
+        }
+        let d = self.mu[0].len();
+        let g = n / group;
+        let (mut rmax, mut lse) = (vec![0.0; n], vec![0.0; n]);
+        row_logsumexp(logobs.as_slice(), n, k, &mut rmax, &mut lse);
+        // wts[j, c] = mean over group j's rows of the posterior of cluster c (GPS `clusterwts`).
+        let mut wts = DMatrix::zeros(g, k);
+        let mut col = vec![0.0; group];
+        let ln_group = (group as f64).ln();
+        for c in 0..k {
+            let lc = &logobs.as_slice()[c * n..(c + 1) * n];
+            for j in 0..g {
+                for (o, r) in col.iter_mut().zip(j * group..(j + 1) * group) {
+                    *o = lc[r] - lse[r];
+                }
+                wts[(j, c)] = (logsumexp_sparse(&col) - ln_group).exp();
+            }
+        }
+        // Moments about the centre o: Σ_j = Σ_c w_c (Σ_c + a_c a_cᵀ) − ā(μ−o)ᵀ − (μ−o)āᵀ + s(μ−o)(μ−o)ᵀ
+        // with a_c = μ_c − o, ā = Σ_c w_c a_c, s = Σ_c w_c (= 1 up to rounding), μ = Σ_c w_c μ_c.
+        let mut means = DMatrix::zeros(k, d);
+        let mut second = DMatrix::zeros(k, d * d);
+        for c in 0..k {
+            let a = &self.mu[c] - &self.center;
+            means.row_mut(c).copy_from(&self.mu[c].transpose());
+            let mut s = self.sigma[c].clone();
+            s.ger(1.0, &a, &a, 1.0);
+            second.row_mut(c).copy_from_slice(s.as_slice());
+        }
+        let mu_all = &wts * &means;
+        let mut sig_all = DMatrix::zeros(g, d * d);
+        sig_all.gemm(1.0, &wts, &second, 0.0);
+        let nf = self.n_fit as f64;
+        let n0 = (nf - 2.0 - d as f64) / nf;
+        (0..g)
+            .map(|j| {
+                let s: f64 = wts.row(j).sum();
+                let mu0: DVector<f64> = mu_all.row(j).transpose();
+                let dm = &mu0 - &self.center;
+                let abar = &mu0 - &self.center * s;
+                let mut phi = DMatrix::from_iterator(d, d, sig_all.row(j).iter().copied());
+                phi.ger(-1.0, &abar, &dm, 1.0);
+                phi.ger(-1.0, &dm, &abar, 1.0);
+                phi.ger(s, &dm, &dm, 1.0);
+                symmetrize(&mut phi);
+                Ok(NiwPrior { mu0, phi, m: 1.0, n0 })
+            })
+            .collect()
+    }
+
+    /// `log p(x_i)` summed over the rows of `data`.
+    pub fn log_likelihood(&self, data: &DMatrix<f64>) -> Result<f64> {
+        let logobs = self.logobs(data)?;
+        Ok((0..data.nrows()).map(|i| logsumexp(logobs.row(i).transpose().as_slice())).sum())
+    }
+
+    fn logobs(&self, pts: &DMatrix<f64>) -> Result<DMatrix<f64>> {
+        if self.mu.is_empty() {
+            return Err(Error::InvalidArgument("the GMM has not been fitted yet; call update first".into()));
+        }
+        let d = self.mu[0].len();
+        if pts.ncols() != d {
+            return Err(Error::dim("GMM query point dimension", pts.ncols(), d));
+        }
+        check_finite("GMM query points", pts.as_slice())?;
+        let n = pts.nrows();
+        let mut logobs = DMatrix::zeros(n, self.mu.len());
+        let mut xt = DMatrix::zeros(n, d);
+        let mut phi = DMatrix::zeros(n, lifted_width(d));
+        lift_into(pts, &self.center, &mut xt, &mut phi);
+        self.estep_lifted(&phi, &mut DMatrix::zeros(0, 0), &mut logobs);
+        Ok(logobs)
+    }
+
+    /// GPS `clusterwts`: the log cluster posterior averaged over the rows of `pts`, `[K]`.
+    pub fn cluster_log_weights(&self, pts: &DMatrix<f64>) -> Result<Vec<f64>> {
+        let logobs = self.logobs(pts)?;
+        let (n, k) = logobs.shape();
+        let mut logw = DMatrix::zeros(n, k);
+        for i in 0..n {
+            let row: Vec<f64> = logobs.row(i).iter().copied().collect();
+            let l = logsumexp(&row);
+            for c in 0..k {
+                logw[(i, c)] = row[c] - l;
+            }
+        }
+        Ok((0..k).map(|c| logsumexp(logw.column(c).as_slice()) - (n as f64).ln()).collect())
+    }
+
+    /// GPS `moments`: mean and covariance of the mixture with weights `exp(logwts)`:
+    /// `μ = Σ w_k μ_k`, `Σ = Σ w_k (Σ_k + (μ_k − μ)(μ_k − μ)ᵀ)`.
+    pub fn moments(&self, logwts: &[f64]) -> Result<(DVector<f64>, DMatrix<f64>)> {
+        if self.mu.is_empty() {
+            return Err(Error::InvalidArgument("the GMM has not been fitted yet; call update first".into()));
+        }
+        if logwts.len() != self.mu.len() {
+            return Err(Error::dim("GMM moment weights", logwts.len(), self.mu.len()));
+        }
+        let d = self.mu[0].len();
+        let wts: Vec<f64> = logwts.iter().map(|l| l.exp()).collect();
+        let mut mu = DVector::zeros(d);
+        for (m, w) in self.mu.iter().zip(&wts) {
+            mu.axpy(*w, m, 1.0);
+        }
+        let mut sigma = DMatrix::zeros(d, d);
+        for ((m, s), w) in self.mu.iter().zip(&self.sigma).zip(&wts) {
+            let diff = m - &mu;
+            add_scaled(&mut sigma, *w, s);
+            sigma.ger(*w, &diff, &diff, 1.0);
+        }
+        Ok((mu, sigma))
+    }
+
+    /// GPS `inference`: the NIW prior for the points `pts` — the mixture moments under their
+    /// averaged cluster posterior, `m = 1`, `n0 = (N − 2 − D)/N` with N the number of fitted
+    /// points (GPS normalizes both by N). Φ is the plain mixture covariance here (the caller
+    /// multiplies by the strength-scaled m).
+    pub fn inference(&self, pts: &DMatrix<f64>) -> Result<NiwPrior> {
+        let logwts = self.cluster_log_weights(pts)?;
+        let (mu0, phi) = self.moments(&logwts)?;
+        let nf = self.n_fit as f64;
+        let n0 = (nf - 2.0 - mu0.len() as f64) / nf;
+        Ok(NiwPrior { mu0, phi, m: 1.0, n0 })
+    }
+}
+
+/// `Σ_i (x_i − μ)(x_i − μ)ᵀ` over the rows of `data`.
+fn scatter(data: &DMatrix<f64>, mu: &DVector<f64>) -> DMatrix<f64> {
+    let mut c = data.clone();
+    for mut r in c.row_iter_mut() {
+        r -= mu.transpose();
+    }
+    let d = data.ncols();
+    let mut s = DMatrix::zeros(d, d);
+    scatter_rows(c.as_slice(), c.nrows(), d, &mut s);
+    s
+}
+
+/// `out ← Aᵀ A` for the column-major `[m, d]` slice `a` (any m, including 0).
+fn scatter_rows(a: &[f64], m: usize, d: usize, out: &mut DMatrix<f64>) {
+    let av = DMatrixView::<f64, Dyn, Dyn>::from_slice_with_strides(a, m, d, 1, m.max(1));
+    if m > 5 && d > 5 {
+        // matrixmultiply's path takes the strided transpose directly.
+        let at = DMatrixView::<f64, Dyn, Dyn>::from_slice_with_strides(a, d, m, m.max(1), 1);
+        out.gemm(1.0, &at, &av, 0.0);
+    } else {
+        out.fill(0.0);
+        for i in 0..m {
+            let r = av.row(i).transpose();
+            out.ger(1.0, &r, &r, 1.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_distr::{Distribution, StandardNormal};
+
+    fn blobs(centers: &[[f64; 3]], per: usize, sd: f64, seed: u64) -> DMatrix<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n = centers.len() * per;
+        DMatrix::from_fn(n, 3, |i, j| {
+            let z: f64 = StandardNormal.sample(&mut rng);
+            centers[i % centers.len()][j] + sd * z
+        })
+    }
+
+    #[test]
+    fn em_recovers_separated_means_and_likelihood_never_decreases() {
+        let centers = [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 5.0]];
+        let data = blobs(&centers, 200, 0.5, 4);
+        let mut g = Gmm::new();
+        let config = GmmConfig { tol: 1e-9, ..Default::default() };
+        g.update(&data, 3, &config).unwrap();
+        for c in &centers {
+            let c = DVector::from_column_slice(c);
+            let best = g.means().iter().map(|m| (m - &c).norm()).fold(f64::INFINITY, f64::min);
+            assert!(best < 0.15, "no GMM mean within 0.15 of {c}: means {:?}", g.means());
+        }
+        for w in g.weights() {
+            assert!((w - 1.0 / 3.0).abs() < 0.02, "weights {:?}", g.weights());
+        }
+        let ll = g.log_likelihoods();
+        assert!(ll.len() >= 2);
+        for p in ll.windows(2) {
+            assert!(p[1] >= p[0] - 1e-8 * p[0].abs(), "log-likelihood decreased: {ll:?}");
+        }
+        // Covariances near sd² I.
+        for s in g.covariances() {
+            assert!((s - DMatrix::identity(3, 3) * 0.25).amax() < 0.08, "{s}");
+        }
+    }
+
+    #[test]
+    fn em_likelihood_is_monotone_from_a_poor_start() {
+        // Overlapping clusters and more components than blobs: EM has work to do.
+        let data = blobs(&[[0.0, 0.0, 0.0], [1.5, 0.5, 0.0]], 150, 1.0, 5);
+        let mut g = Gmm::new();
+        g.update(&data, 4, &GmmConfig { tol: 1e-10, max_iterations: 60, ..Default::default() }).unwrap();
+        let ll = g.log_likelihoods();
+        assert!(ll.len() > 5, "{ll:?}");
+        for p in ll.windows(2) {
+            assert!(p[1] >= p[0] - 1e-8 * p[0].abs(), "log-likelihood decreased: {ll:?}");
+        }
+        let direct = g.log_likelihood(&data).unwrap();
+        assert!(direct >= *ll.last().unwrap() - 1e-6);
+    }
+
+    #[test]
+    fn lifted_estep_and_grouped_inference_match_the_direct_formulas() {
+        let data = blobs(&[[0.0, 0.0, 0.0], [4.0, 1.0, -2.0], [1.0, 5.0, 3.0]], 60, 0.7, 7);
+        let mut g = Gmm::new();
+        g.update(&data, 3, &GmmConfig::default()).unwrap();
+        // log π_k + log N(x; μ_k, Σ_k) from an explicit inverse.
+        let pts = data.rows(0, 12).into_owned();
+        let logobs = g.logobs(&pts).unwrap();
+        for c in 0..3 {
+            let inv = g.covariances()[c].clone().try_inverse().unwrap();
+            let ld = g.covariances()[c].determinant().ln();
+            for i in 0..12 {
+                let r = pts.row(i).transpose() - &g.means()[c];
+                let want = g.log_weights()[c]
+                    - 0.5 * (r.dot(&(&inv * &r)) + ld + 3.0 * (2.0 * std::f64::consts::PI).ln());
+                assert!((logobs[(i, c)] - want).abs() < 1e-9 * want.abs().max(1.0), "{} vs {want}", logobs[(i, c)]);
+            }
+        }
+        let grouped = g.inference_groups(&pts, 4).unwrap();
+        for (j, p) in grouped.iter().enumerate() {
+            let q = g.inference(&pts.rows(4 * j, 4).into_owned()).unwrap();
+            assert!((&p.mu0 - &q.mu0).amax() < 1e-12 && (&p.phi - &q.phi).amax() < 1e-10, "group {j}");
+            assert_eq!((p.m, p.n0), (q.m, q.n0));
+        }
+        assert!(g.inference_groups(&pts, 5).is_err());
+    }
+
+    #[test]
+    fn bad_gmm_input_is_an_error() {
+        let mut g = Gmm::new();
+        let mut data = blobs(&[[0.0; 3]], 10, 1.0, 6);
+        assert!(matches!(g.update(&data, 20, &GmmConfig::default()), Err(Error::TooFewSamples { .. })));
+        data[(3, 1)] = f64::NAN;
+        assert!(matches!(g.update(&data, 2, &GmmConfig::default()), Err(Error::NonFinite { .. })));
+        assert!(g.inference(&DMatrix::zeros(1, 3)).is_err());
+    }
+}

@@ -1,0 +1,39 @@
+//! Guided cost learning: the numerical core of guided policy search under unknown dynamics
+//! (Levine & Abbeel 2014) as the GCL paper uses it (Finn, Levine & Abbeel 2016, App. A).
+//!
+//! # Layout
+//! - [`policy`]: time-varying linear-Gaussian policies `N(K_t x + k_t, Σ_t)`, their
+//!   log-likelihood, conversion to and from the wire controller, initializations.
+//! - [`sample`]: the N trajectories of one condition, built from rollouts.
+//! - [`dynamics`]: per-timestep linear-Gaussian fit with a normal-inverse-Wishart prior, the GMM
+//!   fitted by EM that the prior comes from, and the initial-state distribution.
+//! - [`cost`]: per-timestep quadratizations (`l, lx, lu, lxx, luu, lux`) of quadratic,
+//!   distance, summed and Nav2D costs, and the averaged quadratic model the LQR uses.
+//! - [`traj_opt`]: the KL-constrained MaxEnt LQR (backward/forward passes, trajectory KL, the η
+//!   search) and the step-size rule.
+//! - [`error`]: the one error enum.
+//!
+//! Names follow GPS (`Fm`, `fv`, `dyn_covar`, `cc/cv/Cm`, `kl_step`, `step_mult`, `eta`).
+//! Nothing here does I/O or networking.
+
+// Index loops mirror the formulas (and the GPS code) term by term; iterator chains over
+// several arrays at once would hide which index is which.
+#![allow(clippy::needless_range_loop)]
+
+pub mod algorithm;
+pub mod bench;
+pub mod cost;
+pub mod demos;
+pub mod dynamics;
+pub mod error;
+pub mod optimize;
+mod linalg;
+pub mod policy;
+pub mod sample;
+pub mod sampler;
+pub mod traj_opt;
+
+pub use error::{Error, Result};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,240 @@
+//! Small dense helpers on nalgebra's column-major `DMatrix`, written to work in place.
+//!
+//! nalgebra's own decompositions allocate their results; these reuse caller-owned buffers so the
+//! LQR passes and the EM loops do not allocate per step. Products go through `DMatrix::gemm`,
+//! which hands matrices larger than 5×5 to `matrixmultiply` (optimized even in debug builds,
+//! since dependencies are built at opt-level 3); [`gemm_tn`] and [`gemm_nt`] give it
+//! transposes without copying.
+
+use nalgebra::{DMatrix, DMatrixView, Dyn, Matrix, Storage, StorageMut};
+
+/// `aᵀ` as a strided view of `a`'s storage (no copy). Only for `matrixmultiply`'s path of
+/// `gemm` (every dimension > 5): nalgebra 0.35's generic fallback mishandles vectors with a row
+/// stride other than 1, which is why [`gemm_tn`]/[`gemm_nt`] pick the path themselves.
+fn tr(a: &DMatrix<f64>) -> DMatrixView<'_, f64, Dyn, Dyn> {
+    let (r, c) = a.shape();
+    DMatrixView::<f64, Dyn, Dyn>::from_slice_with_strides(a.as_slice(), c, r, r.max(1), 1)
+}
+
+/// Whether nalgebra's `gemm` hands `c ← a b` (a `[m, k]`, c `[m, n]`) to `matrixmultiply`.
+fn fast(m: usize, k: usize, n: usize) -> bool {
+    m > 5 && n > 5 && k > 5
+}
+
+/// `c ← alpha aᵀ b + beta c`.
+pub(crate) fn gemm_tn<S1, S3>(
+    c: &mut Matrix<f64, Dyn, Dyn, S1>,
+    alpha: f64,
+    a: &DMatrix<f64>,
+    b: &Matrix<f64, Dyn, Dyn, S3>,
+    beta: f64,
+) where
+    S1: StorageMut<f64, Dyn, Dyn>,
+    S3: Storage<f64, Dyn, Dyn>,
+{
+    if fast(a.ncols(), a.nrows(), c.ncols()) {
+        c.gemm(alpha, &tr(a), b, beta);
+    } else {
+        c.gemm_tr(alpha, a, b, beta);
+    }
+}
+
+/// `c ← alpha a bᵀ + beta c`.
+pub(crate) fn gemm_nt<S1, S2>(
+    c: &mut Matrix<f64, Dyn, Dyn, S1>,
+    alpha: f64,
+    a: &Matrix<f64, Dyn, Dyn, S2>,
+    b: &DMatrix<f64>,
+    beta: f64,
+) where
+    S1: StorageMut<f64, Dyn, Dyn>,
+    S2: Storage<f64, Dyn, Dyn>,
+{
+    if fast(a.nrows(), a.ncols(), c.ncols()) {
+        c.gemm(alpha, a, &tr(b), beta);
+    } else {
+        if beta == 0.0 {
+            c.fill(0.0);
+        } else {
+            c.scale_mut(beta);
+        }
+        for k in 0..a.ncols() {
+            c.ger(alpha, &a.column(k), &b.column(k), 1.0);
+        }
+    }
+}
+
+/// `dst ← srcᵀ`.
+pub(crate) fn copy_transpose<S1: StorageMut<f64, Dyn, Dyn>>(dst: &mut Matrix<f64, Dyn, Dyn, S1>, src: &DMatrix<f64>) {
+    for j in 0..src.ncols() {
+        for i in 0..src.nrows() {
+            dst[(j, i)] = src[(i, j)];
+        }
+    }
+}
+
+/// `y ← y + alpha·x` for same-shaped matrices.
+pub(crate) fn add_scaled(y: &mut DMatrix<f64>, alpha: f64, x: &DMatrix<f64>) {
+    debug_assert_eq!(y.shape(), x.shape());
+    for (a, b) in y.as_mut_slice().iter_mut().zip(x.as_slice()) {
+        *a += alpha * b;
+    }
+}
+
+/// `a ← (a + aᵀ)/2`.
+pub(crate) fn symmetrize(a: &mut DMatrix<f64>) {
+    let n = a.nrows();
+    let s = a.as_mut_slice();
+    for j in 0..n {
+        for i in j + 1..n {
+            let v = 0.5 * (s[j * n + i] + s[i * n + j]);
+            s[j * n + i] = v;
+            s[i * n + j] = v;
+        }
+    }
+}
+
+/// Overwrites the SPD matrix `a` with its lower Cholesky factor `L` (`a = L Lᵀ`, upper part set to
+/// zero). Returns `false`, leaving `a` partly overwritten, when `a` is not positive definite (a
+/// non-positive or non-finite pivot).
+pub(crate) fn cholesky_in_place(a: &mut DMatrix<f64>) -> bool {
+    let n = a.nrows();
+    debug_assert_eq!(n, a.ncols());
+    let s = a.as_mut_slice();
+    for j in 0..n {
+        let mut d = s[j * n + j];
+        for k in 0..j {
+            d -= s[k * n + j] * s[k * n + j];
+        }
+        if d.is_nan() || d <= 0.0 || !d.is_finite() {
+            return false;
+        }
+        let d = d.sqrt();
+        s[j * n + j] = d;
+        for i in j + 1..n {
+            let mut v = s[j * n + i];
+            for k in 0..j {
+                v -= s[k * n + i] * s[k * n + j];
+            }
+            s[j * n + i] = v / d;
+        }
+        for i in 0..j {
+            s[j * n + i] = 0.0;
+        }
+    }
+    true
+}
+
+/// Solves `L Lᵀ X = B` in place (`b` becomes `X`), `l` lower-triangular with a positive diagonal.
+pub(crate) fn cholesky_solve(l: &DMatrix<f64>, b: &mut DMatrix<f64>) {
+    cholesky_solve_slice(l, b.as_mut_slice());
+}
+
+/// [`cholesky_solve`] on column-major data: `b` holds one or more columns of length n.
+pub(crate) fn cholesky_solve_slice(l: &DMatrix<f64>, b: &mut [f64]) {
+    let n = l.nrows();
+    let ls = l.as_slice();
+    for col in b.chunks_exact_mut(n) {
+        for i in 0..n {
+            let mut v = col[i];
+            for k in 0..i {
+                v -= ls[k * n + i] * col[k];
+            }
+            col[i] = v / ls[i * n + i];
+        }
+        for i in (0..n).rev() {
+            let mut v = col[i];
+            for k in i + 1..n {
+                v -= ls[i * n + k] * col[k];
+            }
+            col[i] = v / ls[i * n + i];
+        }
+    }
+}
+
+/// `out ← L⁻¹` for lower-triangular `l` with a positive diagonal.
+pub(crate) fn lower_inverse(l: &DMatrix<f64>, out: &mut DMatrix<f64>) {
+    let n = l.nrows();
+    let ls = l.as_slice();
+    let o = out.as_mut_slice();
+    o.fill(0.0);
+    for c in 0..n {
+        o[c * n + c] = 1.0 / ls[c * n + c];
+        for i in c + 1..n {
+            let mut v = 0.0;
+            for k in c..i {
+                v -= ls[k * n + i] * o[c * n + k];
+            }
+            o[c * n + i] = v / ls[i * n + i];
+        }
+    }
+}
+
+/// `out ← (L Lᵀ)⁻¹`, symmetric, using `scratch` (n×n) for `L⁻¹`.
+pub(crate) fn cholesky_inverse(l: &DMatrix<f64>, scratch: &mut DMatrix<f64>, out: &mut DMatrix<f64>) {
+    lower_inverse(l, scratch);
+    // (L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹
+    gemm_tn(out, 1.0, scratch, scratch, 0.0);
+    symmetrize(out);
+}
+
+/// `log det(L Lᵀ) = 2 Σ log L_ii`.
+pub(crate) fn cholesky_logdet(l: &DMatrix<f64>) -> f64 {
+    2.0 * (0..l.nrows()).map(|i| l[(i, i)].ln()).sum::<f64>()
+}
+
+/// The lower Cholesky factor of an SPD matrix, or `None`.
+#[cfg(test)]
+pub(crate) fn cholesky(a: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let mut l = a.clone();
+    cholesky_in_place(&mut l).then_some(l)
+}
+
+/// `ln Σ exp(v)`, stable; `-∞` for an empty or all `-∞` input.
+pub(crate) fn logsumexp(v: &[f64]) -> f64 {
+    let m = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if m == f64::NEG_INFINITY {
+        return m;
+    }
+    m + v.iter().map(|x| (x - m).exp()).sum::<f64>().ln()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cholesky_helpers_match_definitions() {
+        let b = DMatrix::from_fn(7, 7, |i, j| ((i * 7 + j) as f64 * 0.37).sin());
+        let a = &b * b.transpose() + DMatrix::identity(7, 7) * 0.5;
+        let l = cholesky(&a).unwrap();
+        assert!((&l * l.transpose() - &a).norm() < 1e-12);
+        let mut s = DMatrix::zeros(7, 7);
+        let mut inv = DMatrix::zeros(7, 7);
+        cholesky_inverse(&l, &mut s, &mut inv);
+        assert!((&inv * &a - DMatrix::identity(7, 7)).norm() < 1e-10);
+        let mut x = DMatrix::from_fn(7, 3, |i, j| (i + j) as f64);
+        let rhs = x.clone();
+        cholesky_solve(&l, &mut x);
+        assert!((&a * &x - rhs).norm() < 1e-10);
+        assert!((cholesky_logdet(&l) - a.determinant().ln()).abs() < 1e-10);
+        for (r, k, c) in [(7, 3, 7), (7, 7, 7), (2, 9, 3)] {
+            let x = DMatrix::from_fn(k, r, |i, j| (i as f64 - 0.3 * j as f64).cos());
+            let y = DMatrix::from_fn(k, c, |i, j| (i as f64 * 0.7 + j as f64).sin());
+            let mut out = DMatrix::from_element(r, c, 1.0);
+            gemm_tn(&mut out, 2.0, &x, &y, 0.5);
+            assert!((&out - (x.transpose() * &y * 2.0 + DMatrix::from_element(r, c, 0.5))).norm() < 1e-12);
+            let xt = x.transpose();
+            let yt = y.transpose();
+            let mut out = DMatrix::from_element(r, c, 1.0);
+            gemm_nt(&mut out, 2.0, &xt, &yt, 0.5);
+            assert!((&out - (&xt * &y * 2.0 + DMatrix::from_element(r, c, 0.5))).norm() < 1e-12);
+            let mut tt = DMatrix::zeros(r, k);
+            copy_transpose(&mut tt, &x);
+            assert_eq!(tt, xt);
+        }
+        let mut neg = -a;
+        assert!(!cholesky_in_place(&mut neg));
+        assert!((logsumexp(&[1000.0, 1000.0]) - (1000.0 + 2f64.ln())).abs() < 1e-12);
+    }
+}

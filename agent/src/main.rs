@@ -1,0 +1,360 @@
+//! `gcl`: the policy step of guided cost learning from the command line.
+//!
+//! - `gcl optimize --env ADDRESS --cost true`: trajectory optimization of one controller per
+//!   condition under the task's true cost; prints per-iteration cost, KL, step_mult and the
+//!   task metric.
+//! - `gcl demos --env ADDRESS --out FILE`: the same, then records demonstrations from the final
+//!   controllers (the paper's way of making them) into a demos file (`gcl::demos`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+use gcl::algorithm::{AlgorithmConfig, TrajOptAlgorithm};
+use gcl::cost::true_cost;
+use gcl::demos::Demos;
+use gcl::optimize::{self, Init, IterationSummary, OptimizeConfig, TaskInfo};
+use gcl::sampler::{Sampler, SamplerOptions};
+
+#[derive(Parser)]
+#[command(name = "gcl", version, about = "Guided cost learning: policy optimization under unknown dynamics")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Optimize one linear-Gaussian controller per condition under a known cost.
+    Optimize {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Print a machine-readable summary (JSON) as the last line.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Optimize with the true cost, then record demonstrations from the final controllers.
+    Demos {
+        #[command(flatten)]
+        run: RunArgs,
+        /// The demos file to write (safetensors; see docs/demos.md).
+        #[arg(long)]
+        out: PathBuf,
+        /// Demonstrations recorded per condition.
+        #[arg(long, default_value_t = 2)]
+        demos_per_condition: usize,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum CostArg {
+    /// The task's own cost, as its env describes it in the handshake metadata.
+    True,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum InitArg {
+    /// LQR holding the start state under guessed position-velocity dynamics (GPS init_lqr).
+    Lqr,
+    /// Zero-mean Gaussian noise.
+    Zero,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Where the env is: local:ENV_ID (in-process) or grpc://HOST:PORT.
+    #[arg(long, default_value = "local:PointMass-v0")]
+    env: String,
+    /// Env id on a server that serves several.
+    #[arg(long)]
+    env_id: Option<String>,
+    /// The cost to optimize.
+    #[arg(long, value_enum, default_value_t = CostArg::True)]
+    cost: CostArg,
+    /// Condition numbers, e.g. 0,3,5; default: every condition the env declares.
+    #[arg(long, value_delimiter = ',')]
+    conditions: Vec<usize>,
+    /// Iterations.
+    #[arg(long, default_value_t = 10)]
+    iterations: usize,
+    /// Rollouts per condition and iteration.
+    #[arg(long, default_value_t = 5)]
+    samples: usize,
+    /// Steps per rollout; default: the env's time limit.
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// Base KL step per time step (GPS kl_step).
+    #[arg(long, default_value_t = 0.2)]
+    kl_step: f64,
+    /// Entropy weight ν: 1 is maximum-entropy (GCL), 0 the plain KL-constrained LQR.
+    #[arg(long, default_value_t = 1.0)]
+    nu: f64,
+    /// Initial controllers.
+    #[arg(long, value_enum, default_value_t = InitArg::Zero)]
+    init: InitArg,
+    /// Initial action variance; default (0.3 · half the action range)².
+    #[arg(long)]
+    init_var: Option<f64>,
+    /// Seed of the noise and the resets.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Env instances (threads for local:, server instances for grpc://); 0: automatic.
+    #[arg(long, default_value_t = 0)]
+    parallel: usize,
+    /// Directory for the resolved config and per-iteration metrics (config.json, metrics.jsonl).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+}
+
+impl RunArgs {
+    fn config(&self) -> OptimizeConfig {
+        let mut algorithm = AlgorithmConfig::default();
+        algorithm.traj_opt.kl_step = self.kl_step;
+        algorithm.traj_opt.nu = self.nu;
+        OptimizeConfig {
+            conditions: self.conditions.clone(),
+            iterations: self.iterations,
+            samples_per_condition: self.samples,
+            horizon: self.horizon,
+            seed: self.seed,
+            init: match self.init {
+                InitArg::Lqr => Init::Lqr,
+                InitArg::Zero => Init::Zero,
+            },
+            init_var: self.init_var,
+            algorithm,
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let r = match cli.command {
+        Command::Optimize { run, json } => run_optimize(&run, json).map(|_| ()),
+        Command::Demos { run, out, demos_per_condition } => run_demos(&run, &out, demos_per_condition),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Everything one run produced.
+struct Outcome {
+    sampler: Sampler,
+    task: TaskInfo,
+    algorithm: TrajOptAlgorithm,
+    cost: gcl::cost::BoxedCost,
+    summaries: Vec<IterationSummary>,
+    final_cost: f64,
+    final_metrics: Vec<(String, f64)>,
+    elapsed: Duration,
+}
+
+fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
+    let config = args.config();
+    if config.iterations == 0 {
+        bail!("--iterations must be ≥ 1");
+    }
+    let started = Instant::now();
+    let opts = SamplerOptions { env_id: args.env_id.clone(), parallel: args.parallel, ..Default::default() };
+    let mut sampler = Sampler::connect(&args.env, &opts)?;
+    let (dx, du) = sampler.dims();
+    let task = TaskInfo::new(sampler.spec(), dx, du, &config)?;
+    let cost = match args.cost {
+        CostArg::True => true_cost(sampler.spec(), dx, du)?,
+    };
+    let policies = optimize::initial_policies(&mut sampler, &task, &config)?;
+    let mut algorithm = TrajOptAlgorithm::new(config.algorithm, policies)?;
+
+    let mut metrics_file = match &args.run_dir {
+        Some(dir) => Some(start_run_dir(dir, args, &config, &task)?),
+        None => None,
+    };
+    eprintln!(
+        "gcl optimize: {} ({}), dX = {dx}, dU = {du}, T = {}, {} conditions × {} samples, {} iterations",
+        task.env_id,
+        args.env,
+        task.horizon,
+        task.conditions.len(),
+        config.samples_per_condition,
+        config.iterations
+    );
+    let bar = ProgressBar::new(config.iterations as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}")
+            .expect("valid template"),
+    );
+    let summaries = optimize::run(&mut sampler, &task, &mut algorithm, cost.as_ref(), &config, |s, _| {
+        let line = format_summary(s);
+        // A hidden bar (stderr not a terminal) drops println; the log must still show the lines.
+        if bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            bar.println(&line);
+        }
+        bar.set_message(format!("cost {:.4}", s.cost));
+        bar.inc(1);
+        if let Some(f) = metrics_file.as_mut() {
+            use std::io::Write;
+            let record = json!({
+                "iteration": s.iteration, "cost": s.cost, "kl": s.kl, "kl_target": s.kl_target,
+                "step_mult": s.step_mult, "metrics": metrics_json(&s.metrics),
+                "conditions": s.conditions.iter().map(|c| json!({
+                    "sample_cost": c.sample_cost, "kl": c.kl, "kl_target": c.kl_target, "eta": c.eta,
+                    "step_mult": c.step_mult, "dual_iterations": c.dual_iterations, "converged": c.converged,
+                    "entropy": c.entropy,
+                })).collect::<Vec<_>>(),
+            });
+            writeln!(f, "{record}")
+                .and_then(|_| f.flush())
+                .map_err(|e| gcl::Error::File { path: "metrics.jsonl".into(), reason: e.to_string() })?;
+        }
+        Ok(())
+    });
+    bar.finish_and_clear();
+    let summaries = summaries?;
+    let eval_n = config.samples_per_condition;
+    let (final_cost, final_metrics, _) =
+        optimize::evaluate(&mut sampler, &task, &algorithm.policies(), cost.as_ref(), eval_n, config.seed, true)?;
+    let (mean_cost, mean_metrics, _) =
+        optimize::evaluate(&mut sampler, &task, &algorithm.policies(), cost.as_ref(), 1, config.seed, false)?;
+    let elapsed = started.elapsed();
+    println!("final ({eval_n} samples per condition): cost {final_cost:.4}{}", format_metrics(&final_metrics));
+    println!("final (controller means, no noise): cost {mean_cost:.4}{}", format_metrics(&mean_metrics));
+    if json {
+        let summary = json!({
+            "env_id": task.env_id,
+            "address": args.env,
+            "iterations": summaries.len(),
+            "conditions": task.conditions,
+            "samples_per_condition": config.samples_per_condition,
+            "horizon": task.horizon,
+            "history": summaries.iter().map(|s| json!({
+                "iteration": s.iteration, "cost": s.cost, "kl": s.kl, "kl_target": s.kl_target,
+                "step_mult": s.step_mult, "metrics": metrics_json(&s.metrics),
+            })).collect::<Vec<_>>(),
+            "final": {"cost": final_cost, "metrics": metrics_json(&final_metrics)},
+            "final_mean": {"cost": mean_cost, "metrics": metrics_json(&mean_metrics)},
+            "seconds": elapsed.as_secs_f64(),
+        });
+        println!("{summary}");
+    }
+    Ok(Outcome { sampler, task, algorithm, cost, summaries, final_cost, final_metrics, elapsed })
+}
+
+fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Result<()> {
+    if per_condition == 0 {
+        bail!("--demos-per-condition must be ≥ 1");
+    }
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty())
+        && !parent.is_dir()
+    {
+        bail!("{}: the directory {} does not exist", out.display(), parent.display());
+    }
+    let mut o = run_optimize(args, false)?;
+    let policies = o.algorithm.policies();
+    let (_, metrics, trajs) = optimize::evaluate(
+        &mut o.sampler,
+        &o.task,
+        &policies,
+        o.cost.as_ref(),
+        per_condition,
+        args.seed ^ 0xD3_05,
+        true,
+    )?;
+    let (t, dx, du) = (o.task.horizon, o.task.dx, o.task.du);
+    let mut d = Demos {
+        env_id: o.task.env_id.clone(),
+        horizon: t,
+        dx,
+        du,
+        conditions: o.task.conditions.clone(),
+        task: o.sampler.spec().metadata.clone(),
+        states: Vec::new(),
+        actions: Vec::new(),
+        rewards: Vec::new(),
+        noise: Vec::new(),
+        condition: Vec::new(),
+        controllers: policies.iter().map(|p| (*p).clone()).collect(),
+        created_by: format!("gcl demos {} (gcl {})", args.env, env!("CARGO_PKG_VERSION")),
+    };
+    for (m, ts) in trajs.iter().enumerate() {
+        for tr in ts {
+            d.states.extend_from_slice(&tr.states);
+            d.actions.extend_from_slice(&tr.applied_actions);
+            d.rewards.extend_from_slice(&tr.rewards);
+            d.noise.extend_from_slice(&tr.noise);
+            d.condition.push(m);
+        }
+    }
+    d.save(out).with_context(|| format!("writing {}", out.display()))?;
+    println!(
+        "wrote {} demonstrations ({} conditions × {per_condition}) to {}{}; {:.1} s",
+        d.len(),
+        d.conditions.len(),
+        out.display(),
+        format_metrics(&metrics),
+        o.elapsed.as_secs_f64()
+    );
+    let _ = (&o.summaries, o.final_cost, &o.final_metrics);
+    Ok(())
+}
+
+fn metrics_json(m: &[(String, f64)]) -> serde_json::Value {
+    serde_json::Value::Object(m.iter().map(|(k, v)| (k.clone(), json!(v))).collect())
+}
+
+fn format_metrics(m: &[(String, f64)]) -> String {
+    m.iter().map(|(k, v)| format!(", {k} {v:.4}")).collect()
+}
+
+fn format_summary(s: &IterationSummary) -> String {
+    format!(
+        "iter {:3}  cost {:12.4}  kl {:9.3} / {:9.3}  step_mult {:6.3}{}",
+        s.iteration,
+        s.cost,
+        s.kl,
+        s.kl_target,
+        s.step_mult,
+        format_metrics(&s.metrics)
+    )
+}
+
+/// Creates the run directory with the resolved config; returns the metrics file.
+fn start_run_dir(
+    dir: &std::path::Path,
+    args: &RunArgs,
+    config: &OptimizeConfig,
+    task: &TaskInfo,
+) -> Result<std::fs::File> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let a = &config.algorithm;
+    let resolved = json!({
+        "env": args.env, "env_id": task.env_id, "dx": task.dx, "du": task.du, "horizon": task.horizon,
+        "conditions": task.conditions, "iterations": config.iterations,
+        "samples_per_condition": config.samples_per_condition, "seed": config.seed, "init": config.init,
+        "init_var": config.init_var, "cost": "true",
+        "traj_opt": {"nu": a.traj_opt.nu, "kl_step": a.traj_opt.kl_step, "min_eta": a.traj_opt.min_eta,
+                     "max_eta": a.traj_opt.max_eta, "del0": a.traj_opt.del0, "max_iterations": a.traj_opt.max_iterations},
+        "step_size": {"min_step_mult": a.step_size.min_step_mult, "max_step_mult": a.step_size.max_step_mult},
+        "dynamics": {"regularization": a.dynamics.regularization, "initial_state_var": a.dynamics.initial_state_var},
+        "prior": {"min_samples_per_cluster": a.prior.min_samples_per_cluster, "max_clusters": a.prior.max_clusters,
+                  "max_samples": a.prior.max_samples, "strength": a.prior.strength},
+        "initial_eta": a.initial_eta, "initial_step_mult": a.initial_step_mult,
+    });
+    let tmp = dir.join(".config.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&resolved)? + "\n")
+        .and_then(|_| std::fs::rename(&tmp, dir.join("config.json")))
+        .with_context(|| format!("writing {}/config.json", dir.display()))?;
+    std::fs::File::create(dir.join("metrics.jsonl"))
+        .with_context(|| format!("creating {}/metrics.jsonl", dir.display()))
+}

@@ -1,0 +1,220 @@
+//! Trajectories from any env address, through server-side rollouts.
+//!
+//! The policy step needs N samples per condition from time-varying linear-Gaussian controllers.
+//! A [`Sampler`] takes a batch of `(controller, rollout spec)` pairs and returns one
+//! [`Trajectory`] each, in order, whatever the address:
+//! - `local:ENV_ID`: envs of the native registry in this process, one per worker thread, the
+//!   batch spread over the threads (conditions in parallel);
+//! - `grpc://HOST:PORT`: one session with several env instances on the server and one
+//!   `Rollout` request for the whole batch, each spec carrying its own controller; the server
+//!   runs the controllers next to the physics and spreads the specs over its instances.
+//!
+//! The sampler checks once, at connect time, that the env has flat Box spaces (the state is
+//! the flattened observation, the action a vector), so the hot path only moves numbers.
+
+use std::num::NonZeroUsize;
+
+use gymwire_bridge::{Address, BridgeError, Client, ClientConfig, OpenOptions, Session};
+use gymwire_proto::controller::LinearGaussianController;
+use gymwire_proto::rollout::{RolloutSpec, Trajectory, rollout};
+use gymwire_proto::{Env, EnvSpec, Space};
+
+use crate::error::{Error, Result};
+
+/// How to reach the env.
+#[derive(Clone, Debug, Default)]
+pub struct SamplerOptions {
+    /// Env id on a server that serves several; `None` for the server's default.
+    pub env_id: Option<String>,
+    /// Env instances (threads for `local:`, server instances for `grpc://`); 0 picks one per
+    /// core here, and the server's default number remotely.
+    pub parallel: usize,
+    /// Timeouts and message sizes of the gRPC client.
+    pub client: ClientConfig,
+}
+
+/// A source of trajectories: see the module docs.
+pub struct Sampler {
+    address: String,
+    spec: EnvSpec,
+    dx: usize,
+    du: usize,
+    backend: Backend,
+}
+
+enum Backend {
+    Local { envs: Vec<Box<dyn Env>> },
+    Grpc { runtime: tokio::runtime::Runtime, session: Box<Option<Session>> },
+}
+
+impl Sampler {
+    /// Connects to `address` (`local:ENV_ID` or `grpc://HOST:PORT`) and checks the env's spaces.
+    pub fn connect(address: &str, opts: &SamplerOptions) -> Result<Sampler> {
+        let env_err = |reason: String| Error::Env { address: address.to_string(), reason };
+        let bridge_err = |e: BridgeError| env_err(e.to_string());
+        let (spec, backend) = match Address::parse(address).map_err(bridge_err)? {
+            Address::Local { env_id } => {
+                if let Some(id) = &opts.env_id
+                    && id != &env_id
+                {
+                    return Err(env_err(format!("--env-id {id} disagrees with the address's env {env_id}")));
+                }
+                let n = match opts.parallel {
+                    0 => std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
+                    n => n,
+                };
+                let registry = gymwire_envs::registry();
+                let envs = (0..n).map(|_| registry.make(&env_id, None)).collect::<gymwire_proto::Result<Vec<_>>>()?;
+                (envs[0].spec().clone(), Backend::Local { envs })
+            }
+            Address::Grpc { authority } => {
+                let runtime = tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(1)
+                    .thread_name("gcl-sampler")
+                    .enable_all()
+                    .build()
+                    .map_err(|e| env_err(format!("cannot start the client runtime: {e}")))?;
+                let mut options = OpenOptions::env(opts.env_id.clone().unwrap_or_default());
+                options.num_envs = u32::try_from(opts.parallel).unwrap_or(u32::MAX);
+                let session = runtime.block_on(async {
+                    let client = Client::connect(&authority, opts.client.clone()).await?;
+                    if opts.parallel > 0 {
+                        let h = client.handshake(&options.env_id).await?;
+                        options.num_envs = options.num_envs.min(h.max_num_envs.max(1));
+                    }
+                    Ok::<_, BridgeError>(client.open(&options).await?)
+                });
+                let session = session.map_err(bridge_err)?;
+                (session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)) })
+            }
+        };
+        let (dx, du) = flat_box_dims(&spec)?;
+        Ok(Sampler { address: address.to_string(), spec, dx, du, backend })
+    }
+
+    /// The env's spec (spaces, time limit, metadata with the task's cost and conditions).
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// (dX, dU): the flattened observation and action sizes.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.dx, self.du)
+    }
+
+    /// The address this sampler was connected with.
+    pub fn address(&self) -> &str {
+        &self.address
+    }
+
+    /// Runs every `(controller, spec)` for `horizon` steps; trajectories come back in order.
+    ///
+    /// Fails when a controller does not fit the env, or the env fails; then no trajectory of
+    /// the batch is returned (the caller's state is unchanged).
+    pub fn sample(
+        &mut self,
+        horizon: usize,
+        batch: &[(&LinearGaussianController, RolloutSpec)],
+    ) -> Result<Vec<Trajectory>> {
+        for (i, (c, _)) in batch.iter().enumerate() {
+            if (c.dx(), c.du()) != (self.dx, self.du) || c.horizon() < horizon {
+                return Err(Error::InvalidArgument(format!(
+                    "controller {i} is for (T, dX, dU) = ({}, {}, {}); the env needs dX = {}, dU = {} and T ≥ {horizon}",
+                    c.horizon(),
+                    c.dx(),
+                    c.du(),
+                    self.dx,
+                    self.du
+                )));
+            }
+        }
+        let address = &self.address;
+        let out = match &mut self.backend {
+            Backend::Local { envs } => sample_local(envs, horizon, batch)?,
+            Backend::Grpc { runtime, session } => {
+                let session = session
+                    .as_mut()
+                    .as_mut()
+                    .ok_or_else(|| Error::Env { address: address.clone(), reason: "the session is closed".into() })?;
+                let specs: Vec<_> = batch.iter().map(|(c, s)| (s.clone(), Some(*c))).collect();
+                runtime.block_on(session.rollout(horizon, None, &specs))?
+            }
+        };
+        if out.len() != batch.len() {
+            return Err(Error::Env {
+                address: self.address.clone(),
+                reason: format!("returned {} trajectories for {} rollouts", out.len(), batch.len()),
+            });
+        }
+        if let Some((i, t)) = out.iter().enumerate().find(|(_, t)| t.length != horizon) {
+            return Err(Error::Env {
+                address: self.address.clone(),
+                reason: format!(
+                    "rollout {i} ended after {} of {horizon} steps (terminated = {}, truncated = {}); \
+                     the policy step needs fixed-length episodes: lower --horizon or use an env that does not terminate",
+                    t.length, t.terminated, t.truncated
+                ),
+            });
+        }
+        Ok(out)
+    }
+}
+
+impl Drop for Sampler {
+    fn drop(&mut self) {
+        if let Backend::Grpc { runtime, session } = &mut self.backend
+            && let Some(s) = session.take()
+        {
+            // Best effort: the server closes the instances when the stream ends anyway.
+            let _ = runtime.block_on(s.close());
+        }
+    }
+}
+
+/// Splits the batch into contiguous chunks, one per env, run on scoped threads.
+fn sample_local(
+    envs: &mut [Box<dyn Env>],
+    horizon: usize,
+    batch: &[(&LinearGaussianController, RolloutSpec)],
+) -> Result<Vec<Trajectory>> {
+    if batch.is_empty() {
+        return Ok(Vec::new());
+    }
+    let chunk = batch.len().div_ceil(envs.len());
+    let run = |env: &mut Box<dyn Env>, part: &[(&LinearGaussianController, RolloutSpec)]| {
+        part.iter().map(|(c, s)| rollout(env.as_mut(), c, s, horizon)).collect::<gymwire_proto::Result<Vec<_>>>()
+    };
+    if envs.len() == 1 || batch.len() == 1 {
+        return Ok(run(&mut envs[0], batch)?);
+    }
+    let parts: Vec<gymwire_proto::Result<Vec<Trajectory>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> =
+            envs.iter_mut().zip(batch.chunks(chunk)).map(|(env, part)| scope.spawn(move || run(env, part))).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(gymwire_proto::Error::Env("a sampler thread panicked".into()))))
+            .collect()
+    });
+    let mut out = Vec::with_capacity(batch.len());
+    for p in parts {
+        out.extend(p?);
+    }
+    Ok(out)
+}
+
+/// (dX, dU) of an env whose observation and action spaces are 1-D Boxes.
+pub fn flat_box_dims(spec: &EnvSpec) -> Result<(usize, usize)> {
+    let flat = |what: &str, s: &Space| -> Result<usize> {
+        match s.as_box() {
+            Some(b) if b.shape().len() == 1 => Ok(b.numel()),
+            _ => Err(Error::UnsupportedEnv {
+                env_id: spec.id.clone(),
+                reason: format!(
+                    "its {what} space is {s}; the policy step needs a 1-D Box (a flat vector) — \
+                     wrap the env in gymnasium.wrappers.FlattenObservation or similar"
+                ),
+            }),
+        }
+    };
+    Ok((flat("observation", &spec.observation_space)?, flat("action", &spec.action_space)?))
+}

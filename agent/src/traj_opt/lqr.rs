@@ -1,0 +1,324 @@
+//! The LQR passes of GPS's `TrajOptLQRPython`: the backward pass on the KL- and
+//! entropy-augmented cost, and the forward pass giving the state-action marginals.
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::cost::TrajCost;
+use crate::dynamics::LinearGaussianDynamics;
+use crate::error::{Error, Result};
+use crate::linalg::{
+    add_scaled, cholesky_in_place, cholesky_inverse, cholesky_solve, cholesky_solve_slice, copy_transpose, gemm_nt,
+    gemm_tn, symmetrize,
+};
+use crate::policy::LinearGaussianPolicy;
+
+/// Gaussian state-action marginals `[x_t; u_t] ~ N(mu[t], sigma[t])` of a policy under
+/// linear-Gaussian dynamics.
+///
+/// # Shapes
+/// `mu[t]` `[dX+dU]`, `sigma[t]` `[dX+dU, dX+dU]`, `t < T`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Marginals {
+    /// Means.
+    pub mu: Vec<DVector<f64>>,
+    /// Covariances.
+    pub sigma: Vec<DMatrix<f64>>,
+}
+
+impl Marginals {
+    /// Zeroed buffers.
+    pub fn zeros(horizon: usize, dx: usize, du: usize) -> Self {
+        Marginals { mu: vec![DVector::zeros(dx + du); horizon], sigma: vec![DMatrix::zeros(dx + du, dx + du); horizon] }
+    }
+}
+
+/// Preallocated buffers for [`backward`] and [`forward`], sized once for (T, dX, dU).
+#[derive(Clone, Debug)]
+pub struct LqrWorkspace {
+    dx: usize,
+    du: usize,
+    qtt: DMatrix<f64>,
+    qt: DVector<f64>,
+    vxx: DMatrix<f64>,
+    vx: DVector<f64>,
+    vf: DMatrix<f64>,
+    vtmp: DVector<f64>,
+    luu: DMatrix<f64>,
+    scratch_uu: DMatrix<f64>,
+    kx: DMatrix<f64>,
+    fs: DMatrix<f64>,
+    sx: DMatrix<f64>,
+    mx: DVector<f64>,
+    /// Per step, `−log p̂(u|x)` quadratized: `[K̂ᵀP̂K̂, −K̂ᵀP̂; −P̂K̂, P̂]` and `[K̂ᵀP̂k̂; −P̂k̂]`.
+    prior_quad: Vec<DMatrix<f64>>,
+    prior_lin: Vec<DVector<f64>>,
+    /// `Q_uu` of each step of the last successful backward pass (the policy's precision).
+    pub(crate) quu: Vec<DMatrix<f64>>,
+}
+
+impl LqrWorkspace {
+    /// Buffers for horizon T, state dX, action dU.
+    pub fn new(horizon: usize, dx: usize, du: usize) -> Self {
+        let dz = dx + du;
+        LqrWorkspace {
+            dx,
+            du,
+            qtt: DMatrix::zeros(dz, dz),
+            qt: DVector::zeros(dz),
+            vxx: DMatrix::zeros(dx, dx),
+            vx: DVector::zeros(dx),
+            vf: DMatrix::zeros(dx, dz),
+            vtmp: DVector::zeros(dx),
+            luu: DMatrix::zeros(du, du),
+            scratch_uu: DMatrix::zeros(du, du),
+            kx: DMatrix::zeros(du, dx),
+            fs: DMatrix::zeros(dx, dz),
+            sx: DMatrix::zeros(dx, dx),
+            mx: DVector::zeros(dx),
+            prior_quad: vec![DMatrix::zeros(dz, dz); horizon],
+            prior_lin: vec![DVector::zeros(dz); horizon],
+            quu: vec![DMatrix::zeros(du, du); horizon],
+        }
+    }
+
+    /// `Q_uu` at step `t` of the last successful backward pass.
+    pub fn quu(&self, t: usize) -> &DMatrix<f64> {
+        &self.quu[t]
+    }
+
+    /// Quadratizes `−log p̂(u|x) = ½ (u − K̂x − k̂)ᵀ P̂ (u − K̂x − k̂) + const` for every step
+    /// (independent of η, so done once per policy step).
+    pub(crate) fn set_prior(&mut self, prev: &LinearGaussianPolicy) {
+        let (dx, du) = (self.dx, self.du);
+        for t in 0..prev.horizon() {
+            let (k, kb, p) = (&prev.gain[t], &prev.bias[t], &prev.inv_covar[t]);
+            self.kx.gemm(1.0, p, k, 0.0); // P̂K̂
+            let q = &mut self.prior_quad[t];
+            gemm_tn(&mut q.view_mut((0, 0), (dx, dx)), 1.0, k, &self.kx, 0.0);
+            q.view_mut((dx, 0), (du, dx)).copy_from(&(-&self.kx));
+            q.view_mut((0, dx), (dx, du)).copy_from(&(-self.kx.transpose()));
+            q.view_mut((dx, dx), (du, du)).copy_from(p);
+            let l = &mut self.prior_lin[t];
+            l.rows_mut(0, dx).gemv_tr(1.0, &self.kx, kb, 0.0); // K̂ᵀP̂k̂
+            l.rows_mut(dx, du).gemv(-1.0, p, kb, 0.0);
+        }
+    }
+}
+
+/// Checks that the policy, dynamics and cost model agree on (T, dX, dU).
+pub(crate) fn check_problem(
+    policy: &LinearGaussianPolicy,
+    dynamics: &LinearGaussianDynamics,
+    cost: Option<&TrajCost>,
+) -> Result<()> {
+    let want = (policy.horizon(), policy.dx(), policy.du());
+    let got = (dynamics.horizon(), dynamics.dx(), dynamics.du());
+    if got != want {
+        return Err(Error::InvalidArgument(format!("dynamics are for (T, dX, dU) = {got:?}, the policy for {want:?}")));
+    }
+    if let Some(c) = cost {
+        let dz = want.1 + want.2;
+        if c.horizon() != want.0 || c.cv.iter().any(|v| v.len() != dz) || c.cm.iter().any(|m| m.shape() != (dz, dz)) {
+            return Err(Error::InvalidArgument(format!(
+                "cost model has T = {} (expected {}) or a block that is not [dX+dU] = [{dz}]",
+                c.horizon(),
+                want.0
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// One backward pass at fixed η on the cost `(c − η log p̂(u|x)) / (η + ν)` (GPS
+/// `compute_costs` + `backward`):
+///
+/// - `Q_t = C_t/(η+ν) + η/(η+ν) · quad(−log p̂_t) + F_tᵀ V_{t+1} F_t` (with the linear terms
+///   `q_t = c_t/(η+ν) + … + F_tᵀ (v_{t+1} + V_{t+1} f_t)`), symmetrized;
+/// - `K_t = −Q_uu⁻¹ Q_ux`, `k_t = −Q_uu⁻¹ q_u`, `Σ_t = Q_uu⁻¹`;
+/// - `V_t = Q_xx + Q_xu K_t`, `v_t = q_x + Q_xu k_t`.
+///
+/// Because the whole cost is divided by η + ν, `Σ_t = Q_uu⁻¹` is the covariance of
+/// `p ∝ exp(−Q)`, the maximizer of `−E[c] + η E[log p̂] + (η+ν) H(p)`: ν = 1 gives the MaxEnt
+/// policy, ν = 0 the "no MaxEnt" ablation whose covariance shrinks as η → 0. The mean (K, k)
+/// does not depend on the division.
+///
+/// If some Q_uu is not positive definite the pass is repeated with `η = η0 + δ`, δ starting at
+/// `del0` and doubling (GPS), until η reaches `max_eta`, which is an error naming the step.
+/// Returns the η used. `out` is overwritten; `ws` must be sized for the problem and have had
+/// `set_prior(prev)` called (done by [`backward`]'s callers in this crate).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward_into(
+    dynamics: &LinearGaussianDynamics,
+    cost: &TrajCost,
+    eta: f64,
+    nu: f64,
+    del0: f64,
+    max_eta: f64,
+    ws: &mut LqrWorkspace,
+    out: &mut LinearGaussianPolicy,
+) -> Result<f64> {
+    let (horizon, dx, du) = (dynamics.horizon(), dynamics.dx(), dynamics.du());
+    if !(eta >= 0.0 && nu >= 0.0 && eta + nu > 0.0 && eta.is_finite() && nu.is_finite()) {
+        return Err(Error::InvalidArgument(format!(
+            "backward pass needs finite η ≥ 0, ν ≥ 0 with η + ν > 0; got η = {eta}, ν = {nu}"
+        )));
+    }
+    let eta0 = eta;
+    let mut eta = eta;
+    let mut del = del0;
+    loop {
+        match backward_once(dynamics, cost, eta, nu, ws, out, horizon, dx, du) {
+            Ok(()) => return Ok(eta),
+            Err(t) => {
+                eta = eta0 + del;
+                del *= 2.0;
+                if eta >= max_eta || !eta.is_finite() {
+                    return Err(Error::IndefiniteQuu { t, eta, max_eta });
+                }
+            }
+        }
+    }
+}
+
+/// The dynamic programming sweep; `Err(t)` when Q_uu at step `t` is not positive definite.
+#[allow(clippy::too_many_arguments)]
+fn backward_once(
+    dynamics: &LinearGaussianDynamics,
+    cost: &TrajCost,
+    eta: f64,
+    nu: f64,
+    ws: &mut LqrWorkspace,
+    out: &mut LinearGaussianPolicy,
+    horizon: usize,
+    dx: usize,
+    du: usize,
+) -> Result<(), usize> {
+    let scale = 1.0 / (eta + nu);
+    let prior_w = eta / (eta + nu);
+    ws.vxx.fill(0.0);
+    ws.vx.fill(0.0);
+    let mut tt = [0.0f64; 6];
+    let mut t0 = std::time::Instant::now();
+    let mut lap = |i: usize, t0: &mut std::time::Instant| { tt[i] += t0.elapsed().as_secs_f64(); *t0 = std::time::Instant::now(); };
+    for t in (0..horizon).rev() {
+        ws.qtt.copy_from(&cost.cm[t]);
+        ws.qtt *= scale;
+        ws.qt.copy_from(&cost.cv[t]);
+        ws.qt *= scale;
+        if prior_w > 0.0 {
+            add_scaled(&mut ws.qtt, prior_w, &ws.prior_quad[t]);
+            ws.qt.axpy(prior_w, &ws.prior_lin[t], 1.0);
+        }
+        lap(0, &mut t0);
+        if t + 1 < horizon {
+            let (f, fv) = (&dynamics.fm[t], &dynamics.fv[t]);
+            ws.vf.gemm(1.0, &ws.vxx, f, 0.0);
+            gemm_tn(&mut ws.qtt, 1.0, f, &ws.vf, 1.0);
+            ws.vtmp.copy_from(&ws.vx);
+            ws.vtmp.gemv(1.0, &ws.vxx, fv, 1.0);
+            ws.qt.gemv_tr(1.0, f, &ws.vtmp, 1.0);
+        }
+        lap(1, &mut t0);
+        symmetrize(&mut ws.qtt);
+        ws.luu.copy_from(&ws.qtt.view((dx, dx), (du, du)));
+        if !cholesky_in_place(&mut ws.luu) {
+            return Err(t);
+        }
+        ws.quu[t].copy_from(&ws.qtt.view((dx, dx), (du, du)));
+        out.inv_covar[t].copy_from(&ws.quu[t]);
+        cholesky_inverse(&ws.luu, &mut ws.scratch_uu, &mut out.covar[t]);
+        out.chol[t].copy_from(&out.covar[t]);
+        if !cholesky_in_place(&mut out.chol[t]) {
+            return Err(t);
+        }
+        lap(2, &mut t0);
+        let k = &mut out.gain[t];
+        k.copy_from(&ws.qtt.view((dx, 0), (du, dx)));
+        cholesky_solve(&ws.luu, k);
+        k.neg_mut();
+        let kb = &mut out.bias[t];
+        kb.copy_from(&ws.qt.rows(dx, du));
+        cholesky_solve_slice(&ws.luu, kb.as_mut_slice());
+        kb.neg_mut();
+        lap(3, &mut t0);
+        ws.vxx.copy_from(&ws.qtt.view((0, 0), (dx, dx)));
+        ws.vxx.gemm(1.0, &ws.qtt.view((0, dx), (dx, du)), &out.gain[t], 1.0);
+        symmetrize(&mut ws.vxx);
+        ws.vx.copy_from(&ws.qt.rows(0, dx));
+        ws.vx.gemv(1.0, &ws.qtt.view((0, dx), (dx, du)), &out.bias[t], 1.0);
+        lap(4, &mut t0);
+    }
+    if std::env::var_os("GCL_PROF").is_some() { eprintln!("PROFB {:?}", tt.map(|v| (v*1e6) as u64)); }
+    Ok(())
+}
+
+/// One backward pass (see [`backward_into`]) against the previous policy `prev`, allocating
+/// its own workspace. Returns the new policy and the η used (raised if Q_uu was indefinite).
+///
+/// `del0` and `max_eta` default to GPS's 1e-4 and 1e16 in [`super::TrajOptConfig`].
+pub fn backward(
+    prev: &LinearGaussianPolicy,
+    dynamics: &LinearGaussianDynamics,
+    cost: &TrajCost,
+    eta: f64,
+    nu: f64,
+) -> Result<(LinearGaussianPolicy, f64)> {
+    check_problem(prev, dynamics, Some(cost))?;
+    let (horizon, dx, du) = (prev.horizon(), prev.dx(), prev.du());
+    let mut ws = LqrWorkspace::new(horizon, dx, du);
+    ws.set_prior(prev);
+    let mut out = LinearGaussianPolicy::zeroed(horizon, dx, du);
+    let c = super::TrajOptConfig::default();
+    let eta = backward_into(dynamics, cost, eta, nu, c.del0, c.max_eta, &mut ws, &mut out)?;
+    Ok((out, eta))
+}
+
+/// GPS `forward`: the state-action marginals of `policy` under `dynamics`, into `out`:
+/// `Σ_t = [Σx, Σx Kᵀ; K Σx, K Σx Kᵀ + Σ^pol]`, `μ_t = [μx; K μx + k]`,
+/// `Σx' = F Σ_t Fᵀ + Σ^dyn`, `μx' = F μ_t + f`.
+pub(crate) fn forward_into(
+    policy: &LinearGaussianPolicy,
+    dynamics: &LinearGaussianDynamics,
+    ws: &mut LqrWorkspace,
+    out: &mut Marginals,
+) {
+    let (horizon, dx, du) = (policy.horizon(), policy.dx(), policy.du());
+    ws.sx.copy_from(&dynamics.x0sigma);
+    ws.mx.copy_from(&dynamics.x0mu);
+    for t in 0..horizon {
+        let (k, kb) = (&policy.gain[t], &policy.bias[t]);
+        let s = &mut out.sigma[t];
+        ws.kx.gemm(1.0, k, &ws.sx, 0.0); // K Σx
+        s.view_mut((0, 0), (dx, dx)).copy_from(&ws.sx);
+        s.view_mut((dx, 0), (du, dx)).copy_from(&ws.kx);
+        copy_transpose(&mut s.view_mut((0, dx), (dx, du)), &ws.kx);
+        let mut suu = s.view_mut((dx, dx), (du, du));
+        suu.copy_from(&policy.covar[t]);
+        gemm_nt(&mut suu, 1.0, &ws.kx, k, 1.0);
+        symmetrize(s);
+        let m = &mut out.mu[t];
+        m.rows_mut(0, dx).copy_from(&ws.mx);
+        let mut mu_u = m.rows_mut(dx, du);
+        mu_u.copy_from(kb);
+        mu_u.gemv(1.0, k, &ws.mx, 1.0);
+        if t + 1 < horizon {
+            let f = &dynamics.fm[t];
+            ws.fs.gemm(1.0, f, s, 0.0);
+            ws.sx.copy_from(&dynamics.dyn_covar[t]);
+            gemm_nt(&mut ws.sx, 1.0, &ws.fs, f, 1.0);
+            symmetrize(&mut ws.sx);
+            ws.mx.copy_from(&dynamics.fv[t]);
+            ws.mx.gemv(1.0, f, &out.mu[t], 1.0);
+        }
+    }
+}
+
+/// The state-action marginals of `policy` under `dynamics` (see [`forward_into`]).
+pub fn forward(policy: &LinearGaussianPolicy, dynamics: &LinearGaussianDynamics) -> Result<Marginals> {
+    check_problem(policy, dynamics, None)?;
+    let (horizon, dx, du) = (policy.horizon(), policy.dx(), policy.du());
+    let mut ws = LqrWorkspace::new(horizon, dx, du);
+    let mut out = Marginals::zeros(horizon, dx, du);
+    forward_into(policy, dynamics, &mut ws, &mut out);
+    Ok(out)
+}
