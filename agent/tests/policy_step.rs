@@ -162,18 +162,9 @@ fn gcl_bin() -> Command {
 #[test]
 fn gcl_optimize_prints_iterations_and_a_json_summary() {
     let out = gcl_bin()
-        .args([
-            "optimize",
-            "--env",
-            "local:PointMass-v0",
-            "--iterations",
-            "2",
-            "--samples",
-            "3",
-            "--conditions",
-            "0,3",
-            "--json",
-        ])
+        // The README's main command, with a tiny budget.
+        .args(["optimize", "--env", "local:Nav2D-v0", "--cost", "true", "--iterations", "2", "--samples", "3"])
+        .args(["--conditions", "0,3", "--json"])
         .output()
         .unwrap();
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
@@ -182,7 +173,8 @@ fn gcl_optimize_prints_iterations_and_a_json_summary() {
     let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(summary["iterations"], 2);
     assert_eq!(summary["conditions"], serde_json::json!([0, 3]));
-    assert!(summary["final"]["metrics"]["distance"].as_f64().unwrap().is_finite());
+    assert!(summary["final"]["metrics"]["distance_to_goal"].as_f64().unwrap().is_finite());
+    assert!(summary["final_mean"]["cost"].as_f64().unwrap().is_finite());
     assert_eq!(summary["history"].as_array().unwrap().len(), 2);
 }
 
