@@ -2,8 +2,27 @@
 # The transport benchmark behind docs/bench.md: an in-process server (local:) and a server in a
 # separate process, each beside in-process stepping and a raw TCP ping-pong, in one run.
 # Usage: scripts/bench.sh [ENV_ID] [STEPS]
+#        scripts/bench.sh gcl [REPEATS]   the policy step (gcl) side by side with NumPy, one thread each
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if [ "${1:-}" = gcl ]; then
+  repeats=${2:-20}
+  # One thread on both sides: matrixmultiply runs unthreaded; BLAS/OpenMP pinned here and in the script.
+  export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 BLIS_NUM_THREADS=1
+  py=.venv/bin/python
+  if ! { [ -x "$py" ] && "$py" -c 'import numpy' 2>/dev/null; }; then
+    py=/tmp/gcl-bench-venv/bin/python
+    if ! { [ -x "$py" ] && "$py" -c 'import numpy' 2>/dev/null; }; then
+      python3 -m venv /tmp/gcl-bench-venv >&2
+      "$py" -m pip install --quiet --disable-pip-version-check numpy >&2
+    fi
+  fi
+  dir=$(mktemp -d)
+  trap 'rm -rf "$dir"' EXIT
+  cargo run --quiet -p gcl --bin gcl --locked -- bench --repeats "$repeats" --write-inputs "$dir" >&2
+  "$py" scripts/bench_gcl_numpy.py --inputs "$dir" --repeats "$repeats"
+  exit
+fi
 env_id=${1:-PointMass-v0}
 steps=${2:-10000}
 cargo build --release --locked --bin gymwire >&2

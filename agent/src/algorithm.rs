@@ -109,6 +109,14 @@ impl TrajOptAlgorithm {
                 (p.horizon(), p.dx(), p.du())
             )));
         }
+        let ss = config.step_size;
+        if !(ss.min_step_mult > 0.0 && ss.min_step_mult <= ss.max_step_mult && ss.max_step_mult.is_finite()) {
+            // step_adjust clamps to these bounds; a reversed or NaN pair would make it panic.
+            return Err(Error::InvalidArgument(format!(
+                "step-size bounds need 0 < min_step_mult ≤ max_step_mult < ∞; got [{}, {}]",
+                ss.min_step_mult, ss.max_step_mult
+            )));
+        }
         if !(config.initial_eta > 0.0 && config.initial_step_mult > 0.0) {
             return Err(Error::InvalidArgument(format!(
                 "initial η and step_mult must be > 0; got {} and {}",

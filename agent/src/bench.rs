@@ -34,6 +34,7 @@ use crate::dynamics::{
     DynamicsFitConfig, DynamicsPriorGmm, DynamicsPriorGmmConfig, LinearGaussianDynamics, fit_dynamics,
 };
 use crate::error::{Error, Result};
+use crate::linalg::{fm, fm_mut, mm};
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
 use crate::traj_opt::lqr::{LqrWorkspace, Marginals, backward_into, forward_into};
@@ -97,8 +98,8 @@ pub struct MachineInfo {
     pub flop_per_cycle: f64,
     /// `ghz × flop_per_cycle`.
     pub peak_gflops: f64,
-    /// Rate of one large product (`[256, 256] × [256, 256]`) through nalgebra/matrixmultiply, the
-    /// best this build's GEMM reaches, GFLOP/s.
+    /// Rate of one large product (`[256, 256] × [256, 256]`) through faer (the products of the
+    /// timed routines), the best this build's GEMM reaches, GFLOP/s.
     pub gemm_gflops: f64,
 }
 
@@ -124,7 +125,8 @@ pub struct BenchReport {
     pub routines: Vec<RoutineTiming>,
     /// The core.
     pub machine: MachineInfo,
-    /// Worker threads (always 1: nothing here spawns threads, matrixmultiply runs unthreaded).
+    /// Worker threads (always 1: nothing here spawns threads; faer runs with `Par::Seq` and is built
+    /// without rayon, matrixmultiply without its threading feature).
     pub threads: usize,
     json: bool,
 }
@@ -199,6 +201,12 @@ impl fmt::Display for BenchReport {
                 100.0 * r.gflops / m.peak_gflops
             )?;
         }
+        writeln!(
+            f,
+            "\nMFLOP are those of the dense algorithm (GPS's NumPy code). The EM and the fit do fewer \
+             (lifted E-step, pruned M-step, one prior evaluation for all steps), so their rates are \
+             effective rates and may exceed the core's peak."
+        )?;
         Ok(())
     }
 }
@@ -406,7 +414,7 @@ fn gemm_rate() -> f64 {
     let a = DMatrix::from_fn(n, n, |i, j| ((i * n + j) as f64 * 0.001).sin());
     let b = a.transpose();
     let mut c = DMatrix::zeros(n, n);
-    let (med, _) = time(10, || c.gemm(1.0, &a, &b, 0.0));
+    let (med, _) = time(10, || mm(fm_mut(&mut c), false, 1.0, fm(&a), fm(&b)));
     black_box(&c);
     2.0 * (n * n * n) as f64 / (med * 1e-3) / 1e9
 }

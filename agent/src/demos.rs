@@ -23,15 +23,14 @@
 //! The demos' controllers are the demo distribution itself (the paper's "true demo weights");
 //! GCL can also fit one to the trajectories instead.
 
-use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::Path;
 
-use serde_json::{Value as Json, json};
+use serde_json::Value as Json;
 
 use crate::error::{Error, Result};
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
+use crate::tensor_file::{TensorReader, TensorWriter};
 
 /// The `format` field.
 pub const FORMAT: &str = "gymwire-demos";
@@ -128,8 +127,7 @@ impl Demos {
     /// failure or a kill never leaves a half-written demos file.
     pub fn save(&self, path: &Path) -> Result<()> {
         self.validate()?;
-        let file_err = |e: std::io::Error| Error::File { path: path.display().to_string(), reason: e.to_string() };
-        let (t, dx, du, c) = (self.horizon, self.dx, self.du, self.conditions.len());
+        let (n, t, dx, du, c) = (self.len(), self.horizon, self.dx, self.du, self.conditions.len());
         let mut gain = Vec::with_capacity(c * t * du * dx);
         let mut bias = Vec::with_capacity(c * t * du);
         let mut chol = Vec::with_capacity(c * t * du * du);
@@ -140,162 +138,52 @@ impl Demos {
             chol.extend_from_slice(w.chol());
         }
         let cond: Vec<i64> = self.condition.iter().map(|&k| k as i64).collect();
-        let n = self.len();
-        let tensors: Vec<(&str, &str, Vec<usize>, Vec<u8>)> = vec![
-            ("states", "F64", vec![n, t + 1, dx], f64_bytes(&self.states)),
-            ("actions", "F64", vec![n, t, du], f64_bytes(&self.actions)),
-            ("rewards", "F64", vec![n, t], f64_bytes(&self.rewards)),
-            ("noise", "F64", vec![n, t, du], f64_bytes(&self.noise)),
-            ("condition", "I64", vec![n], cond.iter().flat_map(|v| v.to_le_bytes()).collect()),
-            ("controller_gain", "F64", vec![c, t, du, dx], f64_bytes(&gain)),
-            ("controller_bias", "F64", vec![c, t, du], f64_bytes(&bias)),
-            ("controller_chol", "F64", vec![c, t, du, du], f64_bytes(&chol)),
-        ];
-        let mut header = serde_json::Map::new();
-        let mut offset = 0usize;
-        for (name, dtype, shape, bytes) in &tensors {
-            header.insert(
-                name.to_string(),
-                json!({"dtype": dtype, "shape": shape, "data_offsets": [offset, offset + bytes.len()]}),
-            );
-            offset += bytes.len();
-        }
-        let meta: BTreeMap<&str, String> = BTreeMap::from([
-            ("format", FORMAT.to_string()),
-            ("version", VERSION.to_string()),
-            ("env_id", self.env_id.clone()),
-            ("horizon", t.to_string()),
-            ("dx", dx.to_string()),
-            ("du", du.to_string()),
-            ("conditions", Json::from(self.conditions.clone()).to_string()),
-            ("task", Json::Object(self.task.clone()).to_string()),
-            ("created_by", self.created_by.clone()),
-        ]);
-        header.insert("__metadata__".into(), json!(meta));
-        let mut head = Json::Object(header).to_string().into_bytes();
-        // safetensors pads the header with spaces so that the data starts 8-byte aligned.
-        while !head.len().is_multiple_of(8) {
-            head.push(b' ');
-        }
-        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let name = path.file_name().ok_or_else(|| Error::File {
-            path: path.display().to_string(),
-            reason: "expected a file path, e.g. demos.safetensors".into(),
-        })?;
-        let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-        let write = || -> std::io::Result<()> {
-            let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
-            f.write_all(&(head.len() as u64).to_le_bytes())?;
-            f.write_all(&head)?;
-            for (_, _, _, bytes) in &tensors {
-                f.write_all(bytes)?;
-            }
-            f.into_inner().map_err(|e| e.into_error())?.sync_all()?;
-            std::fs::rename(&tmp, path)
-        };
-        write().map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            file_err(e)
-        })
+        let mut w = TensorWriter::new();
+        w.f64("states", &[n, t + 1, dx], &self.states)
+            .f64("actions", &[n, t, du], &self.actions)
+            .f64("rewards", &[n, t], &self.rewards)
+            .f64("noise", &[n, t, du], &self.noise)
+            .i64("condition", &[n], &cond)
+            .f64("controller_gain", &[c, t, du, dx], &gain)
+            .f64("controller_bias", &[c, t, du], &bias)
+            .f64("controller_chol", &[c, t, du, du], &chol);
+        w.meta("format", FORMAT)
+            .meta("version", VERSION.to_string())
+            .meta("env_id", self.env_id.clone())
+            .meta("horizon", t.to_string())
+            .meta("dx", dx.to_string())
+            .meta("du", du.to_string())
+            .meta("conditions", Json::from(self.conditions.clone()).to_string())
+            .meta("task", Json::Object(self.task.clone()).to_string())
+            .meta("created_by", self.created_by.clone());
+        w.save(path)
     }
 
     /// Reads and validates a demos file: the safetensors layout, the format and version, every
     /// tensor's dtype and shape against the metadata, and finiteness.
     pub fn load(path: &Path) -> Result<Demos> {
-        let p = path.display().to_string();
-        let bad = |reason: String| Error::File { path: p.clone(), reason };
-        let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
-        if bytes.len() < 8 {
-            return Err(bad(format!(
-                "{} bytes is too short for a safetensors file; the file is truncated",
-                bytes.len()
-            )));
+        let r = TensorReader::open(path, FORMAT)?;
+        if r.meta("version")? != VERSION.to_string() {
+            return Err(
+                r.bad(format!("version {:?} is not supported; this gcl reads version {VERSION}", r.meta("version")?))
+            );
         }
-        let hlen = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-        if hlen > bytes.len() - 8 {
-            return Err(bad(format!(
-                "header of {hlen} bytes does not fit in the {} bytes after the length; the file is truncated or not safetensors",
-                bytes.len() - 8
-            )));
-        }
-        let header: serde_json::Map<String, Json> = serde_json::from_slice(&bytes[8..8 + hlen])
-            .map_err(|e| bad(format!("header is not a JSON object ({e}); expected a safetensors header")))?;
-        let data = &bytes[8 + hlen..];
-        let meta = header
-            .get("__metadata__")
-            .and_then(Json::as_object)
-            .ok_or_else(|| bad(format!("no __metadata__; expected a {FORMAT} file written by `gcl demos`")))?;
-        let field = |k: &str| -> Result<&str> {
-            meta.get(k).and_then(Json::as_str).ok_or_else(|| bad(format!("metadata has no string {k:?}")))
-        };
-        let int = |k: &str| -> Result<usize> {
-            field(k)?.parse().map_err(|_| bad(format!("metadata {k:?} is not a non-negative integer")))
-        };
-        if field("format")? != FORMAT {
-            return Err(bad(format!("format is {:?}; expected {FORMAT:?}", field("format")?)));
-        }
-        if field("version")? != VERSION.to_string() {
-            return Err(bad(format!(
-                "version {:?} is not supported; this gcl reads version {VERSION}",
-                field("version")?
-            )));
-        }
-        let (t, dx, du) = (int("horizon")?, int("dx")?, int("du")?);
-        let conditions: Vec<usize> = serde_json::from_str(field("conditions")?)
-            .map_err(|_| bad("metadata \"conditions\" is not a JSON list of condition numbers".into()))?;
-        let task: serde_json::Map<String, Json> =
-            serde_json::from_str(field("task")?).map_err(|_| bad("metadata \"task\" is not a JSON object".into()))?;
-        let tensor = |name: &str, dtype: &str| -> Result<(Vec<usize>, &[u8])> {
-            let e = header.get(name).ok_or_else(|| bad(format!("tensor {name:?} is missing")))?;
-            if e.get("dtype").and_then(Json::as_str) != Some(dtype) {
-                return Err(bad(format!(
-                    "tensor {name:?} has dtype {}; expected {dtype}",
-                    e.get("dtype").unwrap_or(&Json::Null)
-                )));
-            }
-            let shape: Vec<usize> = e
-                .get("shape")
-                .and_then(|s| serde_json::from_value(s.clone()).ok())
-                .ok_or_else(|| bad(format!("tensor {name:?} has no valid shape")))?;
-            let off: [usize; 2] = e
-                .get("data_offsets")
-                .and_then(|s| serde_json::from_value(s.clone()).ok())
-                .ok_or_else(|| bad(format!("tensor {name:?} has no valid data_offsets")))?;
-            let numel: usize = shape.iter().product();
-            if off[1] < off[0] || off[1] - off[0] != numel * 8 {
-                return Err(bad(format!("tensor {name:?}: offsets {off:?} do not hold {numel} 8-byte values")));
-            }
-            if off[1] > data.len() {
-                return Err(bad(format!(
-                    "tensor {name:?} ends at byte {} of the data but there are only {}; the file is truncated",
-                    off[1],
-                    data.len()
-                )));
-            }
-            Ok((shape, &data[off[0]..off[1]]))
-        };
-        let f64s = |name: &str, want: &[usize]| -> Result<Vec<f64>> {
-            let (shape, b) = tensor(name, "F64")?;
-            if shape != want {
-                return Err(bad(format!("tensor {name:?} has shape {shape:?}; the metadata implies {want:?}")));
-            }
-            let v: Vec<f64> = b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(bad(format!("tensor {name:?} entry {i} is {}; expected finite values", v[i])));
-            }
-            Ok(v)
-        };
-        let (cshape, cb) = tensor("condition", "I64")?;
+        let (t, dx, du) = (r.meta_usize("horizon")?, r.meta_usize("dx")?, r.meta_usize("du")?);
+        let conditions: Vec<usize> = serde_json::from_str(r.meta("conditions")?)
+            .map_err(|_| r.bad("metadata \"conditions\" is not a JSON list of condition numbers".into()))?;
+        let task: serde_json::Map<String, Json> = serde_json::from_str(r.meta("task")?)
+            .map_err(|_| r.bad("metadata \"task\" is not a JSON object".into()))?;
+        let (cshape, cond) = r.i64("condition")?;
         if cshape.len() != 1 {
-            return Err(bad(format!("tensor \"condition\" has shape {cshape:?}; expected [N]")));
+            return Err(r.bad(format!("tensor \"condition\" has shape {cshape:?}; expected [N]")));
         }
         let n = cshape[0];
-        let condition: Vec<usize> = cb
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
-            .map(|v| usize::try_from(v).map_err(|_| bad(format!("condition index {v} is negative"))))
+        let condition: Vec<usize> = cond
+            .into_iter()
+            .map(|v| usize::try_from(v).map_err(|_| r.bad(format!("condition index {v} is negative"))))
             .collect::<Result<_>>()?;
         let c = conditions.len();
+        let f64s = |name: &str, shape: &[usize]| r.f64(name, Some(shape)).map(|(_, v)| v);
         let (gain, bias, chol) = (
             f64s("controller_gain", &[c, t, du, dx])?,
             f64s("controller_bias", &[c, t, du])?,
@@ -314,9 +202,9 @@ impl Demos {
                 LinearGaussianPolicy::from_controller(&w)
             })
             .collect::<Result<Vec<_>>>()
-            .map_err(|e| bad(format!("controller: {e}")))?;
+            .map_err(|e| r.bad(format!("controller: {e}")))?;
         let demos = Demos {
-            env_id: field("env_id")?.to_string(),
+            env_id: r.meta("env_id")?.to_string(),
             horizon: t,
             dx,
             du,
@@ -328,9 +216,9 @@ impl Demos {
             noise: f64s("noise", &[n, t, du])?,
             condition,
             controllers,
-            created_by: field("created_by")?.to_string(),
+            created_by: r.meta("created_by")?.to_string(),
         };
-        demos.validate().map_err(|e| bad(e.to_string()))?;
+        demos.validate().map_err(|e| r.bad(e.to_string()))?;
         Ok(demos)
     }
 
@@ -344,10 +232,6 @@ impl Demos {
         }
         Ok(())
     }
-}
-
-fn f64_bytes(v: &[f64]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
 #[cfg(test)]

@@ -31,6 +31,7 @@ mod linalg;
 pub mod policy;
 pub mod sample;
 pub mod sampler;
+pub mod tensor_file;
 pub mod traj_opt;
 
 pub use error::{Error, Result};

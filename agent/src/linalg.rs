@@ -1,13 +1,63 @@
 //! Small dense helpers on nalgebra's column-major `DMatrix`, written to work in place.
 //!
 //! nalgebra's own decompositions allocate their results; these reuse caller-owned buffers so the
-//! LQR passes and the EM loops do not allocate per step. Products go through `DMatrix::gemm`,
-//! which hands matrices larger than 5×5 to `matrixmultiply` (optimized even in debug builds,
-//! since dependencies are built at opt-level 3); [`gemm_tn`] and [`gemm_nt`] give it
-//! transposes without copying.
+//! LQR passes and the EM loops do not allocate per step. The hot products go through faer's
+//! `matmul` ([`mm`] on views from [`fm`], [`fm_mut`], [`fblock`], no copies): its kernels are
+//! chosen at run time (AVX2/AVX-512 with FMA here) and stay fast down to 7×26 blocks, where
+//! `DMatrix::gemm` (matrixmultiply) pays ~1 µs of packing per call — 3× slower on the LQR's
+//! 26×33 products and 2× on the EM's large one (docs/bench.md). The nalgebra-path helpers
+//! `gemm_tn`/`gemm_nt` remain for the tests.
 
-use nalgebra::{DMatrix, DMatrixView, Dyn, Matrix, Storage, StorageMut};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use nalgebra::{DMatrix, Dyn, Matrix, StorageMut};
+#[cfg(test)]
+use nalgebra::{DMatrixView, Storage};
 
+/// `a` as a faer view (no copy).
+pub(crate) fn fm(a: &DMatrix<f64>) -> MatRef<'_, f64> {
+    MatRef::from_column_major_slice(a.as_slice(), a.nrows(), a.ncols())
+}
+
+/// `a` as a mutable faer view.
+pub(crate) fn fm_mut(a: &mut DMatrix<f64>) -> MatMut<'_, f64> {
+    let (r, c) = a.shape();
+    MatMut::from_column_major_slice_mut(a.as_mut_slice(), r, c)
+}
+
+/// The block `a[i.., j..]` of shape `(r, c)` as a faer view.
+pub(crate) fn fblock(a: &DMatrix<f64>, (i, j): (usize, usize), (r, c): (usize, usize)) -> MatRef<'_, f64> {
+    fm(a).submatrix(i, j, r, c)
+}
+
+/// `dst ← alpha a b` (`add = false`) or `dst ← dst + alpha a b` (`add = true`), single-threaded.
+pub(crate) fn mm(dst: MatMut<'_, f64>, add: bool, alpha: f64, a: MatRef<'_, f64>, b: MatRef<'_, f64>) {
+    let work = a.nrows() * a.ncols() * b.ncols();
+    matmul(dst, if add { Accum::Add } else { Accum::Replace }, a, b, alpha, Par::Seq);
+    if work >= CLEAR_UPPER_WORK {
+        clear_upper_state();
+    }
+}
+
+/// Products of at least this many multiply-adds are followed by [`clear_upper_state`]: the EM's
+/// and the dynamics fit's large ones. The LQR's (at most 33·26·33) stay below it; clearing after
+/// them cost more than it saved when measured (backward 0.9 → 1.0 ms at a threshold of 0, EM
+/// 30 → 14 ms with the clear after the large products).
+const CLEAR_UPPER_WORK: usize = 40_000;
+
+/// faer's larger kernels return with the upper halves of the vector registers dirty (no
+/// `vzeroupper`); until something clears them, every legacy-SSE instruction of the code that
+/// follows (ours is compiled for baseline x86-64) pays a merge penalty — measured here: an `exp`
+/// loop 27× slower after one 500³ faer product. matrixmultiply's AVX kernels end with
+/// `vzeroupper`, so one 6×6 product through nalgebra (≈ 0.3 µs) clears the state, safely.
+fn clear_upper_state() {
+    let a = DMatrix::<f64>::zeros(6, 6);
+    let mut c = DMatrix::<f64>::zeros(6, 6);
+    c.gemm(1.0, &a, &a, 0.0);
+    std::hint::black_box(&c);
+}
+
+#[cfg(test)]
 /// `aᵀ` as a strided view of `a`'s storage (no copy). Only for `matrixmultiply`'s path of
 /// `gemm` (every dimension > 5): nalgebra 0.35's generic fallback mishandles vectors with a row
 /// stride other than 1, which is why [`gemm_tn`]/[`gemm_nt`] pick the path themselves.
@@ -16,12 +66,14 @@ fn tr(a: &DMatrix<f64>) -> DMatrixView<'_, f64, Dyn, Dyn> {
     DMatrixView::<f64, Dyn, Dyn>::from_slice_with_strides(a.as_slice(), c, r, r.max(1), 1)
 }
 
+#[cfg(test)]
 /// Whether nalgebra's `gemm` hands `c ← a b` (a `[m, k]`, c `[m, n]`) to `matrixmultiply`.
 fn fast(m: usize, k: usize, n: usize) -> bool {
     m > 5 && n > 5 && k > 5
 }
 
 /// `c ← alpha aᵀ b + beta c`.
+#[cfg(test)]
 pub(crate) fn gemm_tn<S1, S3>(
     c: &mut Matrix<f64, Dyn, Dyn, S1>,
     alpha: f64,
@@ -40,6 +92,7 @@ pub(crate) fn gemm_tn<S1, S3>(
 }
 
 /// `c ← alpha a bᵀ + beta c`.
+#[cfg(test)]
 pub(crate) fn gemm_nt<S1, S2>(
     c: &mut Matrix<f64, Dyn, Dyn, S1>,
     alpha: f64,
@@ -174,7 +227,7 @@ pub(crate) fn lower_inverse(l: &DMatrix<f64>, out: &mut DMatrix<f64>) {
 pub(crate) fn cholesky_inverse(l: &DMatrix<f64>, scratch: &mut DMatrix<f64>, out: &mut DMatrix<f64>) {
     lower_inverse(l, scratch);
     // (L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹
-    gemm_tn(out, 1.0, scratch, scratch, 0.0);
+    mm(fm_mut(out), false, 1.0, fm(scratch).transpose(), fm(scratch));
     symmetrize(out);
 }
 

@@ -5,6 +5,7 @@
 //!   task metric.
 //! - `gcl demos --env ADDRESS --out FILE`: the same, then records demonstrations from the final
 //!   controllers (the paper's way of making them) into a demos file (`gcl::demos`).
+//! - `gcl bench`: timings of the numerical routines (`gcl::bench`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -48,6 +49,29 @@ enum Command {
         /// Demonstrations recorded per condition.
         #[arg(long, default_value_t = 2)]
         demos_per_condition: usize,
+    },
+    /// Time the policy step's routines (LQR passes, KL, η search, EM, dynamics fit) on a
+    /// peg-sized random problem (T = 100, dX = 26, dU = 7); `scripts/bench.sh gcl` runs the NumPy
+    /// reference beside it on the same inputs.
+    Bench {
+        /// Timed runs per routine.
+        #[arg(long, default_value_t = 20)]
+        repeats: usize,
+        /// Seed of the generated problem.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// EM iterations of the fixed-length EM timing.
+        #[arg(long, default_value_t = 10)]
+        em_iterations: usize,
+        /// Write the problem and the results here (for the NumPy side).
+        #[arg(long)]
+        write_inputs: Option<PathBuf>,
+        /// Read the problem from a directory written by --write-inputs.
+        #[arg(long)]
+        inputs: Option<PathBuf>,
+        /// One JSON line instead of the table.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -137,6 +161,10 @@ fn main() -> ExitCode {
     let r = match cli.command {
         Command::Optimize { run, json } => run_optimize(&run, json).map(|_| ()),
         Command::Demos { run, out, demos_per_condition } => run_demos(&run, &out, demos_per_condition),
+        Command::Bench { repeats, seed, em_iterations, write_inputs, inputs, json } => {
+            let opts = gcl::bench::BenchOptions { inputs, write_inputs, repeats, seed, json, em_iterations };
+            gcl::bench::run(&opts).map(|r| println!("{r}")).map_err(Into::into)
+        }
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

@@ -9,26 +9,43 @@
 //!   instead of K thin ones. Φ is built once per fit; C from the factors after each M-step.
 //!   Centring at the data mean keeps the cancellation between the three terms small.
 //! - **M-step on the points that matter.** Responsibilities in D ≈ 60 are sharply peaked: a point
-//!   is within e⁻⁶⁰ of the best cluster for one or two clusters only. Normalized weights below
-//!   [`W_SKIP`] are skipped in the means and scatters; the mass they carry is below 1e-21 of the
-//!   cluster's, under f64 rounding.
+//!   is within e⁻⁶⁴ of its best cluster for one or two clusters only. Posterior entries below
+//!   that (`R_SKIP`) are dropped, and normalized weights below `W_SKIP` are skipped in the
+//!   means and scatters; the mass either leaves out is below 1e-19 of any cluster that keeps
+//!   its mass, under f64 rounding.
+//! - **Rebooted clusters shared.** GPS refits a cluster whose mass falls below 1e-4/K to all points
+//!   with equal weights; every such cluster gets that same fit, computed once per update, and
+//!   shares its factors and its E-step column (`same_as`).
+//!
+//! The NumPy implementation in `scripts/bench_gcl_numpy.py` (per-cluster whitening, no skipping)
+//! agrees with this one to 4e-11 in the log-likelihood on the benchmark problem.
 
-use nalgebra::{DMatrix, DMatrixView, DVector, Dyn};
+use faer::MatRef;
+use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::NiwPrior;
 use crate::error::{Error, Result, check_finite};
-use crate::linalg::{add_scaled, cholesky_in_place, copy_transpose, gemm_nt, logsumexp, lower_inverse, symmetrize};
+use crate::linalg::{
+    add_scaled, cholesky_in_place, copy_transpose, fm, fm_mut, logsumexp, lower_inverse, mm, symmetrize,
+};
 
 /// Normalized responsibilities at or below this are left out of the M-step (see the module doc:
 /// a cluster that keeps its mass has ≥ 1e-4/K of it, so the left-out part is < N·1e-25/(1e-4/K)
 /// relative, far below rounding).
 const W_SKIP: f64 = 1e-25;
 
-/// `exp(v)` for `v > −745`, else 0 without calling `exp` (most entries of a peaked posterior).
+/// Terms more than this below the largest of a log-sum-exp are left out: each is < e⁻⁵⁰ ≈ 2e-22
+/// of the sum, so even 2000 of them change it by less than 1e-18 (under f64 rounding), and the
+/// `exp` of the many negligible entries of a peaked posterior is never computed.
+const LSE_SKIP: f64 = -50.0;
+
+/// `exp(v)` for `v > LSE_SKIP`, else 0; `exp` only sees arguments ≥ `LSE_SKIP` (see
+/// [`row_exp_in_place`]).
 fn exp_or_zero(v: f64) -> f64 {
-    if v > -745.0 { v.exp() } else { 0.0 }
+    let e = v.max(LSE_SKIP).exp();
+    if v > LSE_SKIP { e } else { 0.0 }
 }
 
 /// Number of lifted features for dimension d: the pairs j ≤ l, the linear terms and the constant.
@@ -82,7 +99,37 @@ fn row_logsumexp(v: &[f64], n: usize, k: usize, max: &mut [f64], out: &mut [f64]
     }
 }
 
-/// `ln Σ exp(v)` skipping the `exp` of entries more than 745 below the maximum.
+/// Entries more than this below their row's largest are dropped from the EM posterior: each is
+/// < e⁻⁶⁴ of that row's mass, so a cluster's mass loses < N·e⁻⁶⁴ ≈ 3e-25, under 2e-19 of any
+/// cluster that keeps its mass (≥ 1e-4/K), i.e. below f64 rounding.
+const R_SKIP: f64 = -64.0;
+
+/// The log mass of a cluster that lost all of it (ln of the smallest normal f64).
+const LOG_MASS_FLOOR: f64 = -708.0;
+
+/// For the column-major `[n, k]` slice `v`: `max[i] = max_k v_ik`, `v_ik ← exp(v_ik − max[i])`
+/// (0 below [`R_SKIP`]) and `sum[i] = Σ_k v_ik` (so `ln p(x_i) = max[i] + ln sum[i]`).
+fn row_exp_in_place(v: &mut [f64], n: usize, k: usize, max: &mut [f64], sum: &mut [f64]) {
+    max.fill(f64::NEG_INFINITY);
+    for c in 0..k {
+        for (m, x) in max.iter_mut().zip(&v[c * n..(c + 1) * n]) {
+            *m = m.max(*x);
+        }
+    }
+    sum.fill(0.0);
+    for c in 0..k {
+        for ((x, m), s) in v[c * n..(c + 1) * n].iter_mut().zip(max.iter()).zip(sum.iter_mut()) {
+            let d = *x - m;
+            // The clamp keeps `exp` off arguments with subnormal results (≈ 50× slower), which
+            // it would otherwise see: LLVM evaluates `exp` on both sides of the branch.
+            let e = d.max(R_SKIP).exp();
+            *x = if d > R_SKIP { e } else { 0.0 };
+            *s += *x;
+        }
+    }
+}
+
+/// `ln Σ exp(v)` skipping the `exp` of entries more than `−LSE_SKIP` below the maximum.
 fn logsumexp_sparse(v: &[f64]) -> f64 {
     let m = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     if m == f64::NEG_INFINITY {
@@ -258,8 +305,10 @@ impl Gmm {
         let mut prevll = f64::NEG_INFINITY;
         for _ in 0..config.max_iterations {
             self.estep_lifted(&phi, &mut dist, &mut logobs);
-            row_logsumexp(logobs.as_slice(), n, k, &mut row_max, &mut row_lse);
-            let ll: f64 = row_lse.iter().sum();
+            // One exp per entry within R_SKIP of its row's largest: e_ik = exp(logobs_ik − max_i),
+            // kept in `logobs`; the posterior is e_ik / Σ_k e_ik.
+            row_exp_in_place(logobs.as_mut_slice(), n, k, &mut row_max, &mut row_lse);
+            let ll: f64 = row_max.iter().zip(&row_lse).map(|(m, s)| m + s.ln()).sum();
             if !ll.is_finite() {
                 return Err(Error::NonFinite {
                     what: "GMM log-likelihood".into(),
@@ -272,24 +321,35 @@ impl Gmm {
                 break;
             }
             prevll = ll;
-            // Responsibilities log w_ik = log p(x_i, k) − log p(x_i), then per-cluster normalized.
+            // Responsibilities r_ik, their column sums (the clusters' masses), then per-cluster
+            // normalized weights w_ik = r_ik / Σ_i r_ik.
+            let mut total = 0.0;
             for c in 0..k {
-                let col = &mut logobs.as_mut_slice()[c * n..(c + 1) * n];
-                for (v, l) in col.iter_mut().zip(&row_lse) {
-                    *v -= l;
+                let (src, dst) = (&logobs.as_slice()[c * n..(c + 1) * n], &mut w.as_mut_slice()[c * n..(c + 1) * n]);
+                let mut sum = 0.0;
+                for ((o, e), s) in dst.iter_mut().zip(src).zip(&row_lse) {
+                    *o = e / s;
+                    sum += *o;
                 }
-                self.logmass[c] = logsumexp_sparse(col);
+                self.logmass[c] = sum;
+                total += sum;
             }
-            let total = logsumexp(&self.logmass);
             let min_mass = (1.0 / k as f64) * 1e-4;
             for c in 0..k {
-                let lse = self.logmass[c];
-                self.logmass[c] -= total;
+                let mass = self.logmass[c];
+                // A cluster whose posterior is all below R_SKIP has mass 0: keep its log finite
+                // (as GPS's log-domain sums do) so no −∞ enters the next E-step.
+                self.logmass[c] = (mass / total).ln().max(LOG_MASS_FLOOR);
                 // Reboot clusters that lost their mass: refit them to all points equally (GPS).
-                let reboot = self.logmass[c].exp() < min_mass;
-                let (src, dst) = (&logobs.as_slice()[c * n..(c + 1) * n], &mut w.as_mut_slice()[c * n..(c + 1) * n]);
-                for (o, v) in dst.iter_mut().zip(src) {
-                    *o = if reboot { 1.0 / n as f64 } else { exp_or_zero(v - lse) };
+                let reboot = mass / total < min_mass;
+                let col = &mut w.as_mut_slice()[c * n..(c + 1) * n];
+                if reboot {
+                    col.fill(1.0 / n as f64);
+                } else {
+                    let inv = 1.0 / mass;
+                    for v in col.iter_mut() {
+                        *v *= inv;
+                    }
                 }
             }
             self.mstep(data, &w, &mut buf, &mut uniform, config.reg)?;
@@ -328,7 +388,7 @@ impl Gmm {
         let mut assign = vec![0usize; n];
         for _ in 0..5 {
             // ‖x − c‖² = ‖x‖² − 2 x·c + ‖c‖², with x·c from one product.
-            gemm_nt(&mut g, 1.0, data, &centers, 0.0);
+            mm(fm_mut(&mut g), false, 1.0, fm(data), fm(&centers).transpose());
             let cn: Vec<f64> = (0..k).map(|c| centers.row(c).norm_squared()).collect();
             for i in 0..n {
                 let mut best = (f64::INFINITY, 0);
@@ -427,7 +487,7 @@ impl Gmm {
         let mut pm = DVector::zeros(d);
         for (u, &c) in uniq.iter().enumerate() {
             // P = L⁻ᵀ L⁻¹
-            gemm_nt(&mut p, 1.0, &self.chol_inv_t[c], &self.chol_inv_t[c], 0.0);
+            mm(fm_mut(&mut p), false, 1.0, fm(&self.chol_inv_t[c]), fm(&self.chol_inv_t[c]).transpose());
             mt.copy_from(&self.mu[c]);
             mt -= &self.center;
             pm.gemv(1.0, &p, &mt, 0.0);
@@ -457,7 +517,7 @@ impl Gmm {
         if dist.shape() != (n, self.coef.ncols()) {
             *dist = DMatrix::zeros(n, self.coef.ncols());
         }
-        dist.gemm(1.0, phi, &self.coef, 0.0);
+        mm(fm_mut(dist), false, 1.0, fm(phi), fm(&self.coef));
         for c in 0..self.mu.len() {
             let base = self.logmass[c] - self.half_logdet[c] - cst;
             let u = self.coef_col[c];
@@ -556,7 +616,11 @@ impl Gmm {
                 for (o, r) in col.iter_mut().zip(j * group..(j + 1) * group) {
                     *o = lc[r] - lse[r];
                 }
-                wts[(j, c)] = (logsumexp_sparse(&col) - ln_group).exp();
+                // Weights below e^R_SKIP are dropped (flushed to 0 rather than carried as
+                // subnormals, which would slow every product they enter).
+                let lw = logsumexp_sparse(&col) - ln_group;
+                let e = lw.max(R_SKIP).exp();
+                wts[(j, c)] = if lw > R_SKIP { e } else { 0.0 };
             }
         }
         // Moments about the centre o: Σ_j = Σ_c w_c (Σ_c + a_c a_cᵀ) − ā(μ−o)ᵀ − (μ−o)āᵀ + s(μ−o)(μ−o)ᵀ
@@ -570,9 +634,10 @@ impl Gmm {
             s.ger(1.0, &a, &a, 1.0);
             second.row_mut(c).copy_from_slice(s.as_slice());
         }
-        let mu_all = &wts * &means;
+        let mut mu_all = DMatrix::zeros(g, d);
+        mm(fm_mut(&mut mu_all), false, 1.0, fm(&wts), fm(&means));
         let mut sig_all = DMatrix::zeros(g, d * d);
-        sig_all.gemm(1.0, &wts, &second, 0.0);
+        mm(fm_mut(&mut sig_all), false, 1.0, fm(&wts), fm(&second));
         let nf = self.n_fit as f64;
         let n0 = (nf - 2.0 - d as f64) / nf;
         (0..g)
@@ -681,18 +746,8 @@ fn scatter(data: &DMatrix<f64>, mu: &DVector<f64>) -> DMatrix<f64> {
 
 /// `out ← Aᵀ A` for the column-major `[m, d]` slice `a` (any m, including 0).
 fn scatter_rows(a: &[f64], m: usize, d: usize, out: &mut DMatrix<f64>) {
-    let av = DMatrixView::<f64, Dyn, Dyn>::from_slice_with_strides(a, m, d, 1, m.max(1));
-    if m > 5 && d > 5 {
-        // matrixmultiply's path takes the strided transpose directly.
-        let at = DMatrixView::<f64, Dyn, Dyn>::from_slice_with_strides(a, d, m, m.max(1), 1);
-        out.gemm(1.0, &at, &av, 0.0);
-    } else {
-        out.fill(0.0);
-        for i in 0..m {
-            let r = av.row(i).transpose();
-            out.ger(1.0, &r, &r, 1.0);
-        }
-    }
+    let av = MatRef::from_column_major_slice(a, m, d);
+    mm(fm_mut(out), false, 1.0, av.transpose(), av);
 }
 
 #[cfg(test)]
@@ -763,8 +818,8 @@ mod tests {
             let ld = g.covariances()[c].determinant().ln();
             for i in 0..12 {
                 let r = pts.row(i).transpose() - &g.means()[c];
-                let want = g.log_weights()[c]
-                    - 0.5 * (r.dot(&(&inv * &r)) + ld + 3.0 * (2.0 * std::f64::consts::PI).ln());
+                let want =
+                    g.log_weights()[c] - 0.5 * (r.dot(&(&inv * &r)) + ld + 3.0 * (2.0 * std::f64::consts::PI).ln());
                 assert!((logobs[(i, c)] - want).abs() < 1e-9 * want.abs().max(1.0), "{} vs {want}", logobs[(i, c)]);
             }
         }

@@ -6,7 +6,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::{DynamicsPriorGmm, LinearGaussianDynamics, NiwPrior};
 use crate::error::{Error, Result, check_finite};
-use crate::linalg::{cholesky_in_place, cholesky_solve, gemm_tn, symmetrize};
+use crate::linalg::{cholesky_in_place, cholesky_solve, fblock, fm, fm_mut, mm, symmetrize};
 use crate::sample::SampleSet;
 
 /// Settings of the dynamics fit. Defaults are GPS's.
@@ -54,7 +54,7 @@ pub fn gauss_fit_joint_prior(
     }
     let mut sigma = DMatrix::zeros(d, d);
     // N·S = Σ_i (y_i − μ̂)(y_i − μ̂)ᵀ
-    gemm_tn(&mut sigma, 1.0, &diff, &diff, 0.0);
+    mm(fm_mut(&mut sigma), false, 1.0, fm(&diff).transpose(), fm(&diff));
     let denom = match prior {
         Some(p) => {
             if p.mu0.len() != d || p.phi.shape() != (d, d) {
@@ -85,7 +85,7 @@ pub fn gauss_fit_joint_prior(
     let f = ft.transpose();
     let fc = mun.rows(dxu, dy) - &f * mun.rows(0, dxu);
     let mut dynsig = sigma.view((dxu, dxu), (dy, dy)).into_owned();
-    dynsig.gemm(-1.0, &f, &sigma.view((0, dxu), (dxu, dy)), 1.0);
+    mm(fm_mut(&mut dynsig), true, -1.0, fm(&f), fblock(&sigma, (0, dxu), (dxu, dy)));
     symmetrize(&mut dynsig);
     Ok((f, fc, dynsig))
 }

@@ -4,7 +4,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::lqr::Marginals;
 use crate::error::{Error, Result};
-use crate::linalg::cholesky_logdet;
+use crate::linalg::{cholesky_logdet, fblock, fm, fm_mut, mm};
 use crate::policy::LinearGaussianPolicy;
 
 /// Checks that `new`, `prev` and the marginals agree on (T, dX, dU).
@@ -63,14 +63,13 @@ pub(crate) fn kl_unchecked(marginals: &Marginals, new: &LinearGaussianPolicy, pr
             dk.copy_from(&prev.gain[t]);
             dk -= &new.gain[t];
             let mu_x = marginals.mu[t].rows(0, dx);
-            let sigma_x = marginals.sigma[t].view((0, 0), (dx, dx));
             m.copy_from(&prev.bias[t]);
             m -= &new.bias[t];
             m.gemv(1.0, &dk, &mu_x, 1.0);
             pm.gemv(1.0, p, &m, 0.0);
             // tr(ΔKᵀ P̂ ΔK Σx) = ⟨P̂ ΔK, ΔK Σx⟩
-            pdk.gemm(1.0, p, &dk, 0.0);
-            dks.gemm(1.0, &dk, &sigma_x, 0.0);
+            mm(fm_mut(&mut pdk), false, 1.0, fm(p), fm(&dk));
+            mm(fm_mut(&mut dks), false, 1.0, fm(&dk), fblock(&marginals.sigma[t], (0, 0), (dx, dx)));
             let quad = m.dot(&pm) + pdk.dot(&dks);
             (0.5 * (logdet_prev - logdet_new - du as f64 + tr_ps + quad)).max(0.0)
         })

@@ -6,10 +6,7 @@ use nalgebra::{DMatrix, DVector};
 use crate::cost::TrajCost;
 use crate::dynamics::LinearGaussianDynamics;
 use crate::error::{Error, Result};
-use crate::linalg::{
-    add_scaled, cholesky_in_place, cholesky_inverse, cholesky_solve, cholesky_solve_slice, copy_transpose, gemm_nt,
-    gemm_tn, symmetrize,
-};
+use crate::linalg::{cholesky_in_place, cholesky_inverse, copy_transpose, fblock, fm, fm_mut, mm, symmetrize};
 use crate::policy::LinearGaussianPolicy;
 
 /// Gaussian state-action marginals `[x_t; u_t] ~ N(mu[t], sigma[t])` of a policy under
@@ -92,11 +89,16 @@ impl LqrWorkspace {
         let (dx, du) = (self.dx, self.du);
         for t in 0..prev.horizon() {
             let (k, kb, p) = (&prev.gain[t], &prev.bias[t], &prev.inv_covar[t]);
-            self.kx.gemm(1.0, p, k, 0.0); // P̂K̂
+            mm(fm_mut(&mut self.kx), false, 1.0, fm(p), fm(k)); // P̂K̂
             let q = &mut self.prior_quad[t];
-            gemm_tn(&mut q.view_mut((0, 0), (dx, dx)), 1.0, k, &self.kx, 0.0);
-            q.view_mut((dx, 0), (du, dx)).copy_from(&(-&self.kx));
-            q.view_mut((0, dx), (dx, du)).copy_from(&(-self.kx.transpose()));
+            mm(fm_mut(q).submatrix_mut(0, 0, dx, dx), false, 1.0, fm(k).transpose(), fm(&self.kx));
+            for j in 0..dx {
+                for i in 0..du {
+                    let v = -self.kx[(i, j)];
+                    q[(dx + i, j)] = v;
+                    q[(j, dx + i)] = v;
+                }
+            }
             q.view_mut((dx, dx), (du, du)).copy_from(p);
             let l = &mut self.prior_lin[t];
             l.rows_mut(0, dx).gemv_tr(1.0, &self.kx, kb, 0.0); // K̂ᵀP̂k̂
@@ -197,28 +199,26 @@ fn backward_once(
     let prior_w = eta / (eta + nu);
     ws.vxx.fill(0.0);
     ws.vx.fill(0.0);
-    let mut tt = [0.0f64; 6];
-    let mut t0 = std::time::Instant::now();
-    let mut lap = |i: usize, t0: &mut std::time::Instant| { tt[i] += t0.elapsed().as_secs_f64(); *t0 = std::time::Instant::now(); };
     for t in (0..horizon).rev() {
-        ws.qtt.copy_from(&cost.cm[t]);
-        ws.qtt *= scale;
-        ws.qt.copy_from(&cost.cv[t]);
-        ws.qt *= scale;
-        if prior_w > 0.0 {
-            add_scaled(&mut ws.qtt, prior_w, &ws.prior_quad[t]);
-            ws.qt.axpy(prior_w, &ws.prior_lin[t], 1.0);
+        // Q ← C/(η+ν) + η/(η+ν)·quad(−log p̂), in one pass over each block.
+        for (q, (c, p)) in
+            ws.qtt.as_mut_slice().iter_mut().zip(cost.cm[t].as_slice().iter().zip(ws.prior_quad[t].as_slice()))
+        {
+            *q = scale * c + prior_w * p;
         }
-        lap(0, &mut t0);
+        for (q, (c, p)) in
+            ws.qt.as_mut_slice().iter_mut().zip(cost.cv[t].as_slice().iter().zip(ws.prior_lin[t].as_slice()))
+        {
+            *q = scale * c + prior_w * p;
+        }
         if t + 1 < horizon {
             let (f, fv) = (&dynamics.fm[t], &dynamics.fv[t]);
-            ws.vf.gemm(1.0, &ws.vxx, f, 0.0);
-            gemm_tn(&mut ws.qtt, 1.0, f, &ws.vf, 1.0);
+            mm(fm_mut(&mut ws.vf), false, 1.0, fm(&ws.vxx), fm(f));
+            mm(fm_mut(&mut ws.qtt), true, 1.0, fm(f).transpose(), fm(&ws.vf));
             ws.vtmp.copy_from(&ws.vx);
             ws.vtmp.gemv(1.0, &ws.vxx, fv, 1.0);
             ws.qt.gemv_tr(1.0, f, &ws.vtmp, 1.0);
         }
-        lap(1, &mut t0);
         symmetrize(&mut ws.qtt);
         ws.luu.copy_from(&ws.qtt.view((dx, dx), (du, du)));
         if !cholesky_in_place(&mut ws.luu) {
@@ -231,24 +231,16 @@ fn backward_once(
         if !cholesky_in_place(&mut out.chol[t]) {
             return Err(t);
         }
-        lap(2, &mut t0);
-        let k = &mut out.gain[t];
-        k.copy_from(&ws.qtt.view((dx, 0), (du, dx)));
-        cholesky_solve(&ws.luu, k);
-        k.neg_mut();
-        let kb = &mut out.bias[t];
-        kb.copy_from(&ws.qt.rows(dx, du));
-        cholesky_solve_slice(&ws.luu, kb.as_mut_slice());
-        kb.neg_mut();
-        lap(3, &mut t0);
+        // K = −Q_uu⁻¹ Q_ux, k = −Q_uu⁻¹ q_u with the inverse just formed (one small product
+        // instead of 2·dX triangular solves; same result to rounding for a PD Q_uu).
+        mm(fm_mut(&mut out.gain[t]), false, -1.0, fm(&out.covar[t]), fblock(&ws.qtt, (dx, 0), (du, dx)));
+        out.bias[t].gemv(-1.0, &out.covar[t], &ws.qt.rows(dx, du), 0.0);
         ws.vxx.copy_from(&ws.qtt.view((0, 0), (dx, dx)));
-        ws.vxx.gemm(1.0, &ws.qtt.view((0, dx), (dx, du)), &out.gain[t], 1.0);
+        mm(fm_mut(&mut ws.vxx), true, 1.0, fblock(&ws.qtt, (0, dx), (dx, du)), fm(&out.gain[t]));
         symmetrize(&mut ws.vxx);
         ws.vx.copy_from(&ws.qt.rows(0, dx));
         ws.vx.gemv(1.0, &ws.qtt.view((0, dx), (dx, du)), &out.bias[t], 1.0);
-        lap(4, &mut t0);
     }
-    if std::env::var_os("GCL_PROF").is_some() { eprintln!("PROFB {:?}", tt.map(|v| (v*1e6) as u64)); }
     Ok(())
 }
 
@@ -288,13 +280,12 @@ pub(crate) fn forward_into(
     for t in 0..horizon {
         let (k, kb) = (&policy.gain[t], &policy.bias[t]);
         let s = &mut out.sigma[t];
-        ws.kx.gemm(1.0, k, &ws.sx, 0.0); // K Σx
+        mm(fm_mut(&mut ws.kx), false, 1.0, fm(k), fm(&ws.sx)); // K Σx
         s.view_mut((0, 0), (dx, dx)).copy_from(&ws.sx);
         s.view_mut((dx, 0), (du, dx)).copy_from(&ws.kx);
         copy_transpose(&mut s.view_mut((0, dx), (dx, du)), &ws.kx);
-        let mut suu = s.view_mut((dx, dx), (du, du));
-        suu.copy_from(&policy.covar[t]);
-        gemm_nt(&mut suu, 1.0, &ws.kx, k, 1.0);
+        s.view_mut((dx, dx), (du, du)).copy_from(&policy.covar[t]);
+        mm(fm_mut(s).submatrix_mut(dx, dx, du, du), true, 1.0, fm(&ws.kx), fm(k).transpose());
         symmetrize(s);
         let m = &mut out.mu[t];
         m.rows_mut(0, dx).copy_from(&ws.mx);
@@ -303,9 +294,9 @@ pub(crate) fn forward_into(
         mu_u.gemv(1.0, k, &ws.mx, 1.0);
         if t + 1 < horizon {
             let f = &dynamics.fm[t];
-            ws.fs.gemm(1.0, f, s, 0.0);
+            mm(fm_mut(&mut ws.fs), false, 1.0, fm(f), fm(s));
             ws.sx.copy_from(&dynamics.dyn_covar[t]);
-            gemm_nt(&mut ws.sx, 1.0, &ws.fs, f, 1.0);
+            mm(fm_mut(&mut ws.sx), true, 1.0, fm(&ws.fs), fm(f).transpose());
             symmetrize(&mut ws.sx);
             ws.mx.copy_from(&dynamics.fv[t]);
             ws.mx.gemv(1.0, f, &out.mu[t], 1.0);
