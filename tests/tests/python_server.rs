@@ -75,10 +75,13 @@ fn conformance(env_id: &str) {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let opts = SuiteOptions { timeout: Duration::from_secs(60), ..Default::default() };
     let report = rt.block_on(async {
-        tokio::time::timeout(Duration::from_secs(300), gymwire_conformance::run(&addr, opts)).await.expect("suite in time")
+        tokio::time::timeout(Duration::from_secs(300), gymwire_conformance::run(&addr, opts))
+            .await
+            .expect("suite in time")
     });
     assert!(report.passed(), "{env_id}:\n{}", report.table());
-    let skipped: Vec<_> = report.checks.iter().filter(|c| matches!(c.outcome, Outcome::Skip(_))).map(|c| c.name).collect();
+    let skipped: Vec<_> =
+        report.checks.iter().filter(|c| matches!(c.outcome, Outcome::Skip(_))).map(|c| c.name).collect();
     assert!(skipped.is_empty(), "{env_id}: MuJoCo envs support every check, skipped {skipped:?}\n{}", report.table());
     stop(server);
 }
