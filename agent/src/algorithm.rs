@@ -63,6 +63,8 @@ pub struct ConditionReport {
     pub dual_iterations: usize,
     /// The η search hit the KL target within 10%.
     pub converged: bool,
+    /// The KL constraint was inactive (KL below target at the smallest η).
+    pub inactive: bool,
     /// `previous − new_predicted` expected cost (none in the first iteration).
     pub predicted_improvement: Option<f64>,
     /// `previous − new_actual` expected cost (none in the first iteration).
@@ -279,6 +281,7 @@ fn condition_iteration(
         step_mult: next.step_mult,
         dual_iterations: r.iterations,
         converged: r.converged,
+        inactive: r.inactive,
         predicted_improvement: predicted,
         actual_improvement: actual,
         entropy: r.policy.entropy(),

@@ -239,6 +239,7 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
                 "conditions": s.conditions.iter().map(|c| json!({
                     "sample_cost": c.sample_cost, "kl": c.kl, "kl_target": c.kl_target, "eta": c.eta,
                     "step_mult": c.step_mult, "dual_iterations": c.dual_iterations, "converged": c.converged,
+                    "inactive": c.inactive,
                     "entropy": c.entropy,
                 })).collect::<Vec<_>>(),
             });

@@ -544,4 +544,59 @@ mod tests {
         assert_eq!(pd.gain(0)[(0, 1)], -1.0);
         assert!((pd.bias(1)[0] - 4.0).abs() < 1e-15);
     }
+
+    #[test]
+    fn init_lqr_holds_the_start_and_fails_on_bad_settings() {
+        let x0 = [0.3, -0.2, 0.0, 0.0, 5.0];
+        let c = InitLqrConfig::new(2);
+        let p = LinearGaussianPolicy::init_lqr(20, &x0, 0.05, &c).unwrap();
+        for t in 0..20 {
+            // Its cost is minimal at x0 with u = 0: the mean action there is zero.
+            let u0 = p.gain(t) * DVector::from_column_slice(&x0) + p.bias(t);
+            assert!(u0.norm() < 1e-12, "t = {t}: u(x0) = {u0}");
+            // The state past 2·dU is frozen in the guessed model and costs nothing.
+            assert_eq!(p.gain(t)[(0, 4)], 0.0);
+        }
+        // Stiffer at the end (final_weight) and feedback on position and velocity before it.
+        assert!(p.gain(0)[(0, 0)] < 0.0 && p.gain(0)[(0, 2)] < 0.0);
+        assert_eq!(p.gain(19).norm(), 0.0, "the last action cannot affect any later state");
+        assert!((p.covar(19)[(0, 0)] - c.init_var).abs() < 1e-12);
+        assert!(LinearGaussianPolicy::init_lqr(20, &x0[..3], 0.05, &c).unwrap_err().to_string().contains("2·dU"));
+        let bad = InitLqrConfig { init_var: -1.0, ..InitLqrConfig::new(2) };
+        assert!(LinearGaussianPolicy::init_lqr(20, &x0, 0.05, &bad).is_err());
+    }
+
+    #[test]
+    fn fit_recovers_the_controller_that_made_the_samples() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let (horizon, dx, du, n) = (3, 3, 2, 4000);
+        let truth = random_policy(horizon, dx, du, 11);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let mut z = || -> f64 { StandardNormal.sample(&mut rng) };
+        let (mut xs, mut us) = (Vec::new(), Vec::new());
+        for _ in 0..n {
+            let x: Vec<f64> = (0..horizon * dx).map(|_| z()).collect();
+            let mut u = Vec::with_capacity(horizon * du);
+            for t in 0..horizon {
+                let xt = DVector::from_column_slice(&x[t * dx..(t + 1) * dx]);
+                let e = DVector::from_fn(du, |_, _| z());
+                u.extend((truth.gain(t) * xt + truth.bias(t) + truth.chol(t) * e).iter());
+            }
+            xs.push(x);
+            us.push(u);
+        }
+        let (xr, ur): (Vec<&[f64]>, Vec<&[f64]>) =
+            (xs.iter().map(|v| &v[..]).collect(), us.iter().map(|v| &v[..]).collect());
+        let fit = LinearGaussianPolicy::fit(&xr, &ur, horizon, dx, du, 1e-9, 1e-9).unwrap();
+        for t in 0..horizon {
+            assert!((fit.gain(t) - truth.gain(t)).norm() < 0.1, "K_{t}");
+            assert!((fit.bias(t) - truth.bias(t)).norm() < 0.1, "k_{t}");
+            assert!((fit.covar(t) - truth.covar(t)).norm() < 0.1 * truth.covar(t).norm(), "Σ_{t}");
+        }
+        assert!(matches!(
+            LinearGaussianPolicy::fit(&xr[..1], &ur[..1], horizon, dx, du, 0.0, 1e-6),
+            Err(Error::TooFewSamples { .. })
+        ));
+    }
 }

@@ -374,3 +374,108 @@ fn bad_inputs_to_the_policy_step_are_errors() {
     bad.fm[1][(0, 0)] = f64::NAN;
     assert!(LinearGaussianDynamics::new(bad.fm, bad.fv, bad.dyn_covar, bad.x0mu, bad.x0sigma).is_err());
 }
+
+#[test]
+fn eta_search_without_maxent_lands_on_the_target_and_stops_when_the_constraint_is_inactive() {
+    let (horizon, dx, du) = (50, 6, 2);
+    let p = lq(horizon, dx, du, 91);
+    let prev = LinearGaussianPolicy::constant(horizon, dx, &[0.0; 2], 1.0).unwrap();
+    let config = TrajOptConfig { nu: 0.0, ..Default::default() };
+    let mut solver = TrajOptLqr::new(config, horizon, dx, du);
+    let r = solver.update(&prev, &p.dynamics, &p.cost, 1.0, 1.0).unwrap();
+    assert!(r.converged && !r.inactive && (r.kl - r.kl_target).abs() < 0.1 * r.kl_target, "{:?}", (r.kl, r.eta));
+
+    // From the MaxEnt optimum itself, a large KL budget is never used: the search must reach
+    // min_eta and report the constraint inactive in a handful of iterations, not spend all 50.
+    let mut maxent = TrajOptLqr::new(TrajOptConfig::default(), horizon, dx, du);
+    let mut ws = LqrWorkspace::new(horizon, dx, du);
+    ws.set_prior(&prev);
+    let mut opt = LinearGaussianPolicy::zeroed(horizon, dx, du);
+    backward_into(&p.dynamics, &p.cost, 1e-8, 1.0, 1e-4, 1e16, &mut ws, &mut opt).unwrap();
+    let r = maxent.update(&opt, &p.dynamics, &p.cost, 1.0, 10.0).unwrap();
+    assert!(r.inactive && !r.converged, "{r:?}");
+    assert_eq!(r.eta, 1e-8);
+    assert!(r.iterations <= 12, "inactive constraint found after {} iterations", r.iterations);
+    assert!(r.kl < 1e-6 * r.kl_target);
+}
+
+#[test]
+fn forward_pass_propagates_the_dynamics_noise() {
+    // Σ_{t+1} = F_t [Σx, Σx Kᵀ; K Σx, K Σx Kᵀ + Σu] F_tᵀ + W, written out independently.
+    let (horizon, dx, du) = (6, 3, 2);
+    let mut p = lq(horizon, dx, du, 92);
+    let w = DMatrix::identity(dx, dx) * 0.3;
+    p.dynamics = LinearGaussianDynamics::time_invariant(
+        horizon,
+        &p.a,
+        &p.b,
+        &p.c,
+        &w,
+        p.dynamics.x0mu.clone(),
+        p.dynamics.x0sigma.clone(),
+    )
+    .unwrap();
+    let policy = random_policy(horizon, dx, du, 0.3, 93);
+    let m = forward(&policy, &p.dynamics).unwrap();
+    let (mut mx, mut sx) = (p.dynamics.x0mu.clone(), p.dynamics.x0sigma.clone());
+    let f = {
+        let mut f = DMatrix::zeros(dx, dx + du);
+        f.view_mut((0, 0), (dx, dx)).copy_from(&p.a);
+        f.view_mut((0, dx), (dx, du)).copy_from(&p.b);
+        f
+    };
+    for t in 0..horizon {
+        let k = policy.gain(t);
+        let mut s = DMatrix::zeros(dx + du, dx + du);
+        s.view_mut((0, 0), (dx, dx)).copy_from(&sx);
+        s.view_mut((0, dx), (dx, du)).copy_from(&(&sx * k.transpose()));
+        s.view_mut((dx, 0), (du, dx)).copy_from(&(k * &sx));
+        s.view_mut((dx, dx), (du, du)).copy_from(&(k * &sx * k.transpose() + policy.covar(t)));
+        let mut mu = DVector::zeros(dx + du);
+        mu.rows_mut(0, dx).copy_from(&mx);
+        mu.rows_mut(dx, du).copy_from(&(k * &mx + policy.bias(t)));
+        assert!((&m.sigma[t] - &s).norm() < 1e-10 * s.norm(), "Σ at t = {t}");
+        assert!((&m.mu[t] - &mu).norm() < 1e-10 * (1.0 + mu.norm()), "μ at t = {t}");
+        mx = &f * &mu + &p.c;
+        sx = &f * &s * f.transpose() + &w;
+    }
+}
+
+#[test]
+fn niw_posterior_matches_the_closed_form() {
+    use crate::dynamics::{NiwPrior, gauss_fit_joint_prior};
+    let mut rng = ChaCha8Rng::seed_from_u64(94);
+    let (n, dxu, dy) = (7, 3, 2);
+    let d = dxu + dy;
+    let pts = randn(&mut rng, n, d, 1.0);
+    let b = randn(&mut rng, d, d, 0.5);
+    let prior = NiwPrior {
+        mu0: randn(&mut rng, d, 1, 1.0).column(0).into_owned(),
+        phi: &b * b.transpose() + DMatrix::identity(d, d),
+        m: 2.5,
+        n0: 4.0,
+    };
+    let reg = 1e-3;
+    let (f, fc, dynsig) = gauss_fit_joint_prior(&pts, Some(&prior), dxu, reg).unwrap();
+    // Σ = (N S + Φ + N m/(N+m) (μ̂−μ0)(μ̂−μ0)ᵀ)/(N + n0), S the biased empirical covariance.
+    let nf = n as f64;
+    let mu = pts.row_sum().transpose() / nf;
+    let mut ns = DMatrix::zeros(d, d);
+    for i in 0..n {
+        let r = pts.row(i).transpose() - &mu;
+        ns += &r * r.transpose();
+    }
+    let dm = &mu - &prior.mu0;
+    let mut sigma = (ns + &prior.phi + (&dm * dm.transpose()) * (nf * prior.m / (nf + prior.m))) / (nf + prior.n0);
+    for i in 0..dxu {
+        sigma[(i, i)] += reg;
+    }
+    let sxx = sigma.view((0, 0), (dxu, dxu)).into_owned();
+    let syx = sigma.view((dxu, 0), (dy, dxu)).into_owned();
+    let want_f = &syx * sxx.clone().try_inverse().unwrap();
+    let want_fc = mu.rows(dxu, dy) - &want_f * mu.rows(0, dxu);
+    let want_sig = sigma.view((dxu, dxu), (dy, dy)) - &want_f * sxx * want_f.transpose();
+    assert!((&f - &want_f).norm() < 1e-10 * want_f.norm());
+    assert!((&fc - &want_fc).norm() < 1e-10 * (1.0 + want_fc.norm()));
+    assert!((&dynsig - &want_sig).norm() < 1e-10 * want_sig.norm());
+}

@@ -57,6 +57,9 @@ pub struct TrajOptResult {
     pub iterations: usize,
     /// `|KL − ε_tot| < 0.1 ε_tot` was reached.
     pub converged: bool,
+    /// KL stayed below the target at the smallest η: the constraint is inactive and the policy
+    /// is the unconstrained optimum under the fitted dynamics (not a failure).
+    pub inactive: bool,
 }
 
 /// The KL-constrained LQR with reusable buffers for one (T, dX, dU).
@@ -89,8 +92,11 @@ impl TrajOptLqr {
     /// `[min_eta, max_eta]` — KL too small: `max_eta ← η`, `η ← max(√(min·max), 0.1·max)`; KL too
     /// large: `min_eta ← η`, `η ← min(√(min·max), 10·min)` — until `|KL − ε_tot| < 0.1 ε_tot`.
     ///
-    /// Stops early, unconverged, when KL is below the target at the lower end of the bracket
-    /// (the constraint is inactive and smaller η cannot help). Returns the last policy.
+    /// When KL is below the target and the proposal gets within 2× of `min_eta` while the lower
+    /// end of the bracket is untouched, it tries `min_eta` itself and stops there if KL is still
+    /// below the target (`inactive`): GPS's recurrence only approaches `min_eta` geometrically
+    /// and would spend every remaining iteration on it. Returns the last policy with the η it
+    /// was computed with.
     pub fn update(
         &mut self,
         prev: &LinearGaussianPolicy,
@@ -128,32 +134,53 @@ impl TrajOptLqr {
         let (mut min_eta, mut max_eta) = (c.min_eta, c.max_eta);
         let mut eta = eta.clamp(c.min_eta, c.max_eta);
         let mut kl = f64::NAN;
+        let mut used = eta;
         for itr in 0..c.max_iterations {
-            eta = lqr::backward_into(dynamics, cost, eta, c.nu, c.del0, c.max_eta, &mut self.ws, &mut policy)?;
+            used = lqr::backward_into(dynamics, cost, eta, c.nu, c.del0, c.max_eta, &mut self.ws, &mut policy)?;
             lqr::forward_into(&policy, dynamics, &mut self.ws, &mut self.marginals);
             kl = kl::kl_unchecked(&self.marginals, &policy, prev).iter().sum();
             if !kl.is_finite() {
                 return Err(Error::NonFinite {
                     what: "trajectory KL".into(),
-                    at: format!("dual iteration {itr}, η = {eta:e}"),
+                    at: format!("dual iteration {itr}, η = {used:e}"),
                     value: kl,
                 });
             }
+            let done = |converged, inactive| TrajOptResult {
+                policy: policy.clone(),
+                eta: used,
+                kl,
+                kl_target,
+                iterations: itr + 1,
+                converged,
+                inactive,
+            };
             let con = kl - kl_target;
             if con.abs() < 0.1 * kl_target {
-                return Ok(TrajOptResult { policy, eta, kl, kl_target, iterations: itr + 1, converged: true });
+                return Ok(done(true, false));
             }
             if con < 0.0 {
-                if eta <= c.min_eta * (1.0 + 1e-9) {
-                    return Ok(TrajOptResult { policy, eta, kl, kl_target, iterations: itr + 1, converged: false });
+                if used <= c.min_eta {
+                    return Ok(done(false, true));
                 }
-                max_eta = eta;
+                max_eta = used;
                 eta = (min_eta * max_eta).sqrt().max(0.1 * max_eta);
+                if min_eta == c.min_eta && eta < 2.0 * c.min_eta {
+                    eta = c.min_eta;
+                }
             } else {
-                min_eta = eta;
+                min_eta = used;
                 eta = (min_eta * max_eta).sqrt().min(10.0 * min_eta);
             }
         }
-        Ok(TrajOptResult { policy, eta, kl, kl_target, iterations: c.max_iterations, converged: false })
+        Ok(TrajOptResult {
+            policy,
+            eta: used,
+            kl,
+            kl_target,
+            iterations: c.max_iterations,
+            converged: false,
+            inactive: false,
+        })
     }
 }

@@ -114,7 +114,7 @@ mod tests {
         // Half the predicted improvement realized: mult = 2 / (2·1) = 1.
         let s = step_adjust(2.0, 10.0, 8.0, 9.0, &c);
         assert!((s.mult - 1.0).abs() < 1e-15 && (s.step_mult - 2.0).abs() < 1e-15);
-        // Cost went up: clipped to 0.1, and the product to the bounds.
+        // Cost went up: mult = 2 / (2·4) = 0.25; then clipped to 0.1, and the product to the bounds.
         let s = step_adjust(0.05, 10.0, 8.0, 12.0, &c);
         assert!((s.mult - 2.0 / 8.0).abs() < 1e-15, "{s:?}");
         let s = step_adjust(0.05, 10.0, 9.9, 30.0, &c);
