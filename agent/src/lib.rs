@@ -22,12 +22,14 @@
 
 pub mod algorithm;
 pub mod bench;
+pub mod checkpoint;
 pub mod cost;
 pub mod demos;
 pub mod dynamics;
 pub mod error;
 mod linalg;
 pub mod optimize;
+pub mod plot;
 pub mod policy;
 pub mod sample;
 pub mod sampler;

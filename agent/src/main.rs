@@ -17,6 +17,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use gcl::algorithm::{AlgorithmConfig, TrajOptAlgorithm};
+use gcl::checkpoint;
 use gcl::cost::true_cost;
 use gcl::demos::Demos;
 use gcl::optimize::{self, Init, IterationSummary, OptimizeConfig, TaskInfo};
@@ -130,7 +131,8 @@ struct RunArgs {
     /// Env instances (threads for local:, server instances for grpc://); 0: automatic.
     #[arg(long, default_value_t = 0)]
     parallel: usize,
-    /// Directory for the resolved config and per-iteration metrics (config.json, metrics.jsonl).
+    /// Run directory: resolved config, per-iteration metrics, checkpoint and progress plot;
+    /// rerunning the same command on it resumes after the last finished iteration.
     #[arg(long)]
     run_dir: Option<PathBuf>,
 }
@@ -200,12 +202,19 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
     let cost = match args.cost {
         CostArg::True => true_cost(sampler.spec(), dx, du)?,
     };
-    let policies = optimize::initial_policies(&mut sampler, &task, &config)?;
-    let mut algorithm = TrajOptAlgorithm::new(config.algorithm, policies)?;
-
-    let mut metrics_file = match &args.run_dir {
-        Some(dir) => Some(start_run_dir(dir, args, &config, &task)?),
+    let mut run_dir = match &args.run_dir {
+        Some(dir) => Some(RunDir::open(dir, resolved_config(args, &config, &task), config.algorithm)?),
         None => None,
+    };
+    let mut algorithm = match run_dir.as_mut().and_then(|r| r.resumed.take()) {
+        Some(a) => {
+            eprintln!(
+                "gcl optimize: resuming after iteration {} from the checkpoint in the run directory",
+                a.iteration_count()
+            );
+            a
+        }
+        None => TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(&mut sampler, &task, &config)?)?,
     };
     eprintln!(
         "gcl optimize: {} ({}), dX = {dx}, dU = {du}, T = {}, {} conditions × {} samples, {} iterations",
@@ -221,7 +230,8 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
         ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}")
             .expect("valid template"),
     );
-    let summaries = optimize::run(&mut sampler, &task, &mut algorithm, cost.as_ref(), &config, |s, _| {
+    bar.set_position(algorithm.iteration_count().min(config.iterations) as u64);
+    let summaries = optimize::run(&mut sampler, &task, &mut algorithm, cost.as_ref(), &config, |s, alg| {
         let line = format_summary(s);
         // A hidden bar (stderr not a terminal) drops println; the log must still show the lines.
         if bar.is_hidden() {
@@ -231,21 +241,8 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
         }
         bar.set_message(format!("cost {:.4}", s.cost));
         bar.inc(1);
-        if let Some(f) = metrics_file.as_mut() {
-            use std::io::Write;
-            let record = json!({
-                "iteration": s.iteration, "cost": s.cost, "kl": s.kl, "kl_target": s.kl_target,
-                "step_mult": s.step_mult, "metrics": metrics_json(&s.metrics),
-                "conditions": s.conditions.iter().map(|c| json!({
-                    "sample_cost": c.sample_cost, "kl": c.kl, "kl_target": c.kl_target, "eta": c.eta,
-                    "step_mult": c.step_mult, "dual_iterations": c.dual_iterations, "converged": c.converged,
-                    "inactive": c.inactive,
-                    "entropy": c.entropy,
-                })).collect::<Vec<_>>(),
-            });
-            writeln!(f, "{record}")
-                .and_then(|_| f.flush())
-                .map_err(|e| gcl::Error::File { path: "metrics.jsonl".into(), reason: e.to_string() })?;
+        if let Some(r) = run_dir.as_mut() {
+            r.record(s, alg)?;
         }
         Ok(())
     });
@@ -358,16 +355,10 @@ fn format_summary(s: &IterationSummary) -> String {
     )
 }
 
-/// Creates the run directory with the resolved config; returns the metrics file.
-fn start_run_dir(
-    dir: &std::path::Path,
-    args: &RunArgs,
-    config: &OptimizeConfig,
-    task: &TaskInfo,
-) -> Result<std::fs::File> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+/// The settings that determine a run's results, for config.json and to check a resume against.
+fn resolved_config(args: &RunArgs, config: &OptimizeConfig, task: &TaskInfo) -> serde_json::Value {
     let a = &config.algorithm;
-    let resolved = json!({
+    json!({
         "env": args.env, "env_id": task.env_id, "dx": task.dx, "du": task.du, "horizon": task.horizon,
         "conditions": task.conditions, "iterations": config.iterations,
         "samples_per_condition": config.samples_per_condition, "seed": config.seed, "init": config.init,
@@ -379,11 +370,110 @@ fn start_run_dir(
         "prior": {"min_samples_per_cluster": a.prior.min_samples_per_cluster, "max_clusters": a.prior.max_clusters,
                   "max_samples": a.prior.max_samples, "strength": a.prior.strength},
         "initial_eta": a.initial_eta, "initial_step_mult": a.initial_step_mult,
-    });
-    let tmp = dir.join(".config.json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&resolved)? + "\n")
-        .and_then(|_| std::fs::rename(&tmp, dir.join("config.json")))
-        .with_context(|| format!("writing {}/config.json", dir.display()))?;
-    std::fs::File::create(dir.join("metrics.jsonl"))
-        .with_context(|| format!("creating {}/metrics.jsonl", dir.display()))
+    })
+}
+
+/// A run directory: `config.json` (resolved settings), `metrics.jsonl` (one line per
+/// iteration), `checkpoint.safetensors` (the loop's state after the last iteration) and
+/// `progress.svg` (cost, KL, step_mult and the metrics against the iteration). Rerunning the
+/// same command on it resumes after the last checkpointed iteration.
+struct RunDir {
+    dir: PathBuf,
+    config: String,
+    history: Vec<serde_json::Value>,
+    resumed: Option<TrajOptAlgorithm>,
+}
+
+/// Settings that may change between a run and its resume: the address (a restarted server
+/// gets a new port) and the number of iterations (to extend a run).
+const RESUMABLE_CHANGES: [&str; 2] = ["env", "iterations"];
+
+impl RunDir {
+    fn open(dir: &std::path::Path, resolved: serde_json::Value, algorithm: AlgorithmConfig) -> Result<RunDir> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let comparable = |v: &serde_json::Value| {
+            let mut v = v.clone();
+            if let Some(o) = v.as_object_mut() {
+                for k in RESUMABLE_CHANGES {
+                    o.remove(k);
+                }
+            }
+            v
+        };
+        let mut history = Vec::new();
+        let resumed = match checkpoint::load_if_present(&dir.join("checkpoint.safetensors"), algorithm)? {
+            Some((alg, saved)) => {
+                let saved: serde_json::Value = serde_json::from_str(&saved).context("the checkpoint's config")?;
+                let (a, b) = (comparable(&saved), comparable(&resolved));
+                if a != b {
+                    let keys: Vec<&String> = a
+                        .as_object()
+                        .into_iter()
+                        .flatten()
+                        .filter(|(k, v)| b.get(k.as_str()) != Some(v))
+                        .map(|(k, _)| k)
+                        .collect();
+                    bail!(
+                        "{} holds a run with other settings ({}); use another --run-dir, or delete it to start over",
+                        dir.display(),
+                        keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(", ")
+                    );
+                }
+                // Keep the metrics of the checkpointed iterations only (a kill may fall between
+                // the metrics line and the checkpoint).
+                let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
+                for line in text.lines().take(alg.iteration_count()) {
+                    history.push(serde_json::from_str(line).context("metrics.jsonl")?);
+                }
+                Some(alg)
+            }
+            None => None,
+        };
+        let r = RunDir { dir: dir.to_path_buf(), config: resolved.to_string(), history, resumed };
+        r.write("config.json", &(serde_json::to_string_pretty(&resolved)? + "\n"))?;
+        r.write_metrics()?;
+        Ok(r)
+    }
+
+    /// Writes `name` atomically (a temporary file renamed over it).
+    fn write(&self, name: &str, text: &str) -> Result<()> {
+        let tmp = self.dir.join(format!(".{name}.tmp"));
+        std::fs::write(&tmp, text)
+            .and_then(|_| std::fs::rename(&tmp, self.dir.join(name)))
+            .with_context(|| format!("writing {}/{name}", self.dir.display()))
+    }
+
+    fn write_metrics(&self) -> Result<()> {
+        let text: String = self.history.iter().map(|v| format!("{v}\n")).collect();
+        self.write("metrics.jsonl", &text)
+    }
+
+    /// After an iteration: metrics, then the checkpoint, then the plot.
+    fn record(&mut self, s: &IterationSummary, alg: &TrajOptAlgorithm) -> gcl::Result<()> {
+        self.history.push(json!({
+            "iteration": s.iteration, "cost": s.cost, "kl": s.kl, "kl_target": s.kl_target,
+            "step_mult": s.step_mult, "metrics": metrics_json(&s.metrics),
+            "conditions": s.conditions.iter().map(|c| json!({
+                "sample_cost": c.sample_cost, "kl": c.kl, "kl_target": c.kl_target, "eta": c.eta,
+                "step_mult": c.step_mult, "dual_iterations": c.dual_iterations, "converged": c.converged,
+                "inactive": c.inactive, "entropy": c.entropy,
+            })).collect::<Vec<_>>(),
+        }));
+        let io = |e: anyhow::Error| gcl::Error::File { path: self.dir.display().to_string(), reason: format!("{e:#}") };
+        self.write_metrics().map_err(io)?;
+        checkpoint::save(&self.dir.join("checkpoint.safetensors"), alg, &self.config)?;
+        let col = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| -> Vec<f64> {
+            self.history.iter().map(|h| f(h).unwrap_or(f64::NAN)).collect()
+        };
+        let mut series: Vec<(String, Vec<f64>)> = vec![
+            ("mean sample cost".into(), col(&|h| h["cost"].as_f64())),
+            ("KL(new ‖ old)".into(), col(&|h| h["kl"].as_f64())),
+            ("step_mult".into(), col(&|h| h["step_mult"].as_f64())),
+        ];
+        for (name, _) in &s.metrics {
+            series.push((format!("{name} (last step, mean over samples)"), col(&|h| h["metrics"][name].as_f64())));
+        }
+        let refs: Vec<(&str, &[f64])> = series.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
+        self.write("progress.svg", &gcl::plot::line_chart_svg("gcl optimize", &refs)).map_err(io)
+    }
 }

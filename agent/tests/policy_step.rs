@@ -277,3 +277,51 @@ print(json.dumps({"env_id": d.env_id, "conditions": d.conditions, "shape": list(
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("truncated"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_run_directory_resumes_to_the_same_controllers_and_refuses_other_settings() {
+    let base = std::env::temp_dir().join(format!("gcl-resume-{}", std::process::id()));
+    let (straight, resumed) = (base.join("straight"), base.join("resumed"));
+    let run = |dir: &std::path::Path, iterations: &str, extra: &[&str]| {
+        gcl_bin()
+            .args(["optimize", "--env", "local:PointMass-v0", "--samples", "3", "--conditions", "1,2"])
+            .args(["--iterations", iterations])
+            .args(extra)
+            .arg("--run-dir")
+            .arg(dir)
+            .output()
+            .unwrap()
+    };
+    assert!(run(&straight, "3", &[]).status.success());
+    assert!(run(&resumed, "2", &[]).status.success());
+    let out = run(&resumed, "3", &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("resuming after iteration 2"));
+    let load = |d: &std::path::Path| {
+        gcl::checkpoint::load(&d.join("checkpoint.safetensors"), AlgorithmConfig::default()).unwrap().0
+    };
+    let (a, b) = (load(&straight), load(&resumed));
+    assert_eq!((a.iteration_count(), b.iteration_count()), (3, 3));
+    for (pa, pb) in a.policies().iter().zip(b.policies()) {
+        assert_eq!(*pa, pb, "a resumed run computes the same controllers bit for bit");
+    }
+    for d in [&straight, &resumed] {
+        assert_eq!(std::fs::read_to_string(d.join("metrics.jsonl")).unwrap().lines().count(), 3);
+        assert!(std::fs::read_to_string(d.join("progress.svg")).unwrap().contains("<polyline"));
+    }
+    // Other settings on the same directory: refused, naming them, and nothing is overwritten.
+    let before = std::fs::read(resumed.join("checkpoint.safetensors")).unwrap();
+    let out = run(&resumed, "4", &["--seed", "9"]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("other settings (seed)"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(std::fs::read(resumed.join("checkpoint.safetensors")).unwrap(), before);
+    // A damaged checkpoint is an error that says what to do, not a silent fresh start.
+    std::fs::write(resumed.join("checkpoint.safetensors"), &before[..before.len() / 3]).unwrap();
+    let out = run(&resumed, "4", &[]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("delete it or use another --run-dir"));
+    std::fs::remove_dir_all(&base).unwrap();
+}
