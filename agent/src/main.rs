@@ -18,9 +18,9 @@ use serde_json::json;
 
 use gcl::algorithm::{AlgorithmConfig, TrajOptAlgorithm};
 use gcl::checkpoint;
-use gcl::cost::true_cost;
+use gcl::cost::{DistanceHessian, true_cost_with};
 use gcl::demos::Demos;
-use gcl::optimize::{self, Init, IterationSummary, OptimizeConfig, TaskInfo};
+use gcl::optimize::{self, ActionModel, Init, IterationSummary, OptimizeConfig, TaskInfo};
 use gcl::sampler::{Sampler, SamplerOptions};
 
 #[derive(Parser)]
@@ -83,6 +83,23 @@ enum CostArg {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
+enum HessianArg {
+    /// Gauss-Newton: 2(w + v/(d²+α)) AᵀA, positive semidefinite.
+    GaussNewton,
+    /// The exact Hessian, indefinite where the log term is concave (away from the target).
+    Exact,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ActionsArg {
+    /// Fit the dynamics to, and charge, the actions the env applied (clipped into its Box).
+    Applied,
+    /// Fit the dynamics to, and charge, the actions the controller commanded (clipping becomes
+    /// part of the dynamics).
+    Commanded,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
 enum InitArg {
     /// LQR holding the start state under guessed position-velocity dynamics (GPS init_lqr).
     Lqr,
@@ -119,6 +136,12 @@ struct RunArgs {
     /// Entropy weight ν: 1 is maximum-entropy (GCL), 0 the plain KL-constrained LQR.
     #[arg(long, default_value_t = 1.0)]
     nu: f64,
+    /// Quadratization of the distance terms of the MuJoCo tasks' costs.
+    #[arg(long, value_enum, default_value_t = HessianArg::GaussNewton)]
+    hessian: HessianArg,
+    /// Actions the dynamics fit and the cost use.
+    #[arg(long, value_enum, default_value_t = ActionsArg::Applied)]
+    actions: ActionsArg,
     /// Initial controllers.
     #[arg(long, value_enum, default_value_t = InitArg::Zero)]
     init: InitArg,
@@ -153,6 +176,10 @@ impl RunArgs {
                 InitArg::Zero => Init::Zero,
             },
             init_var: self.init_var,
+            action_model: match self.actions {
+                ActionsArg::Applied => ActionModel::Applied,
+                ActionsArg::Commanded => ActionModel::Commanded,
+            },
             algorithm,
         }
     }
@@ -200,7 +227,15 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
     let (dx, du) = sampler.dims();
     let task = TaskInfo::new(sampler.spec(), dx, du, &config)?;
     let cost = match args.cost {
-        CostArg::True => true_cost(sampler.spec(), dx, du)?,
+        CostArg::True => true_cost_with(
+            sampler.spec(),
+            dx,
+            du,
+            match args.hessian {
+                HessianArg::GaussNewton => DistanceHessian::GaussNewton,
+                HessianArg::Exact => DistanceHessian::Exact,
+            },
+        )?,
     };
     let mut run_dir = match &args.run_dir {
         Some(dir) => Some(RunDir::open(dir, resolved_config(args, &config, &task), config.algorithm)?),
@@ -345,12 +380,13 @@ fn format_metrics(m: &[(String, f64)]) -> String {
 
 fn format_summary(s: &IterationSummary) -> String {
     format!(
-        "iter {:3}  cost {:12.4}  kl {:9.3} / {:9.3}  step_mult {:6.3}{}",
+        "iter {:3}  cost {:12.4}  kl {:9.3} / {:9.3}  step_mult {:6.3}  clipped {:4.1}%{}",
         s.iteration,
         s.cost,
         s.kl,
         s.kl_target,
         s.step_mult,
+        100.0 * s.clipped,
         format_metrics(&s.metrics)
     )
 }
@@ -362,7 +398,8 @@ fn resolved_config(args: &RunArgs, config: &OptimizeConfig, task: &TaskInfo) -> 
         "env": args.env, "env_id": task.env_id, "dx": task.dx, "du": task.du, "horizon": task.horizon,
         "conditions": task.conditions, "iterations": config.iterations,
         "samples_per_condition": config.samples_per_condition, "seed": config.seed, "init": config.init,
-        "init_var": config.init_var, "cost": "true",
+        "init_var": config.init_var, "cost": "true", "actions": config.action_model,
+        "hessian": args.hessian.to_possible_value().map(|v| v.get_name().to_string()),
         "traj_opt": {"nu": a.traj_opt.nu, "kl_step": a.traj_opt.kl_step, "min_eta": a.traj_opt.min_eta,
                      "max_eta": a.traj_opt.max_eta, "del0": a.traj_opt.del0, "max_iterations": a.traj_opt.max_iterations},
         "step_size": {"min_step_mult": a.step_size.min_step_mult, "max_step_mult": a.step_size.max_step_mult},
@@ -452,7 +489,7 @@ impl RunDir {
     fn record(&mut self, s: &IterationSummary, alg: &TrajOptAlgorithm) -> gcl::Result<()> {
         self.history.push(json!({
             "iteration": s.iteration, "cost": s.cost, "kl": s.kl, "kl_target": s.kl_target,
-            "step_mult": s.step_mult, "metrics": metrics_json(&s.metrics),
+            "step_mult": s.step_mult, "clipped": s.clipped, "metrics": metrics_json(&s.metrics),
             "conditions": s.conditions.iter().map(|c| json!({
                 "sample_cost": c.sample_cost, "kl": c.kl, "kl_target": c.kl_target, "eta": c.eta,
                 "step_mult": c.step_mult, "dual_iterations": c.dual_iterations, "converged": c.converged,

@@ -28,6 +28,19 @@ pub enum Init {
     Zero,
 }
 
+/// Which actions the dynamics are fitted to and the cost charges.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionModel {
+    /// What the env applied (clipped into the action Box): the physics exactly, but a
+    /// controller that asks for more than the Box allows is told it gets it.
+    Applied,
+    /// What the controller commanded: the clipping becomes part of the fitted dynamics (a
+    /// commanded torque beyond the limit has no further effect) and the action cost charges the
+    /// whole command, so the LQR learns to stay inside the Box.
+    Commanded,
+}
+
 /// Settings of a run.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OptimizeConfig {
@@ -43,6 +56,8 @@ pub struct OptimizeConfig {
     pub seed: u64,
     /// Initial controllers.
     pub init: Init,
+    /// Actions the dynamics fit and the cost use.
+    pub action_model: ActionModel,
     /// Initial action variance; `None`: `(0.3 · half-range)²` of the action Box, per dimension
     /// the smallest.
     pub init_var: Option<f64>,
@@ -59,6 +74,7 @@ impl Default for OptimizeConfig {
             horizon: None,
             seed: 0,
             init: Init::Zero,
+            action_model: ActionModel::Applied,
             init_var: None,
             algorithm: AlgorithmConfig::default(),
         }
@@ -143,6 +159,9 @@ pub struct IterationSummary {
     pub step_mult: f64,
     /// Mean over samples of each metric at the last step, `(name, value)`.
     pub metrics: Vec<(String, f64)>,
+    /// Fraction of commanded action entries the env's action Box clipped: where it is large the
+    /// fitted linear dynamics cannot predict what the controller asks for.
+    pub clipped: f64,
     /// Per condition.
     #[serde(skip)]
     pub conditions: Vec<ConditionReport>,
@@ -189,6 +208,22 @@ pub fn sample_conditions(
     }
     let mut trajs = sampler.sample(task.horizon, &batch)?.into_iter();
     Ok((0..policies.len()).map(|_| trajs.by_ref().take(n).collect()).collect())
+}
+
+/// Fraction of action entries whose applied value differs from the commanded one.
+pub fn clipped_fraction(trajs: &[Vec<Trajectory>]) -> f64 {
+    let (mut clipped, mut total) = (0usize, 0usize);
+    for t in trajs.iter().flatten() {
+        total += t.commanded_actions.len();
+        // Applied actions are also cast to the Box's dtype; a float32 rounding is not a clip.
+        clipped += t
+            .commanded_actions
+            .iter()
+            .zip(&t.applied_actions)
+            .filter(|(c, a)| (*c - *a).abs() > 1e-6 * (1.0 + c.abs()))
+            .count();
+    }
+    if total == 0 { 0.0 } else { clipped as f64 / total as f64 }
 }
 
 /// Mean over trajectories of each metric in the last step's info.
@@ -272,7 +307,16 @@ pub fn run(
             config.seed,
             Some(itr as u64),
         )?;
-        let sets = trajs.iter().map(|t| SampleSet::from_trajectories(t)).collect::<Result<Vec<_>>>()?;
+        let sets = trajs
+            .iter()
+            .map(|t| {
+                let s = SampleSet::from_trajectories(t)?;
+                Ok(match config.action_model {
+                    ActionModel::Applied => s,
+                    ActionModel::Commanded => s.commanded_as_applied(),
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
         let reports = algorithm.iteration(&sets, cost, None)?;
         let mean = |f: &dyn Fn(&ConditionReport) -> f64| reports.iter().map(f).sum::<f64>() / reports.len() as f64;
         let summary = IterationSummary {
@@ -282,6 +326,7 @@ pub fn run(
             kl_target: mean(&|r| r.kl_target),
             step_mult: mean(&|r| r.step_mult),
             metrics: metric_means(task, &trajs),
+            clipped: clipped_fraction(&trajs),
             conditions: reports,
         };
         on_iteration(&summary, algorithm)?;

@@ -101,6 +101,12 @@ impl SampleSet {
         Self::with_commanded(trajs.len(), horizon, dx, du, states, actions, commanded)
     }
 
+    /// The same trajectories with the commanded actions in place of the applied ones: for a
+    /// model of what the controller asks for, clipping included (see `optimize::ActionModel`).
+    pub fn commanded_as_applied(&self) -> SampleSet {
+        SampleSet { actions: self.commanded.clone(), ..self.clone() }
+    }
+
     /// N
     pub fn len(&self) -> usize {
         self.n
@@ -176,6 +182,14 @@ mod tests {
         assert_eq!(s.x(0, 1), &[5.0, 1.0]);
         assert_eq!(s.u(0, 2), &[7.0]);
         assert_eq!(s.x(1, 3), &[2.0, 2.0]);
+        // Commanded 9.0 was clipped to the applied 7.0; the commanded view swaps them.
+        let mut b = traj(3, 2, 1, 1.0);
+        b.applied_actions[2] = 7.0;
+        b.commanded_actions[2] = 9.0;
+        let s = SampleSet::from_trajectories(&[b]).unwrap();
+        let c = s.commanded_as_applied();
+        assert_eq!((s.u(0, 2), c.u(0, 2), c.commanded(0)[2]), (&[7.0][..], &[9.0][..], 9.0));
+        assert_eq!(c.states(0), s.states(0));
     }
 
     #[test]

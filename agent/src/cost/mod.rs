@@ -21,7 +21,7 @@ pub use distance::{DistanceCost, DistanceHessian};
 pub use nav2d::Nav2dCost;
 pub use quadratic::QuadraticCost;
 pub use sum::SumCost;
-pub use task::{BoxedCost, task_description, true_cost};
+pub use task::{BoxedCost, task_description, true_cost, true_cost_with};
 
 /// Derivatives of a cost along one trajectory, row-major.
 ///

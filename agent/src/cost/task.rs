@@ -32,7 +32,14 @@ pub fn task_description(spec: &EnvSpec) -> &serde_json::Map<String, Json> {
 ///
 /// Fails, naming the field, when the metadata has no cost, a form not listed above, a missing
 /// or non-numeric field, or sizes that disagree with `(dx, du)`.
+///
+/// Distance terms are quadratized by Gauss-Newton (PSD); [`true_cost_with`] chooses.
 pub fn true_cost(spec: &EnvSpec, dx: usize, du: usize) -> Result<BoxedCost> {
+    true_cost_with(spec, dx, du, DistanceHessian::GaussNewton)
+}
+
+/// [`true_cost`] with the Hessian of the distance terms chosen.
+pub fn true_cost_with(spec: &EnvSpec, dx: usize, du: usize, hessian: DistanceHessian) -> Result<BoxedCost> {
     let bad = |reason: String| Error::UnsupportedEnv { env_id: spec.id.clone(), reason };
     let cost = task_description(spec).get("cost").and_then(Json::as_object).ok_or_else(|| {
         bad("its metadata has no \"cost\" object, so the true cost is unknown; expected a task that \
@@ -107,14 +114,7 @@ pub fn true_cost(spec: &EnvSpec, dx: usize, du: usize) -> Result<BoxedCost> {
                     a[(r, start + r)] = 1.0;
                 }
                 let target = DVector::zeros(stop - start);
-                let d = DistanceCost::new(
-                    a,
-                    target,
-                    field("w")?,
-                    field("v")?,
-                    field("alpha")?,
-                    DistanceHessian::GaussNewton,
-                )?;
+                let d = DistanceCost::new(a, target, field("w")?, field("v")?, field("alpha")?, hessian)?;
                 sum.push((1.0, Box::new(d)));
             }
             let wu = 2.0 * num("action_weight")?;

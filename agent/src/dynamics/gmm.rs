@@ -143,7 +143,9 @@ fn logsumexp_sparse(v: &[f64]) -> f64 {
 pub struct GmmConfig {
     /// Most EM iterations (GPS `max_iterations`, 100).
     pub max_iterations: usize,
-    /// Stop when the log-likelihood changes by less than this (GPS: 1e-2, absolute).
+    /// Stop when the log-likelihood changes by less than this, absolutely (1e-2). GPS stops on a
+    /// decrease or on a change below 1e-5 of the previous value, which never fires for a negative
+    /// log-likelihood, so it stops only on a decrease or at max_iterations.
     pub tol: f64,
     /// Added to every covariance's diagonal after each M-step (GPS: 1e-6).
     pub reg: f64,
