@@ -9,6 +9,7 @@
 //! |---|---|---|---|
 //! | `states` | F64 | `[N, T+1, dX]` | flattened observations `x_0 … x_T` |
 //! | `actions` | F64 | `[N, T, dU]` | actions as applied (clipped to the action Box) |
+//! | `commanded_actions` | F64 | `[N, T, dU]` | actions as the controller commanded them (what its density is over) |
 //! | `rewards` | F64 | `[N, T]` | rewards the env reported |
 //! | `noise` | F64 | `[N, T, dU]` | the standard-normal `ε_t` the controller used |
 //! | `condition` | I64 | `[N]` | index into `conditions` of the metadata below |
@@ -55,8 +56,10 @@ pub struct Demos {
     pub task: serde_json::Map<String, Json>,
     /// `[N, T+1, dX]`
     pub states: Vec<f64>,
-    /// `[N, T, dU]`
+    /// `[N, T, dU]`, as applied.
     pub actions: Vec<f64>,
+    /// `[N, T, dU]`, as commanded.
+    pub commanded: Vec<f64>,
     /// `[N, T]`
     pub rewards: Vec<f64>,
     /// `[N, T, dU]`
@@ -86,11 +89,13 @@ impl Demos {
         let idx: Vec<usize> = (0..self.len()).filter(|&i| self.condition[i] == c).collect();
         let mut states = Vec::with_capacity(idx.len() * (t + 1) * dx);
         let mut actions = Vec::with_capacity(idx.len() * t * du);
+        let mut commanded = Vec::with_capacity(idx.len() * t * du);
         for &i in &idx {
             states.extend_from_slice(&self.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx]);
             actions.extend_from_slice(&self.actions[i * t * du..(i + 1) * t * du]);
+            commanded.extend_from_slice(&self.commanded[i * t * du..(i + 1) * t * du]);
         }
-        SampleSet::new(idx.len(), t, dx, du, states, actions)
+        SampleSet::with_commanded(idx.len(), t, dx, du, states, actions, commanded)
     }
 
     /// Checks that every array has the size its shape says and that the indices are in range.
@@ -99,6 +104,7 @@ impl Demos {
         for (what, got, want) in [
             ("states", self.states.len(), n * (t + 1) * dx),
             ("actions", self.actions.len(), n * t * du),
+            ("commanded actions", self.commanded.len(), n * t * du),
             ("rewards", self.rewards.len(), n * t),
             ("noise", self.noise.len(), n * t * du),
             ("controllers", self.controllers.len(), c),
@@ -141,6 +147,7 @@ impl Demos {
         let mut w = TensorWriter::new();
         w.f64("states", &[n, t + 1, dx], &self.states)
             .f64("actions", &[n, t, du], &self.actions)
+            .f64("commanded_actions", &[n, t, du], &self.commanded)
             .f64("rewards", &[n, t], &self.rewards)
             .f64("noise", &[n, t, du], &self.noise)
             .i64("condition", &[n], &cond)
@@ -212,6 +219,7 @@ impl Demos {
             task,
             states: f64s("states", &[n, t + 1, dx])?,
             actions: f64s("actions", &[n, t, du])?,
+            commanded: f64s("commanded_actions", &[n, t, du])?,
             rewards: f64s("rewards", &[n, t])?,
             noise: f64s("noise", &[n, t, du])?,
             condition,
@@ -250,6 +258,7 @@ mod tests {
             task: serde_json::json!({"cost": {"type": "quadratic"}}).as_object().unwrap().clone(),
             states: (0..3 * (t + 1) * dx).map(|i| i as f64 * 0.5).collect(),
             actions: (0..3 * t * du).map(|i| -(i as f64)).collect(),
+            commanded: (0..3 * t * du).map(|i| -2.0 * i as f64).collect(),
             rewards: vec![-1.0; 3 * t],
             noise: vec![0.25; 3 * t * du],
             condition: vec![0, 1, 1],

@@ -210,9 +210,6 @@ struct Outcome {
     task: TaskInfo,
     algorithm: TrajOptAlgorithm,
     cost: gcl::cost::BoxedCost,
-    summaries: Vec<IterationSummary>,
-    final_cost: f64,
-    final_metrics: Vec<(String, f64)>,
     elapsed: Duration,
 }
 
@@ -309,7 +306,7 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
         });
         println!("{summary}");
     }
-    Ok(Outcome { sampler, task, algorithm, cost, summaries, final_cost, final_metrics, elapsed })
+    Ok(Outcome { sampler, task, algorithm, cost, elapsed })
 }
 
 fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Result<()> {
@@ -342,6 +339,7 @@ fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Res
         task: o.sampler.spec().metadata.clone(),
         states: Vec::new(),
         actions: Vec::new(),
+        commanded: Vec::new(),
         rewards: Vec::new(),
         noise: Vec::new(),
         condition: Vec::new(),
@@ -352,6 +350,7 @@ fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Res
         for tr in ts {
             d.states.extend_from_slice(&tr.states);
             d.actions.extend_from_slice(&tr.applied_actions);
+            d.commanded.extend_from_slice(&tr.commanded_actions);
             d.rewards.extend_from_slice(&tr.rewards);
             d.noise.extend_from_slice(&tr.noise);
             d.condition.push(m);
@@ -366,7 +365,6 @@ fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Res
         format_metrics(&metrics),
         o.elapsed.as_secs_f64()
     );
-    let _ = (&o.summaries, o.final_cost, &o.final_metrics);
     Ok(())
 }
 

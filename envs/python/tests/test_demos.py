@@ -31,6 +31,7 @@ def demos_file(path, n=3, t=4, dx=2, du=1, c=2, **meta_overrides):
     tensors = {
         "states": rng.normal(size=(n, t + 1, dx)),
         "actions": rng.normal(size=(n, t, du)),
+        "commanded_actions": rng.normal(size=(n, t, du)),
         "rewards": rng.normal(size=(n, t)),
         "noise": rng.normal(size=(n, t, du)),
         "condition": np.array([0, 1, 1][:n], dtype="<i8"),

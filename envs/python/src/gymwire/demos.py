@@ -30,7 +30,8 @@ class Demos:
         conditions: The env's condition number of each controller, ``[C]``.
         task: The env's metadata (task description, with the cost).
         states: ``[N, T+1, dX]`` flattened observations.
-        actions: ``[N, T, dU]`` actions as applied.
+        actions: ``[N, T, dU]`` actions as applied (clipped to the action Box).
+        commanded_actions: ``[N, T, dU]`` actions as the controller commanded them.
         rewards: ``[N, T]``.
         noise: ``[N, T, dU]`` the standard-normal noise the controller used.
         condition: ``[N]`` index into ``conditions`` of each trajectory.
@@ -43,6 +44,7 @@ class Demos:
     task: dict[str, Any]
     states: np.ndarray
     actions: np.ndarray
+    commanded_actions: np.ndarray
     rewards: np.ndarray
     noise: np.ndarray
     condition: np.ndarray
@@ -100,6 +102,7 @@ def load(path: str | Path) -> Demos:
         task=json.loads(meta["task"]),
         states=tensor("states", "F64", (n, t + 1, dx)),
         actions=tensor("actions", "F64", (n, t, du)),
+        commanded_actions=tensor("commanded_actions", "F64", (n, t, du)),
         rewards=tensor("rewards", "F64", (n, t)),
         noise=tensor("noise", "F64", (n, t, du)),
         condition=condition,
