@@ -46,11 +46,19 @@ impl Cost for SumCost {
     }
 
     fn eval_step(&self, t: usize, x: &[f64], u: &[f64], out: &mut StepMut<'_>) {
+        // Terms of weight 1 (the tasks' costs) add straight into `out`: costs add their
+        // derivatives, so no scratch is needed.
+        for (_, c) in self.terms.iter().filter(|(w, _)| *w == 1.0) {
+            c.eval_step(t, x, u, out);
+        }
+        if self.terms.iter().all(|(w, _)| *w == 1.0) {
+            return;
+        }
         let (dx, du) = (x.len(), u.len());
-        // Each term writes into zeroed scratch, then is added with its weight.
+        // Other terms write into zeroed scratch, then are added with their weight.
         let (mut lx, mut lu) = (vec![0.0; dx], vec![0.0; du]);
         let (mut lxx, mut luu, mut lux) = (vec![0.0; dx * dx], vec![0.0; du * du], vec![0.0; du * dx]);
-        for (w, c) in &self.terms {
+        for (w, c) in self.terms.iter().filter(|(w, _)| *w != 1.0) {
             let mut l = 0.0;
             for v in [&mut lx, &mut lu, &mut lxx, &mut luu, &mut lux] {
                 v.fill(0.0);
@@ -91,6 +99,7 @@ mod tests {
         let (x, u) = ([0.3, -0.4], [0.7]);
         let dq = q.eval(&x, &u, 1, 2, 1).unwrap();
         let dd = d.eval(&x, &u, 1, 2, 1).unwrap();
+        let (q2, d2) = (q.clone(), d.clone());
         let s = SumCost::new(vec![(2.0, Box::new(q)), (0.5, Box::new(d))]).unwrap();
         let ds = s.eval(&x, &u, 1, 2, 1).unwrap();
         assert!((ds.l[0] - (2.0 * dq.l[0] + 0.5 * dd.l[0])).abs() < 1e-14);
@@ -98,6 +107,13 @@ mod tests {
             assert!((ds.lxx[j] - (2.0 * dq.lxx[j] + 0.5 * dd.lxx[j])).abs() < 1e-14);
         }
         assert!((ds.lu[0] - 2.0 * dq.lu[0]).abs() < 1e-14);
+        // Unit weights (the allocation-free path), alone and mixed with another weight.
+        let s = SumCost::new(vec![(1.0, Box::new(q2.clone())), (1.0, Box::new(d2.clone()))]).unwrap();
+        let du1 = s.eval(&x, &u, 1, 2, 1).unwrap();
+        assert!((du1.l[0] - (dq.l[0] + dd.l[0])).abs() < 1e-14 && (du1.lx[1] - (dq.lx[1] + dd.lx[1])).abs() < 1e-14);
+        let s = SumCost::new(vec![(1.0, Box::new(q2)), (3.0, Box::new(d2))]).unwrap();
+        let dm = s.eval(&x, &u, 1, 2, 1).unwrap();
+        assert!((dm.lxx[3] - (dq.lxx[3] + 3.0 * dd.lxx[3])).abs() < 1e-14);
     }
 
     #[test]
