@@ -57,6 +57,42 @@ fn clear_upper_state() {
     std::hint::black_box(&c);
 }
 
+/// `dst ← alpha a b` for a short `a` (`[m, k]`, column-major, contiguous) and `b` (`[k, n]`,
+/// column-major with column stride `ldb`); `dst` is `[m, n]` with column stride `ldd`. For
+/// m, k ≤ 8, plain loops on `a` padded to 8 rows: on 7×7×27 they take 0.30 µs here, faer's
+/// small-matrix kernel 0.37–0.52 µs (masked 8-row AVX tiles plus its dispatch). Larger
+/// shapes go to [`mm`].
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn small_mm(dst: &mut [f64], ldd: usize, m: usize, a: &[f64], b: &[f64], ldb: usize, n: usize, alpha: f64) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let k = a.len() / m;
+    if m > 8 || k > 8 {
+        let a = MatRef::from_column_major_slice(a, m, k);
+        let b = MatRef::from_column_major_slice_with_stride(&b[..ldb * (n - 1) + k], k, n, ldb);
+        let d = MatMut::from_column_major_slice_with_stride_mut(&mut dst[..ldd * (n - 1) + m], m, n, ldd);
+        mm(d, false, alpha, a, b);
+        return;
+    }
+    let mut ap = [[0.0f64; 8]; 8];
+    for (p, c) in ap.iter_mut().zip(a.chunks_exact(m)) {
+        p[..m].copy_from_slice(c);
+    }
+    for j in 0..n {
+        let bj = &b[j * ldb..j * ldb + k];
+        let mut acc = [0.0f64; 8];
+        for (p, &bl) in ap.iter().zip(bj) {
+            for (x, y) in acc.iter_mut().zip(p) {
+                *x += bl * y;
+            }
+        }
+        for (x, y) in dst[j * ldd..j * ldd + m].iter_mut().zip(&acc) {
+            *x = alpha * y;
+        }
+    }
+}
+
 #[cfg(test)]
 /// `aᵀ` as a strided view of `a`'s storage (no copy). Only for `matrixmultiply`'s path of
 /// `gemm` (every dimension > 5): nalgebra 0.35's generic fallback mishandles vectors with a row
@@ -226,7 +262,22 @@ pub(crate) fn lower_inverse(l: &DMatrix<f64>, out: &mut DMatrix<f64>) {
 /// `out ← (L Lᵀ)⁻¹`, symmetric, using `scratch` (n×n) for `L⁻¹`.
 pub(crate) fn cholesky_inverse(l: &DMatrix<f64>, scratch: &mut DMatrix<f64>, out: &mut DMatrix<f64>) {
     lower_inverse(l, scratch);
-    // (L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹
+    let n = l.nrows();
+    if n <= 8 {
+        // (L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹: entry (i, j) is the dot product of columns i and j of L⁻¹ over
+        // rows ≥ max(i, j) (L⁻¹ is lower triangular), symmetric by construction. For the LQR's
+        // 7×7 this is ~3× cheaper than a faer call (its small-matrix dispatch dominates).
+        let s = scratch.as_slice();
+        let o = out.as_mut_slice();
+        for j in 0..n {
+            for i in j..n {
+                let v: f64 = s[i * n + i..i * n + n].iter().zip(&s[j * n + i..j * n + n]).map(|(a, b)| a * b).sum();
+                o[j * n + i] = v;
+                o[i * n + j] = v;
+            }
+        }
+        return;
+    }
     mm(fm_mut(out), false, 1.0, fm(scratch).transpose(), fm(scratch));
     symmetrize(out);
 }

@@ -1,12 +1,15 @@
 //! The LQR passes of GPS's `TrajOptLQRPython`: the backward pass on the KL- and
 //! entropy-augmented cost, and the forward pass giving the state-action marginals.
 
+use faer::reborrow::IntoConst;
 use nalgebra::{DMatrix, DVector};
 
 use crate::cost::TrajCost;
 use crate::dynamics::LinearGaussianDynamics;
 use crate::error::{Error, Result};
-use crate::linalg::{cholesky_in_place, cholesky_inverse, copy_transpose, fblock, fm, fm_mut, mm, symmetrize};
+use crate::linalg::{
+    cholesky_in_place, cholesky_inverse, copy_transpose, fblock, fm, fm_mut, mm, small_mm, symmetrize,
+};
 use crate::policy::LinearGaussianPolicy;
 
 /// Gaussian state-action marginals `[x_t; u_t] ~ N(mu[t], sigma[t])` of a policy under
@@ -30,25 +33,33 @@ impl Marginals {
 }
 
 /// Preallocated buffers for [`backward`] and [`forward`], sized once for (T, dX, dU).
+///
+/// The backward pass keeps each quadratic form beside its linear term in one column-major
+/// buffer, so that one product updates both (instead of a product plus a matrix-vector
+/// product, which nalgebra runs in SSE2 code): `Q` and `q` as `[Q_{:,x} | q | Q_{:,u}]`
+/// (`[dX+dU, dX+dU+1]`, so `[Q_ux | q_u]` and `[Q_xx | q_x]` are contiguous blocks), `V` and `v`
+/// as `[V | v]`, the gain and bias as `[K | k]`.
 #[derive(Clone, Debug)]
 pub struct LqrWorkspace {
     dx: usize,
     du: usize,
-    qtt: DMatrix<f64>,
-    qt: DVector<f64>,
-    vxx: DMatrix<f64>,
-    vx: DVector<f64>,
-    vf: DMatrix<f64>,
-    vtmp: DVector<f64>,
+    /// `[Q_{:,x} | q | Q_{:,u}]`, `[dX+dU, dX+dU+1]`, for even and odd steps.
+    qa: [DMatrix<f64>; 2],
+    /// `[F_x | f | F_u]`, `[dX, dX+dU+1]`.
+    fa: DMatrix<f64>,
+    /// `V · fa + [0 | v | 0]` = `[V F_x | V f + v | V F_u]`, `[dX, dX+dU+1]`.
+    w: DMatrix<f64>,
+    /// `[K | k]`, `[dU, dX+1]`.
+    kk: DMatrix<f64>,
     luu: DMatrix<f64>,
     scratch_uu: DMatrix<f64>,
     kx: DMatrix<f64>,
     fs: DMatrix<f64>,
     sx: DMatrix<f64>,
     mx: DVector<f64>,
-    /// Per step, `−log p̂(u|x)` quadratized: `[K̂ᵀP̂K̂, −K̂ᵀP̂; −P̂K̂, P̂]` and `[K̂ᵀP̂k̂; −P̂k̂]`.
-    prior_quad: Vec<DMatrix<f64>>,
-    prior_lin: Vec<DVector<f64>>,
+    /// Per step, `−log p̂(u|x)` quadratized, laid out like `qa`: quadratic part
+    /// `[K̂ᵀP̂K̂, −K̂ᵀP̂; −P̂K̂, P̂]`, linear part `[K̂ᵀP̂k̂; −P̂k̂]`.
+    prior_qa: Vec<DMatrix<f64>>,
     /// `Q_uu` of each step of the last successful backward pass (the policy's precision).
     pub(crate) quu: Vec<DMatrix<f64>>,
 }
@@ -60,20 +71,17 @@ impl LqrWorkspace {
         LqrWorkspace {
             dx,
             du,
-            qtt: DMatrix::zeros(dz, dz),
-            qt: DVector::zeros(dz),
-            vxx: DMatrix::zeros(dx, dx),
-            vx: DVector::zeros(dx),
-            vf: DMatrix::zeros(dx, dz),
-            vtmp: DVector::zeros(dx),
+            qa: [DMatrix::zeros(dz, dz + 1), DMatrix::zeros(dz, dz + 1)],
+            fa: DMatrix::zeros(dx, dz + 1),
+            w: DMatrix::zeros(dx, dz + 1),
+            kk: DMatrix::zeros(du, dx + 1),
             luu: DMatrix::zeros(du, du),
             scratch_uu: DMatrix::zeros(du, du),
             kx: DMatrix::zeros(du, dx),
             fs: DMatrix::zeros(dx, dz),
             sx: DMatrix::zeros(dx, dx),
             mx: DVector::zeros(dx),
-            prior_quad: vec![DMatrix::zeros(dz, dz); horizon],
-            prior_lin: vec![DVector::zeros(dz); horizon],
+            prior_qa: vec![DMatrix::zeros(dz, dz + 1); horizon],
             quu: vec![DMatrix::zeros(du, du); horizon],
         }
     }
@@ -87,22 +95,29 @@ impl LqrWorkspace {
     /// (independent of η, so done once per policy step).
     pub(crate) fn set_prior(&mut self, prev: &LinearGaussianPolicy) {
         let (dx, du) = (self.dx, self.du);
+        // `kk` holds [K̂ | k̂] and `w`'s first dX+1 columns (rows 0..dU) [P̂K̂ | P̂k̂] meanwhile.
         for t in 0..prev.horizon() {
             let (k, kb, p) = (&prev.gain[t], &prev.bias[t], &prev.inv_covar[t]);
-            mm(fm_mut(&mut self.kx), false, 1.0, fm(p), fm(k)); // P̂K̂
-            let q = &mut self.prior_quad[t];
-            mm(fm_mut(q).submatrix_mut(0, 0, dx, dx), false, 1.0, fm(k).transpose(), fm(&self.kx));
-            for j in 0..dx {
-                for i in 0..du {
-                    let v = -self.kx[(i, j)];
-                    q[(dx + i, j)] = v;
-                    q[(j, dx + i)] = v;
+            let kk = self.kk.as_mut_slice();
+            kk[..du * dx].copy_from_slice(k.as_slice());
+            kk[du * dx..].copy_from_slice(kb.as_slice());
+            let q = &mut self.prior_qa[t];
+            // −[P̂K̂ | P̂k̂] straight into its block, then K̂ᵀ[P̂K̂ | P̂k̂] = −K̂ᵀ·(that block).
+            small_mm(&mut q.as_mut_slice()[dx..], dx + du, du, p.as_slice(), self.kk.as_slice(), du, dx + 1, -1.0);
+            let (top, bottom) = fm_mut(q).split_at_row_mut(dx);
+            mm(
+                top.submatrix_mut(0, 0, dx, dx + 1),
+                false,
+                -1.0,
+                fm(k).transpose(),
+                bottom.into_const().submatrix(0, 0, du, dx + 1),
+            );
+            for i in 0..du {
+                for j in 0..dx {
+                    q[(j, dx + 1 + i)] = q[(dx + i, j)]; // −K̂ᵀP̂ = (−P̂K̂)ᵀ
                 }
             }
-            q.view_mut((dx, dx), (du, du)).copy_from(p);
-            let l = &mut self.prior_lin[t];
-            l.rows_mut(0, dx).gemv_tr(1.0, &self.kx, kb, 0.0); // K̂ᵀP̂k̂
-            l.rows_mut(dx, du).gemv(-1.0, p, kb, 0.0);
+            q.view_mut((dx, dx + 1), (du, du)).copy_from(p);
         }
     }
 }
@@ -195,51 +210,87 @@ fn backward_once(
     dx: usize,
     du: usize,
 ) -> Result<(), usize> {
+    let dz = dx + du;
     let scale = 1.0 / (eta + nu);
     let prior_w = eta / (eta + nu);
-    ws.vxx.fill(0.0);
-    ws.vx.fill(0.0);
     for t in (0..horizon).rev() {
-        // Q ← C/(η+ν) + η/(η+ν)·quad(−log p̂), in one pass over each block.
-        for (q, (c, p)) in
-            ws.qtt.as_mut_slice().iter_mut().zip(cost.cm[t].as_slice().iter().zip(ws.prior_quad[t].as_slice()))
-        {
-            *q = scale * c + prior_w * p;
-        }
-        for (q, (c, p)) in
-            ws.qt.as_mut_slice().iter_mut().zip(cost.cv[t].as_slice().iter().zip(ws.prior_lin[t].as_slice()))
-        {
-            *q = scale * c + prior_w * p;
+        // `cur` receives this step's Q; `next` holds [V | v] of step t + 1 in its first dX rows.
+        let [even, odd] = &mut ws.qa;
+        let (cur, next) = if t % 2 == 0 { (even, &*odd) } else { (odd, &*even) };
+        // [Q_{:,x} | q | Q_{:,u}] ← (C, c)/(η+ν) + η/(η+ν)·quad(−log p̂), one pass per part.
+        let (cm, cv, pq) = (cost.cm[t].as_slice(), cost.cv[t].as_slice(), ws.prior_qa[t].as_slice());
+        let (qx, rest) = cur.as_mut_slice().split_at_mut(dz * dx);
+        let (qv, qu) = rest.split_at_mut(dz);
+        let (px, rest) = pq.split_at(dz * dx);
+        let (pv, pu) = rest.split_at(dz);
+        let (cx, cu) = cm.split_at(dz * dx);
+        for (parts, (c, p)) in [(qx, (cx, px)), (qv, (cv, pv)), (qu, (cu, pu))] {
+            for (q, (c, p)) in parts.iter_mut().zip(c.iter().zip(p)) {
+                *q = scale * c + prior_w * p;
+            }
         }
         if t + 1 < horizon {
-            let (f, fv) = (&dynamics.fm[t], &dynamics.fv[t]);
-            mm(fm_mut(&mut ws.vf), false, 1.0, fm(&ws.vxx), fm(f));
-            mm(fm_mut(&mut ws.qtt), true, 1.0, fm(f).transpose(), fm(&ws.vf));
-            ws.vtmp.copy_from(&ws.vx);
-            ws.vtmp.gemv(1.0, &ws.vxx, fv, 1.0);
-            ws.qt.gemv_tr(1.0, f, &ws.vtmp, 1.0);
+            // [Q | q] += Fᵀ [V F_x | V f + v | V F_u]: both terms in one product each.
+            let (f, fv) = (dynamics.fm[t].as_slice(), dynamics.fv[t].as_slice());
+            let fa = ws.fa.as_mut_slice();
+            fa[..dx * dx].copy_from_slice(&f[..dx * dx]);
+            fa[dx * dx..dx * (dx + 1)].copy_from_slice(fv);
+            fa[dx * (dx + 1)..].copy_from_slice(&f[dx * dx..]);
+            mm(fm_mut(&mut ws.w), false, 1.0, fblock(next, (0, 0), (dx, dx)), fm(&ws.fa));
+            for (w, v) in ws.w.column_mut(dx).iter_mut().zip(next.column(dx).rows(0, dx).iter()) {
+                *w += v;
+            }
+            mm(fm_mut(cur), true, 1.0, fm(&dynamics.fm[t]).transpose(), fm(&ws.w));
         }
-        symmetrize(&mut ws.qtt);
-        ws.luu.copy_from(&ws.qtt.view((dx, dx), (du, du)));
+        // Symmetrize the blocks used as they stand (Q_ux, Q_uu); Q_xx only enters V, which is
+        // symmetrized below, and sym(Q_xx + Q_xu K) = sym(Q_xx) + sym(Q_xu K).
+        let q = cur.as_mut_slice();
+        for i in 0..du {
+            for j in 0..dx {
+                let (a, b) = (j * dz + dx + i, (dx + 1 + i) * dz + j);
+                let v = 0.5 * (q[a] + q[b]);
+                q[a] = v;
+                q[b] = v;
+            }
+            for j in 0..i {
+                let (a, b) = ((dx + 1 + j) * dz + dx + i, (dx + 1 + i) * dz + dx + j);
+                let v = 0.5 * (q[a] + q[b]);
+                q[a] = v;
+                q[b] = v;
+            }
+        }
+        for j in 0..du {
+            let c = &q[(dx + 1 + j) * dz + dx..(dx + 2 + j) * dz];
+            ws.luu.column_mut(j).as_mut_slice().copy_from_slice(c);
+            ws.quu[t].column_mut(j).as_mut_slice().copy_from_slice(c);
+        }
         if !cholesky_in_place(&mut ws.luu) {
             return Err(t);
         }
-        ws.quu[t].copy_from(&ws.qtt.view((dx, dx), (du, du)));
         out.inv_covar[t].copy_from(&ws.quu[t]);
         cholesky_inverse(&ws.luu, &mut ws.scratch_uu, &mut out.covar[t]);
         out.chol[t].copy_from(&out.covar[t]);
         if !cholesky_in_place(&mut out.chol[t]) {
             return Err(t);
         }
-        // K = −Q_uu⁻¹ Q_ux, k = −Q_uu⁻¹ q_u with the inverse just formed (one small product
-        // instead of 2·dX triangular solves; same result to rounding for a PD Q_uu).
-        mm(fm_mut(&mut out.gain[t]), false, -1.0, fm(&out.covar[t]), fblock(&ws.qtt, (dx, 0), (du, dx)));
-        out.bias[t].gemv(-1.0, &out.covar[t], &ws.qt.rows(dx, du), 0.0);
-        ws.vxx.copy_from(&ws.qtt.view((0, 0), (dx, dx)));
-        mm(fm_mut(&mut ws.vxx), true, 1.0, fblock(&ws.qtt, (0, dx), (dx, du)), fm(&out.gain[t]));
-        symmetrize(&mut ws.vxx);
-        ws.vx.copy_from(&ws.qt.rows(0, dx));
-        ws.vx.gemv(1.0, &ws.qtt.view((0, dx), (dx, du)), &out.bias[t], 1.0);
+        // [K | k] = −Q_uu⁻¹ [Q_ux | q_u] with the inverse just formed (one small product
+        // instead of 2·(dX+1) triangular solves; same result to rounding for a PD Q_uu).
+        small_mm(ws.kk.as_mut_slice(), du, du, out.covar[t].as_slice(), &q[dx..], dz, dx + 1, -1.0);
+        let kk = ws.kk.as_slice();
+        out.gain[t].as_mut_slice().copy_from_slice(&kk[..du * dx]);
+        out.bias[t].as_mut_slice().copy_from_slice(&kk[du * dx..]);
+        // [V | v] = [Q_xx | q_x] + Q_xu [K | k], over [Q_xx | q_x] (columns disjoint from Q_xu).
+        let (left, right) = fm_mut(cur).split_at_col_mut(dx + 1);
+        let qxu = right.into_const().submatrix(0, 0, dx, du);
+        mm(left.submatrix_mut(0, 0, dx, dx + 1), true, 1.0, qxu, fm(&ws.kk));
+        let v = cur.as_mut_slice();
+        for j in 0..dx {
+            for i in j + 1..dx {
+                let s = 0.5 * (v[j * dz + i] + v[i * dz + j]);
+                v[j * dz + i] = s;
+                v[i * dz + j] = s;
+            }
+        }
     }
     Ok(())
 }
