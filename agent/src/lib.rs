@@ -1,20 +1,28 @@
-//! Guided cost learning: the numerical core of guided policy search under unknown dynamics
-//! (Levine & Abbeel 2014) as the GCL paper uses it (Finn, Levine & Abbeel 2016, App. A).
+//! Guided cost learning: guided policy search under unknown dynamics (Levine & Abbeel 2014) as
+//! the GCL paper uses it (Finn, Levine & Abbeel 2016, App. A), its sampler and its files.
 //!
 //! # Layout
+//! Numerics (no I/O):
 //! - [`policy`]: time-varying linear-Gaussian policies `N(K_t x + k_t, Σ_t)`, their
 //!   log-likelihood, conversion to and from the wire controller, initializations.
 //! - [`sample`]: the N trajectories of one condition, built from rollouts.
 //! - [`dynamics`]: per-timestep linear-Gaussian fit with a normal-inverse-Wishart prior, the GMM
 //!   fitted by EM that the prior comes from, and the initial-state distribution.
 //! - [`cost`]: per-timestep quadratizations (`l, lx, lu, lxx, luu, lux`) of quadratic,
-//!   distance, summed and Nav2D costs, and the averaged quadratic model the LQR uses.
+//!   distance, summed and Nav2D costs, the averaged quadratic model the LQR uses, and the true
+//!   cost of a task rebuilt from its handshake.
 //! - [`traj_opt`]: the KL-constrained MaxEnt LQR (backward/forward passes, trajectory KL, the η
 //!   search) and the step-size rule.
+//! - [`algorithm`]: the loop of dynamics fit, step size and policy step (GPS AlgorithmTrajOpt).
+//!
+//! Around them:
+//! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`), the only networking.
+//! - [`optimize`]: the policy step on its own with a known cost (`gcl optimize`, `gcl demos`).
+//! - [`demos`], [`checkpoint`], [`tensor_file`]: demonstrations and checkpoints as safetensors.
+//! - [`plot`]: the SVG progress chart of run directories; [`bench`]: timings (`gcl bench`).
 //! - [`error`]: the one error enum.
 //!
 //! Names follow GPS (`Fm`, `fv`, `dyn_covar`, `cc/cv/Cm`, `kl_step`, `step_mult`, `eta`).
-//! Nothing here does I/O or networking.
 
 // Index loops mirror the formulas (and the GPS code) term by term; iterator chains over
 // several arrays at once would hide which index is which.
