@@ -19,7 +19,7 @@
 //! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`), the only networking.
 //! - [`optimize`]: the policy step on its own with a known cost (`gcl optimize`, `gcl demos`).
 //! - [`demos`], [`checkpoint`], [`tensor_file`]: demonstrations and checkpoints as safetensors.
-//! - [`plot`]: the SVG progress chart of run directories; [`bench`]: timings (`gcl bench`).
+//! - [`plot`]: the SVG progress chart of run directories; [`bench`](mod@bench): timings (`gcl bench`).
 //! - [`error`]: the one error enum.
 //!
 //! Names follow GPS (`Fm`, `fv`, `dyn_covar`, `cc/cv/Cm`, `kl_step`, `step_mult`, `eta`).
