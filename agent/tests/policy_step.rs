@@ -325,3 +325,55 @@ fn a_run_directory_resumes_to_the_same_controllers_and_refuses_other_settings() 
     assert!(String::from_utf8_lossy(&out.stderr).contains("delete it or use another --run-dir"));
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+/// Kills the server on drop, so a failing assertion leaves no process behind.
+struct PythonServer(std::process::Child);
+
+impl Drop for PythonServer {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `gymwire-serve ENV_ID` on a free loopback port; returns it and its `grpc://` address.
+fn python_server(env_id: &str) -> (PythonServer, String) {
+    use std::io::BufRead;
+    let serve = python().with_file_name("gymwire-serve");
+    let mut child = Command::new(serve)
+        .args([env_id, "--listen", "127.0.0.1:0"])
+        .env("MUJOCO_GL", "egl")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn gymwire-serve");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let _ = std::io::BufReader::new(stdout).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    let server = PythonServer(child);
+    let line = rx.recv_timeout(std::time::Duration::from_secs(120)).expect("gymwire-serve printed its address");
+    let addr = format!("grpc://{}", line.trim().rsplit("grpc://").next().unwrap());
+    (server, addr)
+}
+
+#[test]
+fn gcl_optimize_drives_the_python_reacher_with_the_cost_from_its_handshake() {
+    // The README's remote command with a tiny budget: the task description nested under the
+    // Python server's metadata gives the cost, the conditions and the metric.
+    let (_server, addr) = python_server("gymwire/Reacher3Link-v0");
+    let out = gcl_bin()
+        .args(["optimize", "--env", &addr, "--cost", "true", "--iterations", "2", "--samples", "2"])
+        .args(["--conditions", "0,7", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["env_id"], "gymwire/Reacher3Link-v0");
+    let first = summary["history"][0]["metrics"]["distance"].as_f64().unwrap();
+    let last = summary["final_mean"]["metrics"]["distance"].as_f64().unwrap();
+    assert!(first > 0.1 && last < first, "fingertip distance {first} → {last}");
+}
