@@ -50,7 +50,7 @@ const CLEAR_UPPER_WORK: usize = 40_000;
 /// follows (ours is compiled for baseline x86-64) pays a merge penalty — measured here: an `exp`
 /// loop 27× slower after one 500³ faer product. matrixmultiply's AVX kernels end with
 /// `vzeroupper`, so one 6×6 product through nalgebra (≈ 0.3 µs) clears the state, safely.
-fn clear_upper_state() {
+pub(crate) fn clear_upper_state() {
     let a = DMatrix::<f64>::zeros(6, 6);
     let mut c = DMatrix::<f64>::zeros(6, 6);
     c.gemm(1.0, &a, &a, 0.0);
@@ -215,11 +215,13 @@ pub(crate) fn cholesky_in_place(a: &mut DMatrix<f64>) -> bool {
 }
 
 /// Solves `L Lᵀ X = B` in place (`b` becomes `X`), `l` lower-triangular with a positive diagonal.
+#[cfg(test)]
 pub(crate) fn cholesky_solve(l: &DMatrix<f64>, b: &mut DMatrix<f64>) {
     cholesky_solve_slice(l, b.as_mut_slice());
 }
 
 /// [`cholesky_solve`] on column-major data: `b` holds one or more columns of length n.
+#[cfg(test)]
 pub(crate) fn cholesky_solve_slice(l: &DMatrix<f64>, b: &mut [f64]) {
     let n = l.nrows();
     let ls = l.as_slice();
@@ -237,6 +239,99 @@ pub(crate) fn cholesky_solve_slice(l: &DMatrix<f64>, b: &mut [f64]) {
                 v -= ls[i * n + k] * col[k];
             }
             col[i] = v / ls[i * n + i];
+        }
+    }
+}
+
+/// Partial Cholesky factorization of the SPD leading `n × n` block `A_11` of the `m × m`
+/// symmetric matrix `A` stored column-major in `a` (column stride `ld ≥ m`, `n ≤ m`; only the
+/// lower triangle of the first `n` columns is read): overwrites those columns, rows `j ≥` column,
+/// with `[L_11; L_21]`, where `A_11 = L_11 L_11ᵀ` and `L_21 = A_21 L_11⁻ᵀ` (the first `n` columns
+/// of the full factor); the rest of `a` is left as it was. Returns `false`, leaving `a` partly
+/// overwritten, when `A_11` is not positive definite (a non-positive or non-finite pivot, as
+/// [`cholesky_in_place`]).
+///
+/// Left-looking in panels of at most [`PANEL`] columns: each panel is first updated with the
+/// columns left of it by one faer product, then factored by contiguous column `axpy`s (which the
+/// compiler vectorizes). On the dynamics fit's 59×33, with [`solve_right_lower_in_place`] for
+/// `F = L_21 L_11⁻¹`, ~7 µs where [`cholesky_in_place`] and [`cholesky_solve`] took ~24 µs;
+/// faer 0.22's own `llt` is slower than [`cholesky_in_place`] at 33×33 (9–11 vs 3.9 µs, its
+/// fixed cost dominates), and so are its triangular solves at this size.
+pub(crate) fn cholesky_partial_strided(a: &mut [f64], ld: usize, m: usize, n: usize) -> bool {
+    debug_assert!(n <= m && m <= ld && (n == 0 || a.len() >= ld * (n - 1) + m));
+    let panels = n.div_ceil(PANEL);
+    for p in 0..panels {
+        let (j0, j1) = (p * n / panels, (p + 1) * n / panels);
+        if j0 > 0 {
+            // A[j0.., j0..j1] −= L[j0.., ..j0] L[j0..j1, ..j0]ᵀ
+            let (left, right) = a.split_at_mut(j0 * ld);
+            let l = MatRef::from_column_major_slice_with_stride(left, m, j0, ld);
+            let w = j1 - j0;
+            let dst = MatMut::from_column_major_slice_with_stride_mut(&mut right[..ld * (w - 1) + m], m, w, ld);
+            mm(dst.submatrix_mut(j0, 0, m - j0, w), true, -1.0, l.subrows(j0, m - j0), l.subrows(j0, w).transpose());
+        }
+        for j in j0..j1 {
+            let (left, right) = a.split_at_mut(j * ld);
+            let cj = &mut right[j..m];
+            for k in j0..j {
+                let ck = &left[k * ld + j..k * ld + m];
+                let ljk = ck[0];
+                for (x, y) in cj.iter_mut().zip(ck) {
+                    *x -= ljk * y;
+                }
+            }
+            let d = cj[0];
+            if !(d > 0.0 && d.is_finite()) {
+                return false;
+            }
+            let d = d.sqrt();
+            cj[0] = d;
+            let inv = 1.0 / d;
+            for x in &mut cj[1..] {
+                *x *= inv;
+            }
+        }
+    }
+    true
+}
+
+/// Columns per panel of [`cholesky_partial_strided`] and [`solve_right_lower_in_place`]: 33
+/// columns make two panels (16 + 17).
+const PANEL: usize = 20;
+
+/// `B ← B L⁻¹` in place, for `b` (`rows × n`, column-major, contiguous) and the lower triangle
+/// `L` (`n × n`, positive diagonal) of `l` (column-major, column stride `ld ≥ n`): back
+/// substitution over the columns of `B` (contiguous column `axpy`s) in panels of at most
+/// [`PANEL`] columns, from the right, each panel's update by the ones right of it one faer
+/// product.
+pub(crate) fn solve_right_lower_in_place(b: &mut [f64], rows: usize, l: &[f64], ld: usize, n: usize) {
+    debug_assert!(b.len() == rows * n && n <= ld && (n == 0 || l.len() >= ld * (n - 1) + n));
+    if rows == 0 || n == 0 {
+        return;
+    }
+    let lv = MatRef::from_column_major_slice_with_stride(&l[..ld * (n - 1) + n], n, n, ld);
+    let panels = n.div_ceil(PANEL);
+    for p in (0..panels).rev() {
+        let (j0, j1) = (p * n / panels, (p + 1) * n / panels);
+        let (head, tail) = b.split_at_mut(j1 * rows);
+        if j1 < n {
+            // B[:, j0..j1] −= B[:, j1..] L[j1.., j0..j1]
+            let bt = MatRef::from_column_major_slice(tail, rows, n - j1);
+            let dst = MatMut::from_column_major_slice_mut(&mut head[j0 * rows..], rows, j1 - j0);
+            mm(dst, true, -1.0, bt, lv.submatrix(j1, j0, n - j1, j1 - j0));
+        }
+        for k in (j0..j1).rev() {
+            let (bk, right) = head[k * rows..].split_at_mut(rows);
+            let lk = &l[k * ld + k + 1..k * ld + j1];
+            for (bi, &lik) in right.chunks_exact(rows).zip(lk) {
+                for (x, y) in bk.iter_mut().zip(bi) {
+                    *x -= lik * y;
+                }
+            }
+            let inv = 1.0 / l[k * ld + k];
+            for x in bk.iter_mut() {
+                *x *= inv;
+            }
         }
     }
 }
