@@ -85,6 +85,7 @@ impl Demos {
 
     /// The trajectories of condition index `c` (into `conditions`) as a sample set.
     pub fn samples(&self, c: usize) -> Result<SampleSet> {
+        self.validate()?;
         let (t, dx, du) = (self.horizon, self.dx, self.du);
         let idx: Vec<usize> = (0..self.len()).filter(|&i| self.condition[i] == c).collect();
         let mut states = Vec::with_capacity(idx.len() * (t + 1) * dx);

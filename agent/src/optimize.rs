@@ -272,9 +272,10 @@ pub fn initial_policies(
         .collect()
 }
 
-/// `(0.3 · half-range)²` of the tightest action dimension, or 1 for an unbounded Box.
+/// `(0.3 · half-range)²` of the tightest action dimension, or 1 for an unbounded Box (or an
+/// action space that is not a Box, which the sampler refuses anyway).
 pub fn default_init_var(spec: &EnvSpec) -> f64 {
-    let b = spec.action_space.as_box().expect("checked by the sampler");
+    let Some(b) = spec.action_space.as_box() else { return 1.0 };
     let half = b.low().iter().zip(b.high()).map(|(l, h)| 0.5 * (h - l)).fold(f64::INFINITY, f64::min);
     if half.is_finite() && half > 0.0 { (0.3 * half).powi(2) } else { 1.0 }
 }
