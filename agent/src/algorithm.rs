@@ -31,6 +31,11 @@ pub struct AlgorithmConfig {
     pub initial_eta: f64,
     /// `step_mult` of the first step (GPS: 1).
     pub initial_step_mult: f64,
+    /// One dynamics prior for all conditions, fitted to every condition's samples and keeping
+    /// `prior.max_samples` trajectories *per condition* (GPS: one prior per condition). Where the
+    /// conditions share their physics (the peg's hole positions), the pooled mixture sees M
+    /// times the data.
+    pub shared_prior: bool,
 }
 
 impl Default for AlgorithmConfig {
@@ -42,6 +47,7 @@ impl Default for AlgorithmConfig {
             prior: DynamicsPriorGmmConfig::default(),
             initial_eta: 1.0,
             initial_step_mult: 1.0,
+            shared_prior: false,
         }
     }
 }
@@ -82,7 +88,8 @@ pub struct ConditionState {
     pub eta: f64,
     /// The step-size multiplier.
     pub step_mult: f64,
-    /// The dynamics prior, fed with every iteration's samples.
+    /// The dynamics prior, fed with every iteration's samples (unused, empty, with a shared
+    /// prior: see [`AlgorithmConfig::shared_prior`]).
     pub prior: DynamicsPriorGmm,
     /// The controller, fitted dynamics and cost model of the last iteration's samples (what
     /// the step-size rule compares against).
@@ -95,6 +102,8 @@ pub struct TrajOptAlgorithm {
     /// Settings.
     pub config: AlgorithmConfig,
     conditions: Vec<ConditionState>,
+    /// The prior of all conditions when `config.shared_prior`.
+    shared: Option<DynamicsPriorGmm>,
     iteration: usize,
 }
 
@@ -125,7 +134,7 @@ impl TrajOptAlgorithm {
                 config.initial_eta, config.initial_step_mult
             )));
         }
-        let conditions = policies
+        let conditions: Vec<ConditionState> = policies
             .into_iter()
             .map(|policy| ConditionState {
                 policy,
@@ -135,14 +144,37 @@ impl TrajOptAlgorithm {
                 last: None,
             })
             .collect();
-        Ok(TrajOptAlgorithm { config, conditions, iteration: 0 })
+        let shared = config.shared_prior.then(|| {
+            let mut c = config.prior;
+            c.max_samples = c.max_samples.saturating_mul(conditions.len());
+            DynamicsPriorGmm::new(c)
+        });
+        Ok(TrajOptAlgorithm { config, conditions, shared, iteration: 0 })
     }
 
-    /// Resumes from saved per-condition states at iteration `iteration`.
-    pub fn from_states(config: AlgorithmConfig, conditions: Vec<ConditionState>, iteration: usize) -> Result<Self> {
+    /// Resumes from saved per-condition states (and the shared prior, when the config has one)
+    /// at iteration `iteration`.
+    pub fn from_states(
+        config: AlgorithmConfig,
+        conditions: Vec<ConditionState>,
+        shared: Option<DynamicsPriorGmm>,
+        iteration: usize,
+    ) -> Result<Self> {
         let policies = conditions.iter().map(|c| c.policy.clone()).collect();
-        Self::new(config, policies)?;
-        Ok(TrajOptAlgorithm { config, conditions, iteration })
+        let fresh = Self::new(config, policies)?;
+        if config.shared_prior != shared.is_some() && iteration > 0 {
+            return Err(Error::InvalidArgument(format!(
+                "the saved state {} a shared dynamics prior but the config says shared_prior = {}",
+                if shared.is_some() { "has" } else { "lacks" },
+                config.shared_prior
+            )));
+        }
+        Ok(TrajOptAlgorithm { config, conditions, shared: shared.or(fresh.shared), iteration })
+    }
+
+    /// The prior of all conditions, when `config.shared_prior`.
+    pub fn shared_prior(&self) -> Option<&DynamicsPriorGmm> {
+        self.shared.as_ref()
     }
 
     /// Iterations run so far.
@@ -187,6 +219,17 @@ impl TrajOptAlgorithm {
         }
         cost.check_dims(dims.1, dims.2)?;
         let config = self.config;
+        // The shared prior learns from every condition's samples first, on a copy, so a failure
+        // below leaves it as it was.
+        let shared = match &self.shared {
+            Some(p) => {
+                let mut p = p.clone();
+                p.update(&concat(samples)?)?;
+                Some(p)
+            }
+            None => None,
+        };
+        let shared_ref = shared.as_ref();
         let results: Vec<Result<(ConditionState, ConditionReport)>> = std::thread::scope(|scope| {
             let handles: Vec<_> = self
                 .conditions
@@ -195,7 +238,8 @@ impl TrajOptAlgorithm {
                 .enumerate()
                 .map(|(m, (state, s))| {
                     scope.spawn(move || {
-                        condition_iteration(&config, state, s, cost, previous_cost).map_err(|e| in_condition(m, e))
+                        condition_iteration(&config, state, s, cost, previous_cost, shared_ref)
+                            .map_err(|e| in_condition(m, e))
                     })
                 })
                 .collect();
@@ -214,9 +258,28 @@ impl TrajOptAlgorithm {
             reports.push(rep);
         }
         self.conditions = next;
+        if shared.is_some() {
+            self.shared = shared;
+        }
         self.iteration += 1;
         Ok(reports)
     }
+}
+
+/// All conditions' trajectories in one set, condition by condition.
+fn concat(samples: &[SampleSet]) -> Result<SampleSet> {
+    let s0 = &samples[0];
+    let (mut states, mut actions, mut commanded) = (Vec::new(), Vec::new(), Vec::new());
+    let mut n = 0;
+    for s in samples {
+        for i in 0..s.len() {
+            states.extend_from_slice(s.states(i));
+            actions.extend_from_slice(s.actions(i));
+            commanded.extend_from_slice(s.commanded(i));
+            n += 1;
+        }
+    }
+    SampleSet::with_commanded(n, s0.horizon(), s0.dx(), s0.du(), states, actions, commanded)
 }
 
 /// Says which condition failed, keeping the error's kind.
@@ -237,10 +300,16 @@ fn condition_iteration(
     samples: &SampleSet,
     cost: &(dyn Cost + Sync),
     previous_cost: Option<&(dyn Cost + Sync)>,
+    shared: Option<&DynamicsPriorGmm>,
 ) -> Result<(ConditionState, ConditionReport)> {
     let mut next = state.clone();
-    next.prior.update(samples)?;
-    let dynamics = fit_dynamics(samples, Some(&next.prior), &config.dynamics)?;
+    let dynamics = match shared {
+        Some(p) => fit_dynamics(samples, Some(p), &config.dynamics)?,
+        None => {
+            next.prior.update(samples)?;
+            fit_dynamics(samples, Some(&next.prior), &config.dynamics)?
+        }
+    };
 
     let derivs = cost.eval_samples(samples)?;
     let sample_cost = derivs.iter().map(|d| d.total()).sum::<f64>() / samples.len() as f64;

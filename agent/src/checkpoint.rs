@@ -47,19 +47,10 @@ pub fn save(path: &Path, algorithm: &TrajOptAlgorithm, run_config: &str) -> Resu
             put_vecs(&mut w, &format!("{p}last.cv"), &cost.cv);
             put_mats(&mut w, &format!("{p}last.cm"), &cost.cm);
         }
-        if c.prior.num_trajectories() > 0 {
-            let b = c.prior.buffer()?;
-            let (n, t, dx, du) = (b.len(), b.horizon(), b.dx(), b.du());
-            let states: Vec<f64> = (0..n).flat_map(|i| b.states(i).iter().copied()).collect();
-            let actions: Vec<f64> = (0..n).flat_map(|i| b.actions(i).iter().copied()).collect();
-            w.f64(&format!("{p}prior.states"), &[n, t + 1, dx], &states);
-            w.f64(&format!("{p}prior.actions"), &[n, t, du], &actions);
-            let g = c.prior.gmm();
-            put_vecs(&mut w, &format!("{p}prior.gmm.mu"), g.means());
-            put_mats(&mut w, &format!("{p}prior.gmm.sigma"), g.covariances());
-            w.f64(&format!("{p}prior.gmm.log_weights"), &[g.log_weights().len()], g.log_weights());
-            w.i64(&format!("{p}prior.gmm.n_fit"), &[1], &[g.num_points() as i64]);
-        }
+        put_prior(&mut w, &format!("{p}prior."), &c.prior)?;
+    }
+    if let Some(shared) = algorithm.shared_prior() {
+        put_prior(&mut w, "shared.prior.", shared)?;
     }
     w.save(path)
 }
@@ -94,28 +85,61 @@ pub fn load(path: &Path, config: AlgorithmConfig) -> Result<(TrajOptAlgorithm, S
         } else {
             None
         };
-        let prior = if r.f64(&format!("{p}prior.states"), None).is_ok() {
-            let (ss, states) = r.f64(&format!("{p}prior.states"), None)?;
-            let (_, actions) = r.f64(&format!("{p}prior.actions"), None)?;
-            if ss.len() != 3 || ss[1] == 0 {
-                return Err(r.bad(format!("{p}prior.states has shape {ss:?}; expected [N, T+1, dX]")));
-            }
-            let buffer = SampleSet::new(ss[0], ss[1] - 1, ss[2], policy.du(), states, actions)?;
-            let (_, nfit) = r.i64(&format!("{p}prior.gmm.n_fit"))?;
-            let gmm = Gmm::from_parts(
-                get_vecs(&r, &format!("{p}prior.gmm.mu"))?,
-                get_mats(&r, &format!("{p}prior.gmm.sigma"))?,
-                r.f64(&format!("{p}prior.gmm.log_weights"), None)?.1,
-                nfit.first().copied().unwrap_or(0).max(0) as usize,
-            )?;
-            DynamicsPriorGmm::from_parts(config.prior, &buffer, gmm)?
-        } else {
-            DynamicsPriorGmm::new(config.prior)
-        };
+        let prior = get_prior(&r, &format!("{p}prior."), config.prior, policy.du())?
+            .unwrap_or_else(|| DynamicsPriorGmm::new(config.prior));
         conditions.push(ConditionState { policy, eta: es[0], step_mult: es[1], prior, last });
     }
-    let algorithm = TrajOptAlgorithm::from_states(config, conditions, iteration)?;
+    let mut shared_config = config.prior;
+    shared_config.max_samples = shared_config.max_samples.saturating_mul(n);
+    let du = conditions.first().map_or(1, |c: &ConditionState| c.policy.du());
+    let shared = get_prior(&r, "shared.prior.", shared_config, du)?;
+    let algorithm = TrajOptAlgorithm::from_states(config, conditions, shared, iteration)?;
     Ok((algorithm, r.meta("config")?.to_string()))
+}
+
+/// The prior's buffer and GMM under `prefix` (nothing while it holds no trajectory).
+fn put_prior(w: &mut TensorWriter, prefix: &str, prior: &DynamicsPriorGmm) -> Result<()> {
+    if prior.num_trajectories() == 0 {
+        return Ok(());
+    }
+    let b = prior.buffer()?;
+    let (n, t, dx, du) = (b.len(), b.horizon(), b.dx(), b.du());
+    let states: Vec<f64> = (0..n).flat_map(|i| b.states(i).iter().copied()).collect();
+    let actions: Vec<f64> = (0..n).flat_map(|i| b.actions(i).iter().copied()).collect();
+    w.f64(&format!("{prefix}states"), &[n, t + 1, dx], &states);
+    w.f64(&format!("{prefix}actions"), &[n, t, du], &actions);
+    let g = prior.gmm();
+    put_vecs(w, &format!("{prefix}gmm.mu"), g.means());
+    put_mats(w, &format!("{prefix}gmm.sigma"), g.covariances());
+    w.f64(&format!("{prefix}gmm.log_weights"), &[g.log_weights().len()], g.log_weights());
+    w.i64(&format!("{prefix}gmm.n_fit"), &[1], &[g.num_points() as i64]);
+    Ok(())
+}
+
+/// The prior saved under `prefix`, if any.
+fn get_prior(
+    r: &TensorReader,
+    prefix: &str,
+    config: crate::dynamics::DynamicsPriorGmmConfig,
+    du: usize,
+) -> Result<Option<DynamicsPriorGmm>> {
+    if r.f64(&format!("{prefix}states"), None).is_err() {
+        return Ok(None);
+    }
+    let (ss, states) = r.f64(&format!("{prefix}states"), None)?;
+    let (_, actions) = r.f64(&format!("{prefix}actions"), None)?;
+    if ss.len() != 3 || ss[1] == 0 {
+        return Err(r.bad(format!("{prefix}states has shape {ss:?}; expected [N, T+1, dX]")));
+    }
+    let buffer = SampleSet::new(ss[0], ss[1] - 1, ss[2], du, states, actions)?;
+    let (_, nfit) = r.i64(&format!("{prefix}gmm.n_fit"))?;
+    let gmm = Gmm::from_parts(
+        get_vecs(r, &format!("{prefix}gmm.mu"))?,
+        get_mats(r, &format!("{prefix}gmm.sigma"))?,
+        r.f64(&format!("{prefix}gmm.log_weights"), None)?.1,
+        nfit.first().copied().unwrap_or(0).max(0) as usize,
+    )?;
+    Ok(Some(DynamicsPriorGmm::from_parts(config, &buffer, gmm)?))
 }
 
 fn one<T>(mut v: Vec<T>, r: &TensorReader) -> Result<T> {

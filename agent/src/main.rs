@@ -142,6 +142,9 @@ struct RunArgs {
     /// Actions the dynamics fit and the cost use.
     #[arg(long, value_enum, default_value_t = ActionsArg::Applied)]
     actions: ActionsArg,
+    /// One dynamics prior fitted to every condition's samples, instead of one per condition.
+    #[arg(long)]
+    shared_prior: bool,
     /// Initial controllers.
     #[arg(long, value_enum, default_value_t = InitArg::Zero)]
     init: InitArg,
@@ -165,6 +168,7 @@ impl RunArgs {
         let mut algorithm = AlgorithmConfig::default();
         algorithm.traj_opt.kl_step = self.kl_step;
         algorithm.traj_opt.nu = self.nu;
+        algorithm.shared_prior = self.shared_prior;
         OptimizeConfig {
             conditions: self.conditions.clone(),
             iterations: self.iterations,
@@ -404,7 +408,7 @@ fn resolved_config(args: &RunArgs, config: &OptimizeConfig, task: &TaskInfo) -> 
         "dynamics": {"regularization": a.dynamics.regularization, "initial_state_var": a.dynamics.initial_state_var},
         "prior": {"min_samples_per_cluster": a.prior.min_samples_per_cluster, "max_clusters": a.prior.max_clusters,
                   "max_samples": a.prior.max_samples, "strength": a.prior.strength},
-        "initial_eta": a.initial_eta, "initial_step_mult": a.initial_step_mult,
+        "initial_eta": a.initial_eta, "initial_step_mult": a.initial_step_mult, "shared_prior": a.shared_prior,
     })
 }
 

@@ -292,19 +292,31 @@ fn a_run_directory_resumes_to_the_same_controllers_and_refuses_other_settings() 
             .output()
             .unwrap()
     };
-    assert!(run(&straight, "3", &[]).status.success());
-    assert!(run(&resumed, "2", &[]).status.success());
-    let out = run(&resumed, "3", &[]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("resuming after iteration 2"));
-    let load = |d: &std::path::Path| {
-        gcl::checkpoint::load(&d.join("checkpoint.safetensors"), AlgorithmConfig::default()).unwrap().0
+    let load = |d: &std::path::Path, shared: bool| {
+        let c = AlgorithmConfig { shared_prior: shared, ..Default::default() };
+        gcl::checkpoint::load(&d.join("checkpoint.safetensors"), c).unwrap().0
     };
-    let (a, b) = (load(&straight), load(&resumed));
-    assert_eq!((a.iteration_count(), b.iteration_count()), (3, 3));
-    for (pa, pb) in a.policies().iter().zip(b.policies()) {
-        assert_eq!(*pa, pb, "a resumed run computes the same controllers bit for bit");
+    for shared in [false, true] {
+        let flags: &[&str] = if shared { &["--shared-prior"] } else { &[] };
+        let (s, r) = (base.join(format!("straight-{shared}")), base.join(format!("resumed-{shared}")));
+        assert!(run(&s, "3", flags).status.success());
+        assert!(run(&r, "2", flags).status.success());
+        let out = run(&r, "3", flags);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stderr).contains("resuming after iteration 2"));
+        let (a, b) = (load(&s, shared), load(&r, shared));
+        assert_eq!((a.iteration_count(), b.iteration_count()), (3, 3));
+        assert_eq!(
+            a.shared_prior().map(|p| p.num_trajectories()),
+            shared.then_some(2 * 3 * 3),
+            "every condition's samples of the 3 iterations"
+        );
+        for (pa, pb) in a.policies().iter().zip(b.policies()) {
+            assert_eq!(*pa, pb, "a resumed run computes the same controllers bit for bit (shared prior: {shared})");
+        }
     }
+    assert!(run(&straight, "3", &[]).status.success());
+    assert!(run(&resumed, "3", &[]).status.success());
     for d in [&straight, &resumed] {
         assert_eq!(std::fs::read_to_string(d.join("metrics.jsonl")).unwrap().lines().count(), 3);
         assert!(std::fs::read_to_string(d.join("progress.svg")).unwrap().contains("<polyline"));
