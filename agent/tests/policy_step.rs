@@ -226,14 +226,8 @@ fn gcl_demos_writes_a_file_that_loads_and_bad_runs_write_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// `scripts/test.sh` creates `.venv` before the Rust tests; this fails (it does not skip) when
-/// the venv is missing, saying how to make it.
 fn python() -> std::path::PathBuf {
-    let p = std::env::var_os("GYMWIRE_PYTHON")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"));
-    assert!(p.exists(), "{} not found: run ./scripts/test.sh (it creates .venv), or set GYMWIRE_PYTHON", p.display());
-    p
+    gymwire_conformance::python::venv_bin("python")
 }
 
 #[test]
@@ -338,44 +332,12 @@ fn a_run_directory_resumes_to_the_same_controllers_and_refuses_other_settings() 
     std::fs::remove_dir_all(&base).unwrap();
 }
 
-/// Kills the server on drop, so a failing assertion leaves no process behind.
-struct PythonServer(std::process::Child);
-
-impl Drop for PythonServer {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// `gymwire-serve ENV_ID` on a free loopback port; returns it and its `grpc://` address.
-fn python_server(env_id: &str) -> (PythonServer, String) {
-    use std::io::BufRead;
-    let serve = python().with_file_name("gymwire-serve");
-    let mut child = Command::new(serve)
-        .args([env_id, "--listen", "127.0.0.1:0"])
-        .env("MUJOCO_GL", "egl")
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("spawn gymwire-serve");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(stdout).read_line(&mut line);
-        let _ = tx.send(line);
-    });
-    let server = PythonServer(child);
-    let line = rx.recv_timeout(std::time::Duration::from_secs(120)).expect("gymwire-serve printed its address");
-    let addr = format!("grpc://{}", line.trim().rsplit("grpc://").next().unwrap());
-    (server, addr)
-}
-
 #[test]
 fn gcl_optimize_drives_the_python_reacher_with_the_cost_from_its_handshake() {
     // The README's remote command with a tiny budget: the task description nested under the
     // Python server's metadata gives the cost, the conditions and the metric.
-    let (_server, addr) = python_server("gymwire/Reacher3Link-v0");
+    let server = gymwire_conformance::python::PythonServer::start("gymwire/Reacher3Link-v0");
+    let addr = server.address();
     let out = gcl_bin()
         .args(["optimize", "--env", &addr, "--cost", "true", "--iterations", "2", "--samples", "2"])
         .args(["--conditions", "0,7", "--json"])

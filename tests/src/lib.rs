@@ -9,6 +9,7 @@
 //! - `raw`: a byte-level codec for sending malformed messages.
 
 mod checks;
+pub mod python;
 mod raw;
 
 use std::time::{Duration, Instant};
