@@ -77,6 +77,10 @@ pub struct ConditionReport {
     pub actual_improvement: Option<f64>,
     /// Entropy of the new controller's action noise, summed over time.
     pub entropy: f64,
+    /// Seconds in the dynamics fit (prior update included; the shared prior's is not).
+    pub dynamics_seconds: f64,
+    /// Seconds in the cost quadratization, step-size rule and policy step.
+    pub policy_seconds: f64,
 }
 
 /// One condition's state between iterations.
@@ -303,6 +307,7 @@ fn condition_iteration(
     shared: Option<&DynamicsPriorGmm>,
 ) -> Result<(ConditionState, ConditionReport)> {
     let mut next = state.clone();
+    let started = std::time::Instant::now();
     let dynamics = match shared {
         Some(p) => fit_dynamics(samples, Some(p), &config.dynamics)?,
         None => {
@@ -311,6 +316,8 @@ fn condition_iteration(
         }
     };
 
+    let dynamics_seconds = started.elapsed().as_secs_f64();
+    let started = std::time::Instant::now();
     let derivs = cost.eval_samples(samples)?;
     let sample_cost = derivs.iter().map(|d| d.total()).sum::<f64>() / samples.len() as f64;
     let traj_cost = TrajCost::from_derivs(&derivs, samples)?;
@@ -354,6 +361,8 @@ fn condition_iteration(
         predicted_improvement: predicted,
         actual_improvement: actual,
         entropy: r.policy.entropy(),
+        dynamics_seconds,
+        policy_seconds: started.elapsed().as_secs_f64(),
     };
     next.last = Some((state.policy.clone(), dynamics, traj_cost));
     next.policy = r.policy;

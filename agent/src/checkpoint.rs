@@ -26,33 +26,36 @@ pub const FORMAT: &str = "gymwire-gcl-checkpoint";
 /// (any string, e.g. the resolved config as JSON) to compare on resume. Atomic.
 pub fn save(path: &Path, algorithm: &TrajOptAlgorithm, run_config: &str) -> Result<()> {
     let mut w = TensorWriter::new();
+    w.meta("format", FORMAT).meta("version", "1").meta("config", run_config);
+    write_algorithm(&mut w, algorithm)?;
+    w.save(path)
+}
+
+/// Adds the loop's state (metadata `iteration`, `conditions`; tensors `c{m}.…`, `shared.…`).
+pub(crate) fn write_algorithm(w: &mut TensorWriter, algorithm: &TrajOptAlgorithm) -> Result<()> {
     let conds = algorithm.conditions();
-    w.meta("format", FORMAT)
-        .meta("version", "1")
-        .meta("iteration", algorithm.iteration_count().to_string())
-        .meta("conditions", conds.len().to_string())
-        .meta("config", run_config);
+    w.meta("iteration", algorithm.iteration_count().to_string()).meta("conditions", conds.len().to_string());
     for (m, c) in conds.iter().enumerate() {
         let p = format!("c{m}.");
-        put_policy(&mut w, &format!("{p}policy."), &c.policy);
+        put_policy(w, &format!("{p}policy."), &c.policy);
         w.f64(&format!("{p}eta_step_mult"), &[2], &[c.eta, c.step_mult]);
         if let Some((policy, dynamics, cost)) = &c.last {
-            put_policy(&mut w, &format!("{p}last.policy."), policy);
-            put_mats(&mut w, &format!("{p}last.fm"), &dynamics.fm);
-            put_vecs(&mut w, &format!("{p}last.fv"), &dynamics.fv);
-            put_mats(&mut w, &format!("{p}last.dyn_covar"), &dynamics.dyn_covar);
-            put_vecs(&mut w, &format!("{p}last.x0mu"), std::slice::from_ref(&dynamics.x0mu));
-            put_mats(&mut w, &format!("{p}last.x0sigma"), std::slice::from_ref(&dynamics.x0sigma));
+            put_policy(w, &format!("{p}last.policy."), policy);
+            put_mats(w, &format!("{p}last.fm"), &dynamics.fm);
+            put_vecs(w, &format!("{p}last.fv"), &dynamics.fv);
+            put_mats(w, &format!("{p}last.dyn_covar"), &dynamics.dyn_covar);
+            put_vecs(w, &format!("{p}last.x0mu"), std::slice::from_ref(&dynamics.x0mu));
+            put_mats(w, &format!("{p}last.x0sigma"), std::slice::from_ref(&dynamics.x0sigma));
             w.f64(&format!("{p}last.cc"), &[cost.cc.len()], &cost.cc);
-            put_vecs(&mut w, &format!("{p}last.cv"), &cost.cv);
-            put_mats(&mut w, &format!("{p}last.cm"), &cost.cm);
+            put_vecs(w, &format!("{p}last.cv"), &cost.cv);
+            put_mats(w, &format!("{p}last.cm"), &cost.cm);
         }
-        put_prior(&mut w, &format!("{p}prior."), &c.prior)?;
+        put_prior(w, &format!("{p}prior."), &c.prior)?;
     }
     if let Some(shared) = algorithm.shared_prior() {
-        put_prior(&mut w, "shared.prior.", shared)?;
+        put_prior(w, "shared.prior.", shared)?;
     }
-    w.save(path)
+    Ok(())
 }
 
 /// Reads a checkpoint; returns the loop at the saved iteration and the saved `run_config`.
@@ -61,40 +64,44 @@ pub fn load(path: &Path, config: AlgorithmConfig) -> Result<(TrajOptAlgorithm, S
     if r.meta("version")? != "1" {
         return Err(r.bad(format!("checkpoint version {:?} is not supported; expected 1", r.meta("version")?)));
     }
+    Ok((read_algorithm(&r, config)?, r.meta("config")?.to_string()))
+}
+
+/// The loop's state as [`write_algorithm`] wrote it.
+pub(crate) fn read_algorithm(r: &TensorReader, config: AlgorithmConfig) -> Result<TrajOptAlgorithm> {
     let iteration = r.meta_usize("iteration")?;
     let n = r.meta_usize("conditions")?;
     let mut conditions = Vec::with_capacity(n);
     for m in 0..n {
         let p = format!("c{m}.");
-        let policy = get_policy(&r, &format!("{p}policy."))?;
+        let policy = get_policy(r, &format!("{p}policy."))?;
         let (_, es) = r.f64(&format!("{p}eta_step_mult"), Some(&[2]))?;
         let last = if r.f64(&format!("{p}last.cc"), None).is_ok() {
             let dynamics = LinearGaussianDynamics::new(
-                get_mats(&r, &format!("{p}last.fm"))?,
-                get_vecs(&r, &format!("{p}last.fv"))?,
-                get_mats(&r, &format!("{p}last.dyn_covar"))?,
-                one(get_vecs(&r, &format!("{p}last.x0mu"))?, &r)?,
-                one(get_mats(&r, &format!("{p}last.x0sigma"))?, &r)?,
+                get_mats(r, &format!("{p}last.fm"))?,
+                get_vecs(r, &format!("{p}last.fv"))?,
+                get_mats(r, &format!("{p}last.dyn_covar"))?,
+                one(get_vecs(r, &format!("{p}last.x0mu"))?, r)?,
+                one(get_mats(r, &format!("{p}last.x0sigma"))?, r)?,
             )?;
             let cost = TrajCost {
                 cc: r.f64(&format!("{p}last.cc"), None)?.1,
-                cv: get_vecs(&r, &format!("{p}last.cv"))?,
-                cm: get_mats(&r, &format!("{p}last.cm"))?,
+                cv: get_vecs(r, &format!("{p}last.cv"))?,
+                cm: get_mats(r, &format!("{p}last.cm"))?,
             };
-            Some((get_policy(&r, &format!("{p}last.policy."))?, dynamics, cost))
+            Some((get_policy(r, &format!("{p}last.policy."))?, dynamics, cost))
         } else {
             None
         };
-        let prior = get_prior(&r, &format!("{p}prior."), config.prior, policy.du())?
+        let prior = get_prior(r, &format!("{p}prior."), config.prior, policy.du())?
             .unwrap_or_else(|| DynamicsPriorGmm::new(config.prior));
         conditions.push(ConditionState { policy, eta: es[0], step_mult: es[1], prior, last });
     }
     let mut shared_config = config.prior;
     shared_config.max_samples = shared_config.max_samples.saturating_mul(n);
     let du = conditions.first().map_or(1, |c: &ConditionState| c.policy.du());
-    let shared = get_prior(&r, "shared.prior.", shared_config, du)?;
-    let algorithm = TrajOptAlgorithm::from_states(config, conditions, shared, iteration)?;
-    Ok((algorithm, r.meta("config")?.to_string()))
+    let shared = get_prior(r, "shared.prior.", shared_config, du)?;
+    TrajOptAlgorithm::from_states(config, conditions, shared, iteration)
 }
 
 /// The prior's buffer and GMM under `prefix` (nothing while it holds no trajectory).
@@ -149,7 +156,7 @@ fn one<T>(mut v: Vec<T>, r: &TensorReader) -> Result<T> {
     Ok(v.remove(0))
 }
 
-fn put_policy(w: &mut TensorWriter, prefix: &str, p: &LinearGaussianPolicy) {
+pub(crate) fn put_policy(w: &mut TensorWriter, prefix: &str, p: &LinearGaussianPolicy) {
     let t = p.horizon();
     put_mats(w, &format!("{prefix}gain"), &(0..t).map(|i| p.gain(i).clone()).collect::<Vec<_>>());
     put_vecs(w, &format!("{prefix}bias"), &(0..t).map(|i| p.bias(i).clone()).collect::<Vec<_>>());
@@ -159,7 +166,7 @@ fn put_policy(w: &mut TensorWriter, prefix: &str, p: &LinearGaussianPolicy) {
     put_mats(w, &format!("{prefix}inv_covar"), &(0..t).map(|i| p.inv_covar(i).clone()).collect::<Vec<_>>());
 }
 
-fn get_policy(r: &TensorReader, prefix: &str) -> Result<LinearGaussianPolicy> {
+pub(crate) fn get_policy(r: &TensorReader, prefix: &str) -> Result<LinearGaussianPolicy> {
     let mut p = LinearGaussianPolicy::new(
         get_mats(r, &format!("{prefix}gain"))?,
         get_vecs(r, &format!("{prefix}bias"))?,

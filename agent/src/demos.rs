@@ -231,6 +231,46 @@ impl Demos {
         Ok(demos)
     }
 
+    /// Demos from rollouts `trajs[m]` of controller `policies[m]` on condition m of `task` (the
+    /// paper's way of making them: noisy rollouts of controllers optimized under the true
+    /// cost); `metadata` is the env's.
+    pub fn from_rollouts(
+        task: &crate::optimize::TaskInfo,
+        metadata: &serde_json::Map<String, Json>,
+        policies: &[&LinearGaussianPolicy],
+        trajs: &[Vec<gymwire_proto::rollout::Trajectory>],
+        created_by: String,
+    ) -> Result<Demos> {
+        let mut d = Demos {
+            env_id: task.env_id.clone(),
+            horizon: task.horizon,
+            dx: task.dx,
+            du: task.du,
+            conditions: task.conditions.clone(),
+            task: metadata.clone(),
+            states: Vec::new(),
+            actions: Vec::new(),
+            commanded: Vec::new(),
+            rewards: Vec::new(),
+            noise: Vec::new(),
+            condition: Vec::new(),
+            controllers: policies.iter().map(|p| (*p).clone()).collect(),
+            created_by,
+        };
+        for (m, ts) in trajs.iter().enumerate() {
+            for tr in ts {
+                d.states.extend_from_slice(&tr.states);
+                d.actions.extend_from_slice(&tr.applied_actions);
+                d.commanded.extend_from_slice(&tr.commanded_actions);
+                d.rewards.extend_from_slice(&tr.rewards);
+                d.noise.extend_from_slice(&tr.noise);
+                d.condition.push(m);
+            }
+        }
+        d.validate()?;
+        Ok(d)
+    }
+
     /// Checks that these demos are for `env_id` with (dX, dU); the error says which differs.
     pub fn check_task(&self, env_id: &str, dx: usize, du: usize) -> Result<()> {
         if self.env_id != env_id || (self.dx, self.du) != (dx, du) {

@@ -31,17 +31,21 @@
 pub mod algorithm;
 pub mod bench;
 pub mod checkpoint;
+pub mod consistency;
 pub mod cost;
 pub mod demos;
 pub mod dynamics;
 pub mod error;
+pub mod ioc;
 mod linalg;
 pub mod optimize;
 pub mod plot;
+pub mod plot_png;
 pub mod policy;
 pub mod sample;
 pub mod sampler;
 pub mod tensor_file;
+pub mod train;
 pub mod traj_opt;
 
 pub use error::{Error, Result};

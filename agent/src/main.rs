@@ -5,7 +5,13 @@
 //!   task metric.
 //! - `gcl demos --env ADDRESS --out FILE`: the same, then records demonstrations from the final
 //!   controllers (the paper's way of making them) into a demos file (`gcl::demos`).
+//! - `gcl train --config FILE.toml` / `gcl train --resume RUN_DIR`: guided cost learning
+//!   (`gcl::train`), into a run folder.
+//! - `gcl eval RUN_DIR`: the final metric per condition of a run's controllers.
+//! - `gcl demo`: the whole method on Nav2D in-process (expert, demos, GCL, summary, plots).
 //! - `gcl bench`: timings of the numerical routines (`gcl::bench`).
+
+mod cli;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -50,6 +56,83 @@ enum Command {
         /// Demonstrations recorded per condition.
         #[arg(long, default_value_t = 2)]
         demos_per_condition: usize,
+    },
+    /// Guided cost learning from demonstrations (paper Algorithm 1) into a run folder.
+    Train {
+        /// The run's settings (TOML; see `gcl::train::config`).
+        #[arg(long, conflicts_with = "resume")]
+        config: Option<PathBuf>,
+        /// Continue the run in this folder (after a kill, or with more --iterations).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Run folder for --config (default runs/<config file stem>); an existing run there
+        /// with the same settings is resumed.
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Override the number of iterations (e.g. to extend a finished run).
+        #[arg(long)]
+        iterations: Option<usize>,
+        /// Print a machine-readable summary (JSON) as the last line.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The final metric, true and learned cost per condition of a run's controllers.
+    Eval {
+        /// The run folder.
+        run_dir: PathBuf,
+        /// Noisy rollouts per condition besides the mean.
+        #[arg(long, default_value_t = 5)]
+        samples: usize,
+        /// Print a machine-readable summary (JSON) as the last line.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The main job: Nav2D in-process, demos from the true cost, GCL learns the cost, plots and
+    /// a summary (distance to goal of the learned controllers vs the demos).
+    Demo {
+        /// Where the demos, the run folder and the plots go; rerunning resumes.
+        #[arg(long, default_value = "runs/demo")]
+        run_dir: PathBuf,
+        /// Iterations of the expert's policy step under the true cost.
+        #[arg(long, default_value_t = 12)]
+        expert_iterations: usize,
+        /// GCL iterations.
+        #[arg(long, default_value_t = 15)]
+        iterations: usize,
+        /// IOC steps per GCL iteration.
+        #[arg(long, default_value_t = 200)]
+        ioc_steps: usize,
+        /// Starts used (the first N of Nav2D's 32).
+        #[arg(long, default_value_t = 32)]
+        conditions: usize,
+        /// Print a machine-readable summary (JSON) as the last line.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The paper's Appendix B consistency evaluation: KL(learned ‖ true) on the point mass for
+    /// true and estimated demo weights, no importance weights and no MaxEnt, over seeds.
+    Consistency {
+        /// Seeds per variant (0, 1, …).
+        #[arg(long, default_value_t = 4)]
+        seeds: usize,
+        /// GCL iterations per run.
+        #[arg(long, default_value_t = 15)]
+        iterations: usize,
+        /// IOC steps per GCL iteration.
+        #[arg(long, default_value_t = 200)]
+        ioc_steps: usize,
+        /// Demos per condition (4 conditions; the paper: 10).
+        #[arg(long, default_value_t = 10)]
+        demos_per_condition: usize,
+        /// Variants to run.
+        #[arg(long, value_delimiter = ',', default_value = "true,estimated,no_iw,no_maxent")]
+        variants: Vec<String>,
+        /// Write the table into this Markdown file (between consistency markers).
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+        /// Print a machine-readable summary (JSON) as the last line.
+        #[arg(long)]
+        json: bool,
     },
     /// Time the policy step's routines (LQR passes, KL, η search, EM, dynamics fit) on a
     /// peg-sized random problem (T = 100, dX = 26, dU = 7); `scripts/bench.sh gcl` runs the NumPy
@@ -194,6 +277,31 @@ fn main() -> ExitCode {
     let r = match cli.command {
         Command::Optimize { run, json } => run_optimize(&run, json).map(|_| ()),
         Command::Demos { run, out, demos_per_condition } => run_demos(&run, &out, demos_per_condition),
+        Command::Train { config, resume, run_dir, iterations, json } => {
+            cli::train::run_train(config.as_deref(), resume.as_deref(), run_dir.as_deref(), iterations, json)
+        }
+        Command::Eval { run_dir, samples, json } => cli::train::run_eval(&run_dir, samples, json),
+        Command::Demo { run_dir, expert_iterations, iterations, ioc_steps, conditions, json } => {
+            cli::demo::run_demo(&cli::demo::DemoArgs {
+                run_dir: &run_dir,
+                expert_iterations,
+                iterations,
+                ioc_steps,
+                conditions,
+                json,
+            })
+        }
+        Command::Consistency { seeds, iterations, ioc_steps, demos_per_condition, variants, markdown, json } => {
+            cli::consistency::run_consistency(&cli::consistency::ConsistencyArgs {
+                seeds,
+                iterations,
+                ioc_steps,
+                demos_per_condition,
+                variants: &variants,
+                markdown: markdown.as_deref(),
+                json,
+            })
+        }
         Command::Bench { repeats, seed, em_iterations, write_inputs, inputs, json } => {
             let opts = gcl::bench::BenchOptions { inputs, write_inputs, repeats, seed, json, em_iterations };
             gcl::bench::run(&opts).map(|r| println!("{r}")).map_err(Into::into)
@@ -333,33 +441,8 @@ fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Res
         args.seed ^ 0xD3_05,
         true,
     )?;
-    let (t, dx, du) = (o.task.horizon, o.task.dx, o.task.du);
-    let mut d = Demos {
-        env_id: o.task.env_id.clone(),
-        horizon: t,
-        dx,
-        du,
-        conditions: o.task.conditions.clone(),
-        task: o.sampler.spec().metadata.clone(),
-        states: Vec::new(),
-        actions: Vec::new(),
-        commanded: Vec::new(),
-        rewards: Vec::new(),
-        noise: Vec::new(),
-        condition: Vec::new(),
-        controllers: policies.iter().map(|p| (*p).clone()).collect(),
-        created_by: format!("gcl demos {} (gcl {})", args.env, env!("CARGO_PKG_VERSION")),
-    };
-    for (m, ts) in trajs.iter().enumerate() {
-        for tr in ts {
-            d.states.extend_from_slice(&tr.states);
-            d.actions.extend_from_slice(&tr.applied_actions);
-            d.commanded.extend_from_slice(&tr.commanded_actions);
-            d.rewards.extend_from_slice(&tr.rewards);
-            d.noise.extend_from_slice(&tr.noise);
-            d.condition.push(m);
-        }
-    }
+    let created_by = format!("gcl demos {} (gcl {})", args.env, env!("CARGO_PKG_VERSION"));
+    let d = Demos::from_rollouts(&o.task, &o.sampler.spec().metadata, &policies, &trajs, created_by)?;
     d.save(out).with_context(|| format!("writing {}", out.display()))?;
     println!(
         "wrote {} demonstrations ({} conditions × {per_condition}) to {}{}; {:.1} s",

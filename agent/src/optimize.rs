@@ -29,7 +29,7 @@ pub enum Init {
 }
 
 /// Which actions the dynamics are fitted to and the cost charges.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ActionModel {
     /// What the env applied (clipped into the action Box): the physics exactly, but a

@@ -7,6 +7,7 @@
 
 pub mod distance;
 pub mod nav2d;
+pub mod neural;
 pub mod quadratic;
 pub mod sum;
 pub mod task;

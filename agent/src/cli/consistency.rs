@@ -1,0 +1,179 @@
+//! `gcl consistency`: the paper's Appendix B evaluation (see `gcl::consistency`), every variant
+//! over several seeds, as a table (and, with `--markdown FILE`, written into FILE between the
+//! markers `<!-- consistency:begin -->` and `<!-- consistency:end -->`).
+//!
+//! Variants, as in the paper's Figure 4:
+//! - `true`: importance weights with the true demo density (the controllers that made them);
+//! - `estimated`: importance weights with a demo density fitted to the demos;
+//! - `no_iw`: every importance weight 1;
+//! - `no_maxent`: estimated weights, and the policy step without its entropy term (ν = 0).
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use serde_json::json;
+
+use gcl::consistency::{self, Consistency};
+use gcl::cost::neural::NeuralCostConfig;
+use gcl::demos::Demos;
+use gcl::ioc::IocConfig;
+use gcl::optimize::{self, OptimizeConfig, TaskInfo};
+use gcl::sampler::{Sampler, SamplerOptions};
+use gcl::train::{DemoData, DemoDensity, Gcl, GclConfig, PolicyInit, default_algorithm};
+
+/// The variants, their names and the paper's numbers (KL summed over 100 steps).
+pub(crate) const VARIANTS: [(&str, &str); 4] = [
+    ("true", "230.66"),
+    ("estimated", "272.71"),
+    ("no_iw", "variance overestimated"),
+    ("no_maxent", "variance → 0"),
+];
+
+pub(crate) struct ConsistencyArgs<'a> {
+    pub(crate) seeds: usize,
+    pub(crate) iterations: usize,
+    pub(crate) ioc_steps: usize,
+    pub(crate) demos_per_condition: usize,
+    pub(crate) variants: &'a [String],
+    pub(crate) markdown: Option<&'a Path>,
+    pub(crate) json: bool,
+}
+
+/// One run's result: per condition, and its wall time.
+struct RunResult {
+    per_condition: Vec<Consistency>,
+    seconds: f64,
+}
+
+fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &ConsistencyArgs<'_>) -> Result<RunResult> {
+    let started = Instant::now();
+    let (dx, du) = sampler.dims();
+    let starts = gymwire_envs::point_mass::CONDITIONS;
+    let mut algorithm = default_algorithm();
+    algorithm.traj_opt.nu = if variant == "no_maxent" { 0.0 } else { 1.0 };
+    let run = OptimizeConfig {
+        conditions: (0..starts.len()).collect(),
+        iterations: a.iterations,
+        samples_per_condition: 5,
+        horizon: Some(100),
+        seed,
+        algorithm,
+        ..OptimizeConfig::default()
+    };
+    let task = TaskInfo::new(sampler.spec(), dx, du, &run)?;
+    let truth = starts.iter().map(|&s| consistency::true_policy(s, task.horizon)).collect::<gcl::Result<Vec<_>>>()?;
+    let refs: Vec<_> = truth.iter().collect();
+    let trajs = optimize::sample_conditions(sampler, &task, &refs, a.demos_per_condition, seed, Some(u64::MAX - 2))?;
+    let demos = Demos::from_rollouts(&task, &sampler.spec().metadata, &refs, &trajs, "gcl consistency".into())?;
+    let config = GclConfig {
+        run,
+        init: PolicyInit::Zero,
+        cost: NeuralCostConfig::for_task("PointMass-v0", dx, consistency::ACTION_WEIGHT),
+        ioc: IocConfig { steps: a.ioc_steps, importance_weights: variant != "no_iw", ..IocConfig::default() },
+        demo_density: if variant == "true" { DemoDensity::True } else { DemoDensity::Fitted },
+        ..GclConfig::default()
+    };
+    let data = DemoData::new(&demos, &task, &config)?;
+    let mut gcl = Gcl::new(sampler, &task, &config, &data)?;
+    gcl.run(sampler, &task, &config, &data, None, |_, _| Ok(()))?;
+    let per_condition = gcl
+        .algorithm
+        .policies()
+        .iter()
+        .zip(starts)
+        .map(|(p, s)| consistency::compare(p, s))
+        .collect::<gcl::Result<Vec<_>>>()?;
+    Ok(RunResult { per_condition, seconds: started.elapsed().as_secs_f64() })
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 { v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (m, var.sqrt())
+}
+
+pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
+    for v in a.variants {
+        if !VARIANTS.iter().any(|(n, _)| n == v) {
+            bail!("unknown variant {v:?}; expected some of {}", VARIANTS.map(|v| v.0).join(", "));
+        }
+    }
+    if a.seeds == 0 || a.iterations == 0 {
+        bail!("--seeds and --iterations must be ≥ 1");
+    }
+    let mut sampler = Sampler::connect("local:PointMass-v0", &SamplerOptions::default())?;
+    let mut rows = Vec::new();
+    for (name, paper) in VARIANTS.iter().filter(|(n, _)| a.variants.iter().any(|v| v == n)) {
+        let (mut kls, mut ratios, mut gaps, mut secs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for seed in 0..a.seeds as u64 {
+            let r = run_one(&mut sampler, name, seed, a).with_context(|| format!("variant {name}, seed {seed}"))?;
+            let n = r.per_condition.len() as f64;
+            let kl = r.per_condition.iter().map(|c| c.kl).sum::<f64>() / n;
+            let ratio = r.per_condition.iter().map(|c| c.variance_ratio).sum::<f64>() / n;
+            let gap = r.per_condition.iter().map(|c| c.final_mean_gap).sum::<f64>() / n;
+            eprintln!("gcl consistency: {name:>9} seed {seed}: KL {kl:9.2}  variance ratio {ratio:6.3}  final mean gap {gap:.4}  ({:.1} s)", r.seconds);
+            kls.push(kl);
+            ratios.push(ratio);
+            gaps.push(gap);
+            secs.push(r.seconds);
+        }
+        rows.push((name.to_string(), paper.to_string(), kls, ratios, gaps, secs));
+    }
+    let mut table = String::from(
+        "| variant | KL(learned ‖ true), sum over 100 steps | variance ratio learned/true | final mean gap | s per run | paper (KL) |\n|---|---|---|---|---|---|\n",
+    );
+    for (name, paper, kls, ratios, gaps, secs) in &rows {
+        let (k, ks) = mean_std(kls);
+        let (r, rs) = mean_std(ratios);
+        let (g, gs) = mean_std(gaps);
+        let (s, _) = mean_std(secs);
+        table.push_str(&format!(
+            "| {name} | {k:.1} ± {ks:.1} | {r:.3} ± {rs:.3} | {g:.3} ± {gs:.3} | {s:.1} | {paper} |\n"
+        ));
+    }
+    let note = format!(
+        "Mean ± standard deviation over {} seeds (seeds 0–{}); each seed: 4 conditions × {} demos, {} GCL iterations × 5 samples, {} IOC steps per iteration; KL and variance ratio averaged over the 4 conditions. Command: `gcl consistency --seeds {} --iterations {} --ioc-steps {}`.\n",
+        a.seeds,
+        a.seeds - 1,
+        a.demos_per_condition,
+        a.iterations,
+        a.ioc_steps,
+        a.seeds,
+        a.iterations,
+        a.ioc_steps
+    );
+    println!("{table}\n{note}");
+    if let Some(path) = a.markdown {
+        write_between_markers(path, &format!("{table}\n{note}"))?;
+        eprintln!("gcl consistency: wrote the table into {}", path.display());
+    }
+    if a.json {
+        let v: Vec<_> = rows
+            .iter()
+            .map(|(name, _, kls, ratios, gaps, secs)| {
+                json!({"variant": name, "kl": kls, "variance_ratio": ratios, "final_mean_gap": gaps, "seconds": secs})
+            })
+            .collect();
+        println!("{}", json!({"consistency": v}));
+    }
+    Ok(())
+}
+
+/// Replaces the text between the consistency markers of `path` (appending the markers and
+/// the text when the file has none; creating the file when it does not exist). Atomic.
+fn write_between_markers(path: &Path, text: &str) -> Result<()> {
+    const BEGIN: &str = "<!-- consistency:begin -->";
+    const END: &str = "<!-- consistency:end -->";
+    let old = std::fs::read_to_string(path).unwrap_or_default();
+    let block = format!("{BEGIN}\n{text}{END}");
+    let new = match (old.find(BEGIN), old.find(END)) {
+        (Some(b), Some(e)) if e > b => format!("{}{block}{}", &old[..b], &old[e + END.len()..]),
+        _ => format!("{old}{}{block}\n", if old.is_empty() || old.ends_with('\n') { "" } else { "\n" }),
+    };
+    let tmp = path.with_extension("md.tmp");
+    std::fs::write(&tmp, new)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .with_context(|| format!("writing {}", path.display()))
+}

@@ -1,0 +1,119 @@
+//! `gcl demo`: the whole method on the embedded default, in-process, no Python.
+//!
+//! 1. Nav2D-v0 (`local:`): the policy step under the true cost on all 32 starts gives the
+//!    expert controllers; 40 noisy rollouts of them are the demos (2 from the first 8 starts,
+//!    1 from the others: the paper's 40 demos from 32 starts).
+//! 2. `gcl train` on those demos with the learned neural cost, in the run folder.
+//! 3. A summary: distance to the goal at the last step, the learned controllers (means and
+//!    samples) against the demos, and the cost map plotted with demos and samples on it.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use serde_json::json;
+
+use gcl::algorithm::TrajOptAlgorithm;
+use gcl::demos::Demos;
+use gcl::optimize::{self, Init, OptimizeConfig, TaskInfo};
+use gcl::sampler::{Sampler, SamplerOptions};
+use gcl::train::config::TrainConfig;
+
+use super::train::{evaluate, train};
+
+/// Settings of the demo that the tests shrink.
+pub(crate) struct DemoArgs<'a> {
+    pub(crate) run_dir: &'a Path,
+    pub(crate) expert_iterations: usize,
+    pub(crate) iterations: usize,
+    pub(crate) ioc_steps: usize,
+    pub(crate) conditions: usize,
+    pub(crate) json: bool,
+}
+
+pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
+    let started = Instant::now();
+    std::fs::create_dir_all(a.run_dir).with_context(|| format!("creating {}", a.run_dir.display()))?;
+    let env = "local:Nav2D-v0";
+    let demos_path = a.run_dir.join("demos.safetensors");
+    let conditions: Vec<usize> = (0..a.conditions.clamp(1, 32)).collect();
+    if !demos_path.exists() {
+        let mut sampler = Sampler::connect(env, &SamplerOptions::default())?;
+        let (dx, du) = sampler.dims();
+        let mut config = OptimizeConfig {
+            conditions: conditions.clone(),
+            iterations: a.expert_iterations,
+            init: Init::Lqr,
+            ..OptimizeConfig::default()
+        };
+        config.algorithm.traj_opt.kl_step = 1.0;
+        let task = TaskInfo::new(sampler.spec(), dx, du, &config)?;
+        let cost = gcl::cost::true_cost(sampler.spec(), dx, du)?;
+        let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(&mut sampler, &task, &config)?)?;
+        eprintln!("gcl demo: optimizing the expert controllers under the true cost ({} starts, {} iterations)", conditions.len(), a.expert_iterations);
+        optimize::run(&mut sampler, &task, &mut alg, cost.as_ref(), &config, |_, _| Ok(()))?;
+        let policies = alg.policies();
+        let mut trajs = optimize::sample_conditions(&mut sampler, &task, &policies, 2, 0xD3_05, Some(u64::MAX - 2))?;
+        // 40 demos from 32 starts: two from the first eight, one from the rest.
+        let extra = (40usize.saturating_sub(conditions.len())).min(conditions.len());
+        for (m, t) in trajs.iter_mut().enumerate() {
+            t.truncate(if m < extra { 2 } else { 1 });
+        }
+        let d = Demos::from_rollouts(&task, &sampler.spec().metadata, &policies, &trajs, "gcl demo".into())?;
+        d.save(&demos_path)?;
+        eprintln!("gcl demo: {} demos written to {}", d.len(), demos_path.display());
+    }
+    let train_config = TrainConfig {
+        env: env.into(),
+        demos: demos_path.clone(),
+        iterations: a.iterations,
+        conditions,
+        ioc: gcl::ioc::IocConfig { steps: a.ioc_steps, ..Default::default() },
+        ..TrainConfig::default()
+    };
+    let t = train(&train_config, &a.run_dir.join("run"), false)?;
+    let mut session = t.session;
+    let evals = evaluate(&mut session, &t.gcl, 5)?;
+    let demos = Demos::load(&demos_path)?;
+    let goal = demo_goal(&demos);
+    let demo_dist: Vec<f64> = (0..demos.len())
+        .map(|i| {
+            let s = &demos.states[(i * (demos.horizon + 1) + demos.horizon) * demos.dx..];
+            (s[0] - goal[0]).hypot(s[1] - goal[1])
+        })
+        .collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let pick = |e: &super::train::ConditionEval, samples: bool| {
+        let m = if samples { &e.samples } else { &e.mean };
+        m.iter().find(|(k, _)| k == "distance_to_goal").map_or(f64::NAN, |p| p.1)
+    };
+    let learned_mean = mean(&evals.iter().map(|e| pick(e, false)).collect::<Vec<_>>());
+    let learned_samples = mean(&evals.iter().map(|e| pick(e, true)).collect::<Vec<_>>());
+    let demo_mean = mean(&demo_dist);
+    let secs = started.elapsed().as_secs_f64();
+    println!("gcl demo: Nav2D-v0, {} conditions, {} demos, {} GCL iterations", evals.len(), demos.len(), t.gcl.iteration_count());
+    println!("  distance to goal at the last step (mean over conditions):");
+    println!("    demos                          {demo_mean:.4}");
+    println!("    learned controllers, means     {learned_mean:.4}");
+    println!("    learned controllers, samples   {learned_samples:.4}");
+    println!("  plots: {0}/run/cost_map.png, {0}/run/progress.png; {secs:.1} s", a.run_dir.display());
+    if a.json {
+        println!(
+            "{}",
+            json!({"env_id": "Nav2D-v0", "conditions": evals.len(), "demos": demos.len(),
+                   "iterations": t.gcl.iteration_count(), "distance_to_goal": {"demos": demo_mean,
+                   "learned_means": learned_mean, "learned_samples": learned_samples}, "seconds": secs,
+                   "run_dir": a.run_dir.join("run")})
+        );
+    }
+    Ok(())
+}
+
+/// The goal of the Nav2D task from the demos' metadata.
+fn demo_goal(d: &Demos) -> [f64; 2] {
+    let g = d.task.get("cost").and_then(|c| c.get("goal")).and_then(|g| g.as_array());
+    match g.map(|g| g.iter().filter_map(|v| v.as_f64()).collect::<Vec<_>>()) {
+        Some(v) if v.len() == 2 => [v[0], v[1]],
+        _ => [1.0, 0.0],
+    }
+}

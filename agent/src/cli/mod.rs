@@ -1,0 +1,5 @@
+//! The guided-cost-learning commands of the `gcl` binary.
+
+pub(crate) mod consistency;
+pub(crate) mod demo;
+pub(crate) mod train;

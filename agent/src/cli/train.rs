@@ -1,0 +1,454 @@
+//! `gcl train`, `gcl eval` and `gcl demo`: guided cost learning from the command line.
+//!
+//! A run folder holds `config.toml` (the resolved settings: every default filled in, the demos
+//! path absolute, the cost's sizes), `metrics.jsonl` (one line per iteration),
+//! `checkpoint.safetensors` (written atomically after each iteration), `progress.png` (IOC
+//! loss, true cost and task metric per iteration) and, for 2D tasks, `cost_map.png` (the
+//! learned cost over positions with the demos and the latest samples drawn on it).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{Value as Json, json};
+
+use gcl::cost::{BoxedCost, Cost, task_description};
+use gcl::demos::Demos;
+use gcl::optimize::{self, TaskInfo};
+use gcl::plot_png::{self, Overlay};
+use gcl::sample::SampleSet;
+use gcl::sampler::{Sampler, SamplerOptions};
+use gcl::train::config::TrainConfig;
+use gcl::train::{DemoData, Gcl, GclConfig, GclSummary, checkpoint, mean_cost};
+
+/// Settings that may differ between a run and its resume: the address (a restarted server gets
+/// a new port) and the number of iterations (to extend a run).
+const RESUMABLE_CHANGES: [&str; 2] = ["env", "iterations"];
+
+/// A connected run: env, task, demos, config.
+pub(crate) struct Session {
+    pub(crate) sampler: Sampler,
+    pub(crate) task: TaskInfo,
+    pub(crate) config: GclConfig,
+    pub(crate) resolved: TrainConfig,
+    pub(crate) demos: DemoData,
+    pub(crate) true_cost: Option<BoxedCost>,
+}
+
+impl Session {
+    /// Connects to the env, reads the demos, resolves every setting.
+    pub(crate) fn open(train: &TrainConfig) -> Result<Session> {
+        let raw = Demos::load(&train.demos).with_context(|| format!("reading the demos {}", train.demos.display()))?;
+        let env_id = (!train.env_id.is_empty()).then(|| train.env_id.clone());
+        let opts = SamplerOptions { env_id, parallel: train.parallel, ..Default::default() };
+        let sampler = Sampler::connect(&train.env, &opts)?;
+        let (dx, du) = sampler.dims();
+        let true_cost = gcl::cost::true_cost(sampler.spec(), dx, du).ok();
+        let true_wu = task_description(sampler.spec())
+            .get("cost")
+            .and_then(|c| c.get("action_weight").or_else(|| c.get("w_action")))
+            .and_then(Json::as_f64);
+        let mut config = train.gcl_config(&sampler.spec().id, dx, true_wu)?;
+        if config.run.conditions.is_empty() {
+            let mut c = raw.conditions.clone();
+            c.sort_unstable();
+            config.run.conditions = c;
+        }
+        if config.run.horizon.is_none() {
+            config.run.horizon = Some(raw.horizon);
+        }
+        let task = TaskInfo::new(sampler.spec(), dx, du, &config.run)?;
+        let demos = DemoData::new(&raw, &task, &config)?;
+        let mut resolved = train.clone();
+        resolved.demos = std::path::absolute(&train.demos).unwrap_or_else(|_| train.demos.clone());
+        resolved.conditions = config.run.conditions.clone();
+        resolved.horizon = config.run.horizon;
+        resolved.cost.hidden = Some(config.cost.hidden.clone());
+        resolved.cost.features = Some(config.cost.features);
+        resolved.cost.action_weight = Some(config.cost.action_weight);
+        resolved.cost.init = Some(config.cost.init);
+        resolved.init_var = Some(config.run.init_var.unwrap_or_else(|| optimize::default_init_var(sampler.spec())));
+        config.run.init_var = resolved.init_var;
+        Ok(Session { sampler, task, config, resolved, demos, true_cost })
+    }
+
+    pub(crate) fn true_cost(&self) -> Option<&(dyn Cost + Sync)> {
+        self.true_cost.as_deref().map(|c| c as &(dyn Cost + Sync))
+    }
+}
+
+/// A run folder being written.
+pub(crate) struct RunFolder {
+    dir: PathBuf,
+    config_toml: String,
+    history: Vec<Json>,
+}
+
+impl RunFolder {
+    /// Opens `dir` for `session`; resumes the checkpoint there when its settings match (but for
+    /// [`RESUMABLE_CHANGES`]), refusing it, with the settings that differ, when they do not.
+    pub(crate) fn open(dir: &Path, session: &mut Session) -> Result<(RunFolder, Option<Gcl>)> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let config_toml = toml::to_string(&session.resolved).context("writing the resolved config")?;
+        let ckpt = dir.join("checkpoint.safetensors");
+        let resumed = checkpoint::load_if_present(&ckpt, session.config.run.algorithm, &session.config.cost, session.task.dx)?;
+        let mut history = Vec::new();
+        let gcl = match resumed {
+            Some((gcl, saved)) => {
+                let differ = differing_keys(&saved, &config_toml)?;
+                if !differ.is_empty() {
+                    bail!(
+                        "{} holds a run with other settings ({}); use another run folder, or delete it to start over",
+                        dir.display(),
+                        differ.join(", ")
+                    );
+                }
+                if gcl.algorithm.conditions().len() != session.task.conditions.len() {
+                    bail!("{}: the checkpoint has {} conditions, the config {}", ckpt.display(), gcl.algorithm.conditions().len(), session.task.conditions.len());
+                }
+                // Metrics of checkpointed iterations only: a kill may fall between the metrics
+                // line and the checkpoint.
+                let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
+                for line in text.lines().take(gcl.iteration_count()) {
+                    history.push(serde_json::from_str(line).context("metrics.jsonl")?);
+                }
+                Some(gcl)
+            }
+            None => None,
+        };
+        let r = RunFolder { dir: dir.to_path_buf(), config_toml, history };
+        r.write("config.toml", r.config_toml.as_bytes())?;
+        r.write_metrics()?;
+        Ok((r, gcl))
+    }
+
+    fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
+        let tmp = self.dir.join(format!(".{name}.tmp"));
+        std::fs::write(&tmp, bytes)
+            .and_then(|_| std::fs::rename(&tmp, self.dir.join(name)))
+            .with_context(|| format!("writing {}/{name}", self.dir.display()))
+    }
+
+    fn write_metrics(&self) -> Result<()> {
+        let text: String = self.history.iter().map(|v| format!("{v}\n")).collect();
+        self.write("metrics.jsonl", text.as_bytes())
+    }
+
+    /// After an iteration: the metrics line, the checkpoint, the plots.
+    fn record(&mut self, s: &GclSummary, gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Result<()> {
+        self.history.push(summary_json(s));
+        self.write_metrics()?;
+        checkpoint::save(&self.dir.join("checkpoint.safetensors"), gcl, &self.config_toml)?;
+        let col = |f: &dyn Fn(&Json) -> Option<f64>| -> Vec<f64> {
+            self.history.iter().map(|h| f(h).unwrap_or(f64::NAN)).collect()
+        };
+        let mut series: Vec<(String, Vec<f64>)> = vec![
+            ("IOC loss (last minibatch)".into(), col(&|h| h["ioc"]["last"]["total"].as_f64())),
+            ("true cost of the samples".into(), col(&|h| h["true_cost"].as_f64())),
+            ("learned cost of the samples".into(), col(&|h| h["learned_cost"].as_f64())),
+        ];
+        for (name, _) in &s.metrics {
+            series.push((format!("{name} (last step, mean over samples)"), col(&|h| h["metrics"][name].as_f64())));
+        }
+        let refs: Vec<(&str, &[f64])> = series.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
+        let png = |c: &plot_png::Canvas| c.to_png().context("encoding a PNG");
+        self.write("progress.png", &png(&plot_png::line_charts("gcl train", &refs))?)?;
+        if let Some(map) = cost_map(gcl, task, demos) {
+            self.write("cost_map.png", &png(&map)?)?;
+        }
+        Ok(())
+    }
+}
+
+/// The top-level keys whose values differ between two resolved configs, ignoring
+/// [`RESUMABLE_CHANGES`].
+fn differing_keys(saved: &str, now: &str) -> Result<Vec<String>> {
+    let a: toml::Table = toml::from_str(saved).context("the checkpoint's config")?;
+    let b: toml::Table = toml::from_str(now).context("the resolved config")?;
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    Ok(keys
+        .into_iter()
+        .filter(|k| !RESUMABLE_CHANGES.contains(&k.as_str()) && a.get(*k) != b.get(*k))
+        .cloned()
+        .collect())
+}
+
+fn terms_json(t: &gcl::ioc::objective::LossTerms) -> Json {
+    json!({"total": t.total, "demo_cost": t.demo_cost, "log_partition": t.log_partition, "lcr": t.lcr, "mono": t.mono})
+}
+
+fn metrics_json(m: &[(String, f64)]) -> Json {
+    Json::Object(m.iter().map(|(k, v)| (k.clone(), json!(v))).collect())
+}
+
+fn summary_json(s: &GclSummary) -> Json {
+    json!({
+        "iteration": s.iteration,
+        "ioc": {"first": terms_json(&s.ioc_first), "last": terms_json(&s.ioc_last), "steps_per_second": s.ioc_steps_per_second},
+        "learned_cost": s.learned_cost, "true_cost": s.true_cost, "kl": s.kl, "kl_target": s.kl_target,
+        "step_mult": s.step_mult, "clipped": s.clipped, "metrics": metrics_json(&s.metrics),
+        "seconds": s.seconds,
+    })
+}
+
+fn format_summary(s: &GclSummary) -> String {
+    let metrics: String = s.metrics.iter().map(|(k, v)| format!("  {k} {v:.4}")).collect();
+    format!(
+        "itr {:3}  ioc {:9.3} → {:9.3}  learned {:9.3}  true {}  kl {:7.3}/{:7.3}  step {:5.3}{metrics}  [{:.1} s: sample {:.1}, ioc {:.1}, dyn {:.1}, policy {:.1}]",
+        s.iteration,
+        s.ioc_first.total,
+        s.ioc_last.total,
+        s.learned_cost,
+        s.true_cost.map_or("—".into(), |c| format!("{c:9.3}")),
+        s.kl,
+        s.kl_target,
+        s.step_mult,
+        s.seconds.total,
+        s.seconds.sampling,
+        s.seconds.ioc,
+        s.seconds.dynamics,
+        s.seconds.policy,
+    )
+}
+
+/// The learned state cost (velocity 0) over the positions the demos cover, with the demos and
+/// the latest samples drawn on it: for tasks whose first two state entries are a position
+/// (the point-mass envs).
+pub(crate) fn cost_map(gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Option<plot_png::Canvas> {
+    let id = &task.env_id;
+    if !(id.contains("Nav2D") || id.contains("PointMass")) {
+        return None;
+    }
+    let dx = task.dx;
+    let paths = |s: &SampleSet| -> Vec<Vec<(f64, f64)>> {
+        (0..s.len()).map(|n| s.states(n).chunks(dx).map(|x| (x[0], x[1])).collect()).collect()
+    };
+    let demos = paths(&demos.samples);
+    let latest: Vec<Vec<(f64, f64)>> = gcl.background.iter().filter_map(|b| b.last()).flat_map(paths).collect();
+    let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
+    for &(x, y) in demos.iter().chain(&latest).flatten() {
+        lo = (lo.0.min(x), lo.1.min(y));
+        hi = (hi.0.max(x), hi.1.max(y));
+    }
+    if !(lo.0.is_finite() && hi.0.is_finite()) {
+        return None;
+    }
+    let pad = 0.15 * (hi.0 - lo.0).max(hi.1 - lo.1).max(0.5);
+    let (xr, yr) = ((lo.0 - pad, hi.0 + pad), (lo.1 - pad, hi.1 + pad));
+    let (nx, ny) = (120, 100);
+    let cost = gcl.cost();
+    let mut x = vec![0.0; dx];
+    let mut field = Vec::with_capacity(nx * ny);
+    for j in 0..ny {
+        for i in 0..nx {
+            x[0] = xr.0 + (xr.1 - xr.0) * i as f64 / (nx - 1) as f64;
+            x[1] = yr.0 + (yr.1 - yr.0) * j as f64 / (ny - 1) as f64;
+            field.push(cost.state_cost(&x));
+        }
+    }
+    let overlays = [
+        Overlay { label: "demos", color: [255, 255, 255], width: 2, lines: demos, end_marker: true },
+        Overlay { label: "latest samples", color: [230, 60, 40], width: 1, lines: latest, end_marker: true },
+    ];
+    let title = format!("learned cost (v = 0), iteration {}", gcl.iteration_count());
+    Some(plot_png::heat_map(&title, &field, nx, ny, xr, yr, &overlays))
+}
+
+/// The outcome of [`train`].
+pub(crate) struct Trained {
+    pub(crate) session: Session,
+    pub(crate) gcl: Gcl,
+    pub(crate) history: Vec<GclSummary>,
+    pub(crate) seconds: f64,
+}
+
+/// Runs (or resumes) GCL into `dir`; `iterations` overrides the config's.
+pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool) -> Result<Trained> {
+    let started = Instant::now();
+    let mut session = Session::open(train)?;
+    let (mut folder, resumed) = RunFolder::open(dir, &mut session)?;
+    let mut gcl = match resumed {
+        Some(g) => {
+            eprintln!("gcl train: resuming {} after iteration {}", dir.display(), g.iteration_count());
+            g
+        }
+        None => Gcl::new(&mut session.sampler, &session.task, &session.config, &session.demos)?,
+    };
+    let (t, c) = (&session.task, &session.config);
+    eprintln!(
+        "gcl train: {} ({}), dX = {}, dU = {}, T = {}, {} conditions × {} samples, {} demos, {} iterations × {} IOC steps → {}",
+        t.env_id,
+        train.env,
+        t.dx,
+        t.du,
+        t.horizon,
+        t.conditions.len(),
+        c.run.samples_per_condition,
+        session.demos.trajectories.len(),
+        c.run.iterations,
+        c.ioc.steps,
+        dir.display()
+    );
+    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(c.run.iterations as u64) };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}").expect("valid template"),
+    );
+    bar.set_position(gcl.iteration_count().min(c.run.iterations) as u64);
+    let history = {
+        let Session { sampler, task, config, demos, true_cost, .. } = &mut session;
+        let true_cost = true_cost.as_deref().map(|c| c as &(dyn Cost + Sync));
+        let (task, demos): (&TaskInfo, &DemoData) = (task, demos);
+        let r = gcl.run(sampler, task, config, demos, true_cost, |s, g| {
+            let line = format_summary(s);
+            // A hidden bar (stderr not a terminal) drops println; the log must still show it.
+            if bar.is_hidden() {
+                if !quiet {
+                    eprintln!("{line}");
+                }
+            } else {
+                bar.println(&line);
+            }
+            bar.set_message(format!("ioc loss {:.3}", s.ioc_last.total));
+            bar.inc(1);
+            folder
+                .record(s, g, task, demos)
+                .map_err(|e| gcl::Error::File { path: dir.display().to_string(), reason: format!("{e:#}") })
+        });
+        bar.finish_and_clear();
+        r?
+    };
+    Ok(Trained { session, gcl, history, seconds: started.elapsed().as_secs_f64() })
+}
+
+/// Per-condition results of the final controllers.
+#[derive(serde::Serialize)]
+pub(crate) struct ConditionEval {
+    pub(crate) condition: usize,
+    /// Metrics of the controller's mean (no noise).
+    pub(crate) mean: Vec<(String, f64)>,
+    /// Metrics averaged over noisy samples.
+    pub(crate) samples: Vec<(String, f64)>,
+    pub(crate) true_cost: Option<f64>,
+    pub(crate) learned_cost: f64,
+}
+
+/// Runs each condition's final controller: its mean once and `n` noisy samples.
+pub(crate) fn evaluate(session: &mut Session, gcl: &Gcl, n: usize) -> Result<Vec<ConditionEval>> {
+    let policies = gcl.algorithm.policies();
+    let seed = session.config.run.seed;
+    let means = optimize::sample_conditions(&mut session.sampler, &session.task, &policies, 1, seed, None)?;
+    let noisy = optimize::sample_conditions(&mut session.sampler, &session.task, &policies, n, seed, Some(u64::MAX - 1))?;
+    let learned = gcl.cost();
+    let mut out = Vec::new();
+    for (m, (mt, nt)) in means.iter().zip(&noisy).enumerate() {
+        let sets = gcl::train::sample_sets(std::slice::from_ref(nt), session.config.run.action_model)?;
+        let one = |t: &[gymwire_proto::rollout::Trajectory]| optimize::metric_means(&session.task, &[t.to_vec()]);
+        out.push(ConditionEval {
+            condition: session.task.conditions[m],
+            mean: one(mt),
+            samples: one(nt),
+            true_cost: match session.true_cost() {
+                Some(c) => Some(mean_cost(c, &sets)?),
+                None => None,
+            },
+            learned_cost: mean_cost(&learned, &sets)?,
+        });
+    }
+    Ok(out)
+}
+
+fn print_eval(evals: &[ConditionEval]) {
+    let names: Vec<String> = evals.first().map(|e| e.mean.iter().map(|(k, _)| k.clone()).collect()).unwrap_or_default();
+    let header: String = names.iter().map(|n| format!("  {n:>22} {:>14}", "(samples)")).collect();
+    println!("condition{header}  {:>12}  {:>12}", "true cost", "learned cost");
+    for e in evals {
+        let cols: String = e
+            .mean
+            .iter()
+            .map(|(k, v)| {
+                let s = e.samples.iter().find(|(n, _)| n == k).map_or(f64::NAN, |p| p.1);
+                format!("  {v:>22.4} {s:>14.4}")
+            })
+            .collect();
+        let tc = e.true_cost.map_or("—".to_string(), |c| format!("{c:.3}"));
+        println!("{:>9}{cols}  {tc:>12}  {:>12.3}", e.condition, e.learned_cost);
+    }
+}
+
+fn eval_json(evals: &[ConditionEval]) -> Json {
+    Json::Array(
+        evals
+            .iter()
+            .map(|e| {
+                json!({"condition": e.condition, "mean": metrics_json(&e.mean), "samples": metrics_json(&e.samples),
+                       "true_cost": e.true_cost, "learned_cost": e.learned_cost})
+            })
+            .collect(),
+    )
+}
+
+/// `gcl train`: `--config FILE` into `run_dir`, or `--resume DIR`.
+pub(crate) fn run_train(
+    config: Option<&Path>,
+    resume: Option<&Path>,
+    run_dir: Option<&Path>,
+    iterations: Option<usize>,
+    json_out: bool,
+) -> Result<()> {
+    let (mut train_config, dir) = match (config, resume) {
+        (Some(file), None) => {
+            let c = TrainConfig::load(file)?;
+            let dir = match run_dir {
+                Some(d) => d.to_path_buf(),
+                None => PathBuf::from("runs").join(file.file_stem().unwrap_or_default()),
+            };
+            (c, dir)
+        }
+        (None, Some(dir)) => {
+            let c = TrainConfig::load(&dir.join("config.toml"))
+                .with_context(|| format!("{} is not a run folder (its config.toml cannot be read)", dir.display()))?;
+            if !dir.join("checkpoint.safetensors").exists() {
+                bail!("{} has no checkpoint.safetensors to resume; start it with --config", dir.display());
+            }
+            (c, dir.to_path_buf())
+        }
+        _ => bail!("gcl train needs exactly one of --config FILE (a new or matching run) and --resume RUN_DIR"),
+    };
+    if let Some(n) = iterations {
+        train_config.iterations = n;
+    }
+    let t = train(&train_config, &dir, false)?;
+    let mut session = t.session;
+    let n = session.config.run.samples_per_condition;
+    let evals = evaluate(&mut session, &t.gcl, n)?;
+    print_eval(&evals);
+    println!("{} iterations in {:.1} s; run folder {}", t.gcl.iteration_count(), t.seconds, dir.display());
+    if json_out {
+        let summary = json!({
+            "run_dir": dir, "env_id": session.task.env_id, "iterations": t.gcl.iteration_count(),
+            "history": t.history.iter().map(summary_json).collect::<Vec<_>>(),
+            "final": eval_json(&evals), "seconds": t.seconds,
+        });
+        println!("{summary}");
+    }
+    Ok(())
+}
+
+/// `gcl eval RUN_DIR`: the final metric per condition of a run's controllers.
+pub(crate) fn run_eval(dir: &Path, samples: usize, json_out: bool) -> Result<()> {
+    let c = TrainConfig::load(&dir.join("config.toml"))
+        .with_context(|| format!("{} is not a run folder (its config.toml cannot be read)", dir.display()))?;
+    let mut session = Session::open(&c)?;
+    let ckpt = dir.join("checkpoint.safetensors");
+    let (gcl, _) = checkpoint::load(&ckpt, session.config.run.algorithm, &session.config.cost, session.task.dx)?;
+    if gcl.algorithm.conditions().len() != session.task.conditions.len() {
+        bail!("{}: {} conditions, its config.toml {}", ckpt.display(), gcl.algorithm.conditions().len(), session.task.conditions.len());
+    }
+    let evals = evaluate(&mut session, &gcl, samples.max(1))?;
+    print_eval(&evals);
+    if json_out {
+        println!("{}", json!({"run_dir": dir, "iterations": gcl.iteration_count(), "final": eval_json(&evals)}));
+    }
+    Ok(())
+}

@@ -1,0 +1,168 @@
+//! Sample-based MaxEnt inverse optimal control (paper Algorithm 2): the cost update of guided
+//! cost learning.
+//!
+//! - [`objective`]: the loss with the demos inside the background batch and the lcr and mono
+//!   regularizers, as a burn graph and as an `f64` reference.
+//! - [`weights`]: the log importance weights under the fused density.
+//! - [`adam`]: Adam on the flat θ.
+//!
+//! [`Ioc::update`] takes K minibatch steps from the current θ (warm start across outer
+//! iterations): each step draws `demo_batch` demos and `sample_batch` background samples
+//! without replacement, evaluates the loss and its gradient with burn's reverse-mode autodiff
+//! on the CPU backend, and takes an Adam step.
+
+pub mod adam;
+pub mod objective;
+pub mod weights;
+
+use std::time::Instant;
+
+use burn::tensor::Device;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::cost::neural::NeuralCostParams;
+use crate::error::{Error, Result};
+use adam::{Adam, AdamConfig};
+use objective::{IocTrajectory, LossTerms, Regularization, loss_tensor};
+
+/// Settings of the cost update.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IocConfig {
+    /// Minibatch steps K per outer iteration.
+    pub steps: usize,
+    /// Demos per minibatch (GPS: 5).
+    pub demo_batch: usize,
+    /// Background samples per minibatch, besides the demos (GPS: 5).
+    pub sample_batch: usize,
+    /// Adam.
+    pub adam: AdamConfig,
+    /// The regularizers.
+    pub regularization: Regularization,
+    /// `false`: every `z = 1` (the "no importance weights" ablation).
+    pub importance_weights: bool,
+}
+
+impl Default for IocConfig {
+    fn default() -> Self {
+        IocConfig {
+            steps: 200,
+            demo_batch: 5,
+            sample_batch: 5,
+            adam: AdamConfig::default(),
+            regularization: Regularization::default(),
+            importance_weights: true,
+        }
+    }
+}
+
+impl IocConfig {
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<()> {
+        self.adam.validate()?;
+        if self.demo_batch == 0 {
+            return Err(Error::InvalidArgument("ioc.demo_batch must be ≥ 1".into()));
+        }
+        let r = &self.regularization;
+        if !(r.lcr_weight >= 0.0 && r.mono_weight >= 0.0 && r.lcr_weight.is_finite() && r.mono_weight.is_finite())
+            || !r.mono_margin.is_finite()
+        {
+            return Err(Error::InvalidArgument(format!(
+                "ioc.regularization needs finite weights ≥ 0 and a finite margin, got {r:?}"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What one [`Ioc::update`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct IocReport {
+    /// The loss terms of the first minibatch, before its step.
+    pub first: LossTerms,
+    /// The loss terms of the last minibatch, before its step.
+    pub last: LossTerms,
+    /// Steps taken.
+    pub steps: usize,
+    /// Wall time.
+    pub seconds: f64,
+}
+
+/// The learned cost and its optimizer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Ioc {
+    /// θ.
+    pub params: NeuralCostParams,
+    /// Adam's state.
+    pub adam: Adam,
+}
+
+/// burn's CPU backend with autodiff, the tensors in F64.
+pub fn device() -> Device {
+    Device::flex().autodiff()
+}
+
+impl Ioc {
+    /// A fresh optimizer on `params`.
+    pub fn new(params: NeuralCostParams) -> Self {
+        let adam = Adam::new(params.theta().len());
+        Ioc { params, adam }
+    }
+
+    /// K minibatch steps on `demos` and `samples` (the background set without the demos),
+    /// minibatches drawn from `seed`. `iteration` only labels errors. On an error θ and Adam are
+    /// as before the call.
+    pub fn update(
+        &mut self,
+        config: &IocConfig,
+        demos: &[IocTrajectory],
+        samples: &[IocTrajectory],
+        horizon: usize,
+        seed: u64,
+        iteration: usize,
+    ) -> Result<IocReport> {
+        config.validate()?;
+        let start = Instant::now();
+        let device = device();
+        let mut next = self.clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (nd, ns) = (demos.len().min(config.demo_batch), samples.len().min(config.sample_batch));
+        let (mut first, mut last) = (None, None);
+        for step in 0..config.steps {
+            let d: Vec<&IocTrajectory> =
+                rand::seq::index::sample(&mut rng, demos.len(), nd).into_iter().map(|i| &demos[i]).collect();
+            let s: Vec<&IocTrajectory> =
+                rand::seq::index::sample(&mut rng, samples.len(), ns).into_iter().map(|i| &samples[i]).collect();
+            let tensors = next.params.to_tensors(&device);
+            let (loss, terms) = loss_tensor(
+                &tensors,
+                next.params.dx(),
+                &d,
+                &s,
+                horizon,
+                &config.regularization,
+                &device,
+            )?;
+            let at = || format!("GCL iteration {iteration}, IOC step {step}");
+            terms.check_finite(at)?;
+            let grad = next.params.gradient(&tensors, &loss.backward())?;
+            if let Some(i) = grad.iter().position(|g| !g.is_finite()) {
+                return Err(Error::NonFinite { what: "IOC loss gradient".into(), at: format!("{}, θ[{i}]", at()), value: grad[i] });
+            }
+            first.get_or_insert(terms);
+            last = Some(terms);
+            next.adam.step(&config.adam, next.params.theta_mut(), &grad);
+        }
+        crate::error::check_finite("θ after the IOC update", next.params.theta())?;
+        *self = next;
+        let nan = LossTerms { demo_cost: f64::NAN, log_partition: f64::NAN, lcr: f64::NAN, mono: f64::NAN, total: f64::NAN };
+        Ok(IocReport {
+            first: first.unwrap_or(nan),
+            last: last.unwrap_or(nan),
+            steps: config.steps,
+            seconds: start.elapsed().as_secs_f64(),
+        })
+    }
+}

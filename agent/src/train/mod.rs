@@ -1,0 +1,492 @@
+//! Guided cost learning (paper Algorithm 1): the policy step of [`crate::algorithm`] under a
+//! neural cost that [`crate::ioc`] learns from demonstrations as it goes.
+//!
+//! Per iteration, for every condition m:
+//! 1. run m's current controller `N_s` times (it joins m's controller history);
+//! 2. add the samples to the background set;
+//! 3. update the cost: K IOC steps from the current θ, the importance weights computed under
+//!    the fusion of m's history and the demo density;
+//! 4. fit the dynamics, adapt the step size judged with the cost *before* step 3, and run the
+//!    KL-constrained policy step under the new cost.
+//!
+//! Sampling goes through the same [`Sampler`] as `gcl optimize`, so any env address works.
+//! Either a whole iteration happens or none does: on an error the state is as before.
+//!
+//! - [`config`]: the `gcl train` TOML file.
+//! - [`checkpoint`]: the loop's state on disk, for `gcl train --resume`.
+
+pub mod checkpoint;
+pub mod config;
+
+use std::time::Instant;
+
+use gymwire_proto::rollout::Trajectory;
+use serde::{Deserialize, Serialize};
+
+use crate::algorithm::{AlgorithmConfig, ConditionReport, TrajOptAlgorithm};
+use crate::cost::neural::{NeuralCostConfig, NeuralCostParams};
+use crate::cost::{BoxedCost, Cost};
+use crate::demos::Demos;
+use crate::error::{Error, Result};
+use crate::ioc::objective::{IocTrajectory, LossTerms};
+use crate::ioc::weights::log_fused_density;
+use crate::ioc::{Ioc, IocConfig};
+use crate::optimize::{self, ActionModel, Init, OptimizeConfig, TaskInfo, derive_seed};
+use crate::policy::LinearGaussianPolicy;
+use crate::sample::SampleSet;
+use crate::sampler::Sampler;
+
+/// Where the first controllers come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyInit {
+    /// Zero mean, `init_var·I` noise (random exploration).
+    Zero,
+    /// GPS `init_lqr` around the start state.
+    Lqr,
+    /// Fitted to the condition's demos (all demos where it has fewer than two), with `init_var`
+    /// added to the fitted noise so that the first samples explore.
+    Demos,
+}
+
+/// The demo density `q_demo` in the importance weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DemoDensity {
+    /// A linear-Gaussian controller fitted to the demos by per-step regression: per condition
+    /// where it has ≥ 2 demos, else one fitted to all demos.
+    Fitted,
+    /// The controllers that generated the demos (stored in the demos file): the paper's "true
+    /// demo weights", known only for synthetic demos.
+    True,
+}
+
+/// Everything a GCL run is set by.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GclConfig {
+    /// Conditions, iterations, samples per condition, horizon, seed, action model, initial
+    /// variance and the policy step's settings (its `init` is replaced by [`Self::init`]).
+    pub run: OptimizeConfig,
+    /// Initial controllers.
+    pub init: PolicyInit,
+    /// The neural cost's shape.
+    pub cost: NeuralCostConfig,
+    /// The cost update.
+    pub ioc: IocConfig,
+    /// The demo density of the importance weights.
+    pub demo_density: DemoDensity,
+    /// Regularization of the state covariance in the demo-density fit.
+    pub demo_fit_regularization: f64,
+    /// Variance added to the fitted demo density's Σ_t.
+    pub demo_fit_min_var: f64,
+}
+
+impl Default for GclConfig {
+    fn default() -> Self {
+        GclConfig {
+            run: OptimizeConfig { iterations: 15, ..OptimizeConfig::default() },
+            init: PolicyInit::Zero,
+            cost: NeuralCostConfig::default(),
+            ioc: IocConfig::default(),
+            demo_density: DemoDensity::Fitted,
+            demo_fit_regularization: 1e-6,
+            demo_fit_min_var: 1e-4,
+        }
+    }
+}
+
+/// The demonstrations as the loop uses them, prepared once.
+#[derive(Clone, Debug)]
+pub struct DemoData {
+    /// Per demo: states `[T, dX]`, action cost; `log_q` is filled per iteration.
+    pub trajectories: Vec<IocTrajectory>,
+    /// Per demo: commanded actions `[T, dU]` (what the densities are evaluated on).
+    commanded: Vec<Vec<f64>>,
+    /// Per demo: the run condition it belongs to, if that condition is trained.
+    run_condition: Vec<Option<usize>>,
+    /// Per demo: its density in `densities`.
+    density_of_demo: Vec<usize>,
+    /// Per run condition: its demo density in `densities`.
+    density_of_condition: Vec<usize>,
+    /// The demo densities.
+    pub densities: Vec<LinearGaussianPolicy>,
+    /// All demos as one sample set (plots, evaluation).
+    pub samples: SampleSet,
+}
+
+impl DemoData {
+    /// Matches `demos` to the run's conditions and builds the demo densities.
+    pub fn new(demos: &Demos, task: &TaskInfo, config: &GclConfig) -> Result<DemoData> {
+        demos.validate()?;
+        demos.check_task(&task.env_id, task.dx, task.du)?;
+        if demos.is_empty() {
+            return Err(Error::TooFewSamples { what: "demonstrations".into(), got: 0, need: 1 });
+        }
+        if demos.horizon != task.horizon {
+            return Err(Error::InvalidArgument(format!(
+                "the demos have T = {}, this run T = {} (set the run's horizon to the demos')",
+                demos.horizon, task.horizon
+            )));
+        }
+        let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
+        let wu = config.cost.action_weight;
+        let acts = |i: usize| match config.run.action_model {
+            ActionModel::Applied => &demos.actions[i * t * du..(i + 1) * t * du],
+            ActionModel::Commanded => &demos.commanded[i * t * du..(i + 1) * t * du],
+        };
+        let trajectories = (0..demos.len())
+            .map(|i| IocTrajectory {
+                states: demos.states[i * (t + 1) * dx..i * (t + 1) * dx + t * dx].to_vec(),
+                action_cost: wu * acts(i).iter().map(|v| v * v).sum::<f64>(),
+                log_q: 0.0,
+            })
+            .collect();
+        let commanded = (0..demos.len()).map(|i| demos.commanded[i * t * du..(i + 1) * t * du].to_vec()).collect();
+        let env_condition: Vec<usize> = demos.condition.iter().map(|&c| demos.conditions[c]).collect();
+        let run_condition = env_condition.iter().map(|e| task.conditions.iter().position(|c| c == e)).collect();
+
+        let all: Vec<usize> = (0..demos.len()).collect();
+        let fit = |idx: &[usize]| -> Result<LinearGaussianPolicy> {
+            let s: Vec<&[f64]> = idx.iter().map(|&i| &demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx]).collect();
+            let a: Vec<&[f64]> = idx.iter().map(|&i| &demos.commanded[i * t * du..(i + 1) * t * du]).collect();
+            LinearGaussianPolicy::fit(&s, &a, t, dx, du, config.demo_fit_regularization, config.demo_fit_min_var)
+        };
+        // One density per demos-file condition (index c into `demos.conditions`), plus, for
+        // fitted densities, a pooled one where a condition has a single demo.
+        let mut densities = Vec::new();
+        let mut of_file_condition = Vec::with_capacity(demos.conditions.len());
+        match config.demo_density {
+            DemoDensity::True => {
+                densities.extend(demos.controllers.iter().cloned());
+                of_file_condition.extend(0..demos.conditions.len());
+            }
+            DemoDensity::Fitted => {
+                let pooled = if all.len() >= 2 { Some(fit(&all)?) } else { None };
+                for c in 0..demos.conditions.len() {
+                    let idx: Vec<usize> = all.iter().copied().filter(|&i| demos.condition[i] == c).collect();
+                    let p = if idx.len() >= 2 {
+                        fit(&idx)?
+                    } else {
+                        pooled.clone().ok_or_else(|| Error::TooFewSamples {
+                            what: "a fitted demo density (demos in all)".into(),
+                            got: all.len(),
+                            need: 2,
+                        })?
+                    };
+                    of_file_condition.push(densities.len());
+                    densities.push(p);
+                }
+            }
+        }
+        let density_of_demo = demos.condition.iter().map(|&c| of_file_condition[c]).collect();
+        let density_of_condition = task
+            .conditions
+            .iter()
+            .map(|e| {
+                demos.conditions.iter().position(|c| c == e).map(|c| of_file_condition[c]).ok_or_else(|| {
+                    Error::InvalidArgument(format!(
+                        "run condition {e} has no demos; the demos cover conditions {:?}",
+                        demos.conditions
+                    ))
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let samples = SampleSet::with_commanded(
+            demos.len(),
+            t,
+            dx,
+            du,
+            demos.states.clone(),
+            demos.actions.clone(),
+            demos.commanded.clone(),
+        )?;
+        Ok(DemoData {
+            trajectories,
+            commanded,
+            run_condition,
+            density_of_demo,
+            density_of_condition,
+            densities,
+            samples,
+        })
+    }
+}
+
+/// The loop's state.
+#[derive(Clone, Debug)]
+pub struct Gcl {
+    /// The policy step's state (controllers, η, step_mult, dynamics priors).
+    pub algorithm: TrajOptAlgorithm,
+    /// θ and Adam.
+    pub ioc: Ioc,
+    /// Per run condition, every controller run so far, oldest first.
+    pub history: Vec<Vec<LinearGaussianPolicy>>,
+    /// Per run condition, the samples of each iteration (from `history[m][i]`).
+    pub background: Vec<Vec<SampleSet>>,
+}
+
+/// Seconds spent in each part of one iteration.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Timings {
+    /// Rollouts.
+    pub sampling: f64,
+    /// Importance weights and IOC steps.
+    pub ioc: f64,
+    /// Dynamics fits (wall time, apportioned: see [`Gcl::iteration`]).
+    pub dynamics: f64,
+    /// Cost quadratization, step-size rule and policy steps (wall time, apportioned).
+    pub policy: f64,
+    /// The whole iteration, wall clock.
+    pub total: f64,
+}
+
+/// One iteration's summary.
+#[derive(Clone, Debug, Serialize)]
+pub struct GclSummary {
+    /// 0-based iteration.
+    pub iteration: usize,
+    /// IOC loss terms of the first and the last minibatch of this update.
+    pub ioc_first: LossTerms,
+    /// See `ioc_first`.
+    pub ioc_last: LossTerms,
+    /// IOC steps per second.
+    pub ioc_steps_per_second: f64,
+    /// Mean learned cost of this iteration's samples (under the updated cost).
+    pub learned_cost: f64,
+    /// Mean true cost of this iteration's samples, where the task's cost is known.
+    pub true_cost: Option<f64>,
+    /// Mean over conditions of `KL(p_new ‖ p_old)`.
+    pub kl: f64,
+    /// Mean over conditions of the KL target.
+    pub kl_target: f64,
+    /// Mean over conditions of `step_mult`.
+    pub step_mult: f64,
+    /// Task metrics of this iteration's samples (means at the last step).
+    pub metrics: Vec<(String, f64)>,
+    /// Fraction of action entries the env clipped.
+    pub clipped: f64,
+    /// Where the time went.
+    pub seconds: Timings,
+    /// Per condition.
+    #[serde(skip)]
+    pub conditions: Vec<ConditionReport>,
+}
+
+impl Gcl {
+    /// A fresh loop: θ initialized (seeded by the run seed), the first controllers as
+    /// `config.init` says.
+    pub fn new(sampler: &mut Sampler, task: &TaskInfo, config: &GclConfig, demos: &DemoData) -> Result<Gcl> {
+        config.ioc.validate()?;
+        let params = NeuralCostParams::init(&config.cost, task.dx, derive_seed(config.run.seed, &[4]))?;
+        let policies = match config.init {
+            PolicyInit::Zero | PolicyInit::Lqr => {
+                let init = if config.init == PolicyInit::Zero { Init::Zero } else { Init::Lqr };
+                optimize::initial_policies(sampler, task, &OptimizeConfig { init, ..config.run.clone() })?
+            }
+            PolicyInit::Demos => {
+                let var = config.run.init_var.unwrap_or_else(|| optimize::default_init_var(sampler.spec()));
+                (0..task.conditions.len())
+                    .map(|m| widen(&demos.densities[demos.density_of_condition[m]], var))
+                    .collect::<Result<Vec<_>>>()?
+            }
+        };
+        let n = policies.len();
+        Ok(Gcl {
+            algorithm: TrajOptAlgorithm::new(config.run.algorithm, policies)?,
+            ioc: Ioc::new(params),
+            history: vec![Vec::new(); n],
+            background: vec![Vec::new(); n],
+        })
+    }
+
+    /// Iterations done.
+    pub fn iteration_count(&self) -> usize {
+        self.algorithm.iteration_count()
+    }
+
+    /// The learned cost as it is now.
+    pub fn cost(&self) -> crate::cost::neural::NeuralCost {
+        self.ioc.params.cost()
+    }
+
+    /// The IOC batch data: demos and every background sample, with their log fused densities
+    /// (zero without importance weights).
+    pub fn ioc_data(&self, config: &GclConfig, demos: &DemoData) -> Result<(Vec<IocTrajectory>, Vec<IocTrajectory>)> {
+        let weighted = config.ioc.importance_weights;
+        let densities_of = |m: Option<usize>, demo_density: usize| -> Vec<&LinearGaussianPolicy> {
+            let mut d: Vec<&LinearGaussianPolicy> = m.map(|m| self.history[m].iter().collect()).unwrap_or_default();
+            d.push(&demos.densities[demo_density]);
+            d
+        };
+        let mut demo_trajs = demos.trajectories.clone();
+        if weighted {
+            for (i, tr) in demo_trajs.iter_mut().enumerate() {
+                let d = densities_of(demos.run_condition[i], demos.density_of_demo[i]);
+                tr.log_q = log_fused_density(&d, &tr.states, &demos.commanded[i])?;
+            }
+        }
+        let wu = config.cost.action_weight;
+        let mut samples = Vec::new();
+        for (m, sets) in self.background.iter().enumerate() {
+            let d = densities_of(Some(m), demos.density_of_condition[m]);
+            for s in sets {
+                let (t, dx) = (s.horizon(), s.dx());
+                for n in 0..s.len() {
+                    let states = s.states(n)[..t * dx].to_vec();
+                    let log_q = if weighted { log_fused_density(&d, &states, s.commanded(n))? } else { 0.0 };
+                    let action_cost = wu * s.actions(n).iter().map(|v| v * v).sum::<f64>();
+                    samples.push(IocTrajectory { states, action_cost, log_q });
+                }
+            }
+        }
+        Ok((demo_trajs, samples))
+    }
+
+    /// One iteration of Algorithm 1 (see the module docs).
+    pub fn iteration(
+        &mut self,
+        sampler: &mut Sampler,
+        task: &TaskInfo,
+        config: &GclConfig,
+        demos: &DemoData,
+        true_cost: Option<&(dyn Cost + Sync)>,
+    ) -> Result<GclSummary> {
+        let started = Instant::now();
+        let itr = self.iteration_count();
+        let run = &config.run;
+        if run.samples_per_condition < 2 {
+            return Err(Error::TooFewSamples {
+                what: "samples per condition".into(),
+                got: run.samples_per_condition,
+                need: 2,
+            });
+        }
+        let mut next = self.clone();
+        let policies: Vec<LinearGaussianPolicy> = next.algorithm.policies().into_iter().cloned().collect();
+        let refs: Vec<&LinearGaussianPolicy> = policies.iter().collect();
+        let trajs = optimize::sample_conditions(sampler, task, &refs, run.samples_per_condition, run.seed, Some(itr as u64))?;
+        let sampling = started.elapsed().as_secs_f64();
+        let sets = sample_sets(&trajs, run.action_model)?;
+        for (m, (p, s)) in policies.into_iter().zip(&sets).enumerate() {
+            next.history[m].push(p);
+            next.background[m].push(s.clone());
+        }
+
+        let ioc_started = Instant::now();
+        let previous = next.ioc.params.cost();
+        let (demo_trajs, sample_trajs) = next.ioc_data(config, demos)?;
+        let report = next.ioc.update(
+            &config.ioc,
+            &demo_trajs,
+            &sample_trajs,
+            task.horizon,
+            derive_seed(run.seed, &[3, itr as u64]),
+            itr,
+        )?;
+        let ioc_seconds = ioc_started.elapsed().as_secs_f64();
+        let cost = next.ioc.params.cost();
+        let policy_started = Instant::now();
+        let reports = next.algorithm.iteration(&sets, &cost, Some(&previous))?;
+        let policy_wall = policy_started.elapsed().as_secs_f64();
+        // Conditions run on parallel threads, so their own clocks overlap; the wall time of the
+        // step is split between dynamics and policy in the ratio of their summed clocks.
+        let (dyn_sum, pol_sum): (f64, f64) =
+            reports.iter().fold((0.0, 0.0), |(d, p), r| (d + r.dynamics_seconds, p + r.policy_seconds));
+        let dyn_share = if dyn_sum + pol_sum > 0.0 { dyn_sum / (dyn_sum + pol_sum) } else { 0.5 };
+
+        let true_cost = match true_cost {
+            Some(c) => Some(mean_cost(c, &sets)?),
+            None => None,
+        };
+        let mean = |f: &dyn Fn(&ConditionReport) -> f64| reports.iter().map(f).sum::<f64>() / reports.len() as f64;
+        let summary = GclSummary {
+            iteration: itr,
+            ioc_first: report.first,
+            ioc_last: report.last,
+            ioc_steps_per_second: if report.seconds > 0.0 { report.steps as f64 / report.seconds } else { 0.0 },
+            learned_cost: mean(&|r| r.sample_cost),
+            true_cost,
+            kl: mean(&|r| r.kl),
+            kl_target: mean(&|r| r.kl_target),
+            step_mult: mean(&|r| r.step_mult),
+            metrics: optimize::metric_means(task, &trajs),
+            clipped: optimize::clipped_fraction(&trajs),
+            seconds: Timings {
+                sampling,
+                ioc: ioc_seconds,
+                dynamics: policy_wall * dyn_share,
+                policy: policy_wall * (1.0 - dyn_share),
+                total: started.elapsed().as_secs_f64(),
+            },
+            conditions: reports,
+        };
+        *self = next;
+        Ok(summary)
+    }
+
+    /// Runs iterations until `config.run.iterations`, calling `on_iteration` after each (the
+    /// checkpoint goes there).
+    pub fn run(
+        &mut self,
+        sampler: &mut Sampler,
+        task: &TaskInfo,
+        config: &GclConfig,
+        demos: &DemoData,
+        true_cost: Option<&(dyn Cost + Sync)>,
+        mut on_iteration: impl FnMut(&GclSummary, &Gcl) -> Result<()>,
+    ) -> Result<Vec<GclSummary>> {
+        let mut out = Vec::new();
+        while self.iteration_count() < config.run.iterations {
+            let s = self.iteration(sampler, task, config, demos, true_cost)?;
+            on_iteration(&s, self)?;
+            out.push(s);
+        }
+        Ok(out)
+    }
+}
+
+/// `p` with `var·I` added to every Σ_t.
+fn widen(p: &LinearGaussianPolicy, var: f64) -> Result<LinearGaussianPolicy> {
+    let t = p.horizon();
+    let covar = (0..t).map(|i| p.covar(i) + nalgebra::DMatrix::identity(p.du(), p.du()) * var).collect();
+    LinearGaussianPolicy::new((0..t).map(|i| p.gain(i).clone()).collect(), (0..t).map(|i| p.bias(i).clone()).collect(), covar)
+}
+
+/// Rollouts grouped by condition as sample sets of the actions `model` says.
+pub fn sample_sets(trajs: &[Vec<Trajectory>], model: ActionModel) -> Result<Vec<SampleSet>> {
+    trajs
+        .iter()
+        .map(|t| {
+            let s = SampleSet::from_trajectories(t)?;
+            Ok(match model {
+                ActionModel::Applied => s,
+                ActionModel::Commanded => s.commanded_as_applied(),
+            })
+        })
+        .collect()
+}
+
+/// Mean over all trajectories of `cost`'s total.
+pub fn mean_cost(cost: &(dyn Cost + Sync), sets: &[SampleSet]) -> Result<f64> {
+    let (mut total, mut n) = (0.0, 0usize);
+    for s in sets {
+        for d in cost.eval_samples(s)? {
+            total += d.total();
+            n += 1;
+        }
+    }
+    Ok(if n == 0 { f64::NAN } else { total / n as f64 })
+}
+
+/// The task's true cost where its metadata describes one.
+pub fn known_true_cost(sampler: &Sampler, dx: usize, du: usize) -> Option<BoxedCost> {
+    crate::cost::true_cost(sampler.spec(), dx, du).ok()
+}
+
+/// The policy step's settings with GCL's reference step size: `kl_step` 1.0 as in the paper's
+/// point-mass IOC runs (GPS's default 0.2 is for a fixed cost).
+pub fn default_algorithm() -> AlgorithmConfig {
+    let mut a = AlgorithmConfig::default();
+    a.traj_opt.kl_step = 1.0;
+    a
+}
