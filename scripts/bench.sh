@@ -3,13 +3,11 @@
 # separate process, each beside in-process stepping and a raw TCP ping-pong, in one run.
 # Usage: scripts/bench.sh [ENV_ID] [STEPS]
 #        scripts/bench.sh gcl [REPEATS]   the policy step (gcl) side by side with NumPy, one thread each
+#        scripts/bench.sh gcl-ioc          one IOC step (burn) beside NumPy, and GCL's time per iteration
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ "${1:-}" = gcl ]; then
-  repeats=${2:-20}
-  # One thread on both sides: matrixmultiply runs unthreaded; BLAS/OpenMP pinned here and in the script.
-  export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 BLIS_NUM_THREADS=1
-  py=.venv/bin/python
+numpy_python() {
+  local py=.venv/bin/python
   if ! { [ -x "$py" ] && "$py" -c 'import numpy' 2>/dev/null; }; then
     py=/tmp/gcl-bench-venv/bin/python
     if ! { [ -x "$py" ] && "$py" -c 'import numpy' 2>/dev/null; }; then
@@ -17,6 +15,25 @@ if [ "${1:-}" = gcl ]; then
       "$py" -m pip install --quiet --disable-pip-version-check numpy >&2
     fi
   fi
+  echo "$py"
+}
+if [ "${1:-}" = gcl-ioc ]; then
+  export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 BLIS_NUM_THREADS=1
+  py=$(numpy_python)
+  dir=$(mktemp -d)
+  trap 'rm -rf "$dir"' EXIT
+  cargo run --quiet --release -p gcl --bin gcl --locked -- bench-train --write-inputs "$dir"
+  for size in nav2d peg; do
+    echo "## IOC step, $size network: NumPy on the same inputs"
+    "$py" scripts/bench_ioc_numpy.py "$dir/$size"
+  done
+  exit
+fi
+if [ "${1:-}" = gcl ]; then
+  repeats=${2:-20}
+  # One thread on both sides: matrixmultiply runs unthreaded; BLAS/OpenMP pinned here and in the script.
+  export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 BLIS_NUM_THREADS=1
+  py=$(numpy_python)
   dir=$(mktemp -d)
   trap 'rm -rf "$dir"' EXIT
   cargo run --quiet -p gcl --bin gcl --locked -- bench --repeats "$repeats" --write-inputs "$dir" >&2

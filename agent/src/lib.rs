@@ -30,6 +30,7 @@
 
 pub mod algorithm;
 pub mod bench;
+pub mod bench_ioc;
 pub mod checkpoint;
 pub mod consistency;
 pub mod cost;

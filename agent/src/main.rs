@@ -100,7 +100,7 @@ enum Command {
         #[arg(long, default_value_t = 15)]
         iterations: usize,
         /// IOC steps per GCL iteration.
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 500)]
         ioc_steps: usize,
         /// Starts used (the first N of Nav2D's 32).
         #[arg(long, default_value_t = 32)]
@@ -130,6 +130,26 @@ enum Command {
         /// Write the table into this Markdown file (between consistency markers).
         #[arg(long)]
         markdown: Option<PathBuf>,
+        /// The cost network's initialization: the paper's identity (c = ‖x‖² at the start, near
+        /// this task's true cost) or random (far from it).
+        #[arg(long, value_enum, default_value_t = CostInitArg::Identity)]
+        cost_init: CostInitArg,
+        /// Print a machine-readable summary (JSON) as the last line.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Where GCL's time goes: one IOC step for two network sizes, and the seconds per GCL
+    /// iteration split into sampling, IOC, dynamics and policy step on PointMass and Nav2D.
+    BenchTrain {
+        /// Timed IOC steps per size.
+        #[arg(long, default_value_t = 200)]
+        repeats: usize,
+        /// GCL iterations per task (15: the Appendix B run).
+        #[arg(long, default_value_t = 15)]
+        iterations: usize,
+        /// Write the IOC-step inputs and results for `scripts/bench_ioc_numpy.py` here.
+        #[arg(long)]
+        write_inputs: Option<PathBuf>,
         /// Print a machine-readable summary (JSON) as the last line.
         #[arg(long)]
         json: bool,
@@ -157,6 +177,12 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum CostInitArg {
+    Identity,
+    Random,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -291,7 +317,7 @@ fn main() -> ExitCode {
                 json,
             })
         }
-        Command::Consistency { seeds, iterations, ioc_steps, demos_per_condition, variants, markdown, json } => {
+        Command::Consistency { seeds, iterations, ioc_steps, demos_per_condition, variants, markdown, cost_init, json } => {
             cli::consistency::run_consistency(&cli::consistency::ConsistencyArgs {
                 seeds,
                 iterations,
@@ -299,8 +325,15 @@ fn main() -> ExitCode {
                 demos_per_condition,
                 variants: &variants,
                 markdown: markdown.as_deref(),
+                cost_init: match cost_init {
+                    CostInitArg::Identity => gcl::cost::neural::CostInit::Identity,
+                    CostInitArg::Random => gcl::cost::neural::CostInit::Random,
+                },
                 json,
             })
+        }
+        Command::BenchTrain { repeats, iterations, write_inputs, json } => {
+            cli::bench::run_bench(repeats, iterations, write_inputs.as_deref(), json)
         }
         Command::Bench { repeats, seed, em_iterations, write_inputs, inputs, json } => {
             let opts = gcl::bench::BenchOptions { inputs, write_inputs, repeats, seed, json, em_iterations };

@@ -215,3 +215,20 @@ fn the_consistency_command_writes_its_table() {
     let e = gcl_bin().args(["consistency", "--variants", "nope"]).output().unwrap();
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("unknown variant"));
 }
+
+#[test]
+fn controllers_initialized_from_the_demos_start_where_the_demos_are() {
+    let dir = tmp("init");
+    let demos = point_mass_demos(&dir);
+    let base = std::fs::read_to_string(write_config(&dir, &demos, 1)).unwrap();
+    let first_true_cost = |extra: &str, name: &str| -> f64 {
+        let cfg = dir.join(format!("{name}.toml"));
+        std::fs::write(&cfg, extra.to_string() + &base).unwrap();
+        let out = ok(&gcl_bin().arg("train").arg("--config").arg(&cfg).arg("--run-dir").arg(dir.join(name)).arg("--json").output().unwrap());
+        last_json(&out)["history"][0]["true_cost"].as_f64().unwrap()
+    };
+    let zero = first_true_cost("init = \"zero\"\n", "zero");
+    let fitted = first_true_cost("init = \"demos\"\ndemo_density = \"true\"\ninit_var = 0.01\n", "demos");
+    // The demos reach the origin; zero-mean controllers leave the mass at its corner.
+    assert!(fitted < 0.5 * zero, "first-iteration true cost: from demos {fitted}, zero {zero}");
+}

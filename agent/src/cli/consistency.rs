@@ -1,6 +1,7 @@
 //! `gcl consistency`: the paper's Appendix B evaluation (see `gcl::consistency`), every variant
 //! over several seeds, as a table (and, with `--markdown FILE`, written into FILE between the
-//! markers `<!-- consistency:begin -->` and `<!-- consistency:end -->`).
+//! markers `<!-- consistency:begin -->` and `<!-- consistency:end -->`, or
+//! `consistency-random-init:…` with `--cost-init random`).
 //!
 //! Variants, as in the paper's Figure 4:
 //! - `true`: importance weights with the true demo density (the controllers that made them);
@@ -15,7 +16,7 @@ use anyhow::{Context, Result, bail};
 use serde_json::json;
 
 use gcl::consistency::{self, Consistency};
-use gcl::cost::neural::NeuralCostConfig;
+use gcl::cost::neural::{CostInit, NeuralCostConfig};
 use gcl::demos::Demos;
 use gcl::ioc::IocConfig;
 use gcl::optimize::{self, OptimizeConfig, TaskInfo};
@@ -37,16 +38,19 @@ pub(crate) struct ConsistencyArgs<'a> {
     pub(crate) demos_per_condition: usize,
     pub(crate) variants: &'a [String],
     pub(crate) markdown: Option<&'a Path>,
+    pub(crate) cost_init: CostInit,
     pub(crate) json: bool,
 }
 
-/// One run's result: per condition, and its wall time.
-struct RunResult {
-    per_condition: Vec<Consistency>,
-    seconds: f64,
+/// One run's result: per condition, the iterations, and its wall time.
+pub(crate) struct RunResult {
+    pub(crate) per_condition: Vec<Consistency>,
+    pub(crate) history: Vec<gcl::train::GclSummary>,
+    pub(crate) seconds: f64,
 }
 
-fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &ConsistencyArgs<'_>) -> Result<RunResult> {
+/// One GCL run of `variant` from seed `seed`.
+pub(crate) fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &ConsistencyArgs<'_>) -> Result<RunResult> {
     let started = Instant::now();
     let (dx, du) = sampler.dims();
     let starts = gymwire_envs::point_mass::CONDITIONS;
@@ -69,14 +73,17 @@ fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &ConsistencyArgs<
     let config = GclConfig {
         run,
         init: PolicyInit::Zero,
-        cost: NeuralCostConfig::for_task("PointMass-v0", dx, consistency::ACTION_WEIGHT),
+        cost: NeuralCostConfig {
+            init: a.cost_init,
+            ..NeuralCostConfig::for_task("PointMass-v0", dx, consistency::ACTION_WEIGHT)
+        },
         ioc: IocConfig { steps: a.ioc_steps, importance_weights: variant != "no_iw", ..IocConfig::default() },
         demo_density: if variant == "true" { DemoDensity::True } else { DemoDensity::Fitted },
         ..GclConfig::default()
     };
     let data = DemoData::new(&demos, &task, &config)?;
     let mut gcl = Gcl::new(sampler, &task, &config, &data)?;
-    gcl.run(sampler, &task, &config, &data, None, |_, _| Ok(()))?;
+    let history = gcl.run(sampler, &task, &config, &data, None, |_, _| Ok(()))?;
     let per_condition = gcl
         .algorithm
         .policies()
@@ -84,7 +91,7 @@ fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &ConsistencyArgs<
         .zip(starts)
         .map(|(p, s)| consistency::compare(p, s))
         .collect::<gcl::Result<Vec<_>>>()?;
-    Ok(RunResult { per_condition, seconds: started.elapsed().as_secs_f64() })
+    Ok(RunResult { per_condition, history, seconds: started.elapsed().as_secs_f64() })
 }
 
 fn mean_std(v: &[f64]) -> (f64, f64) {
@@ -133,8 +140,12 @@ pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
             "| {name} | {k:.1} ± {ks:.1} | {r:.3} ± {rs:.3} | {g:.3} ± {gs:.3} | {s:.1} | {paper} |\n"
         ));
     }
+    let init = match a.cost_init {
+        CostInit::Identity => "identity",
+        CostInit::Random => "random",
+    };
     let note = format!(
-        "Mean ± standard deviation over {} seeds (seeds 0–{}); each seed: 4 conditions × {} demos, {} GCL iterations × 5 samples, {} IOC steps per iteration; KL and variance ratio averaged over the 4 conditions. Command: `gcl consistency --seeds {} --iterations {} --ioc-steps {}`.\n",
+        "Mean ± standard deviation over {} seeds (seeds 0–{}); each seed: 4 conditions × {} demos, {} GCL iterations × 5 samples, {} IOC steps per iteration, cost initialized `{init}`; KL and variance ratio averaged over the 4 conditions. Command: `gcl consistency --seeds {} --iterations {} --ioc-steps {} --cost-init {init}`.\n",
         a.seeds,
         a.seeds - 1,
         a.demos_per_condition,
@@ -146,7 +157,8 @@ pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
     );
     println!("{table}\n{note}");
     if let Some(path) = a.markdown {
-        write_between_markers(path, &format!("{table}\n{note}"))?;
+        let marker = if a.cost_init == CostInit::Identity { "consistency" } else { "consistency-random-init" };
+        write_between_markers(path, marker, &format!("{table}\n{note}"))?;
         eprintln!("gcl consistency: wrote the table into {}", path.display());
     }
     if a.json {
@@ -163,13 +175,12 @@ pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
 
 /// Replaces the text between the consistency markers of `path` (appending the markers and
 /// the text when the file has none; creating the file when it does not exist). Atomic.
-fn write_between_markers(path: &Path, text: &str) -> Result<()> {
-    const BEGIN: &str = "<!-- consistency:begin -->";
-    const END: &str = "<!-- consistency:end -->";
+fn write_between_markers(path: &Path, marker: &str, text: &str) -> Result<()> {
+    let (begin, end) = (format!("<!-- {marker}:begin -->"), format!("<!-- {marker}:end -->"));
     let old = std::fs::read_to_string(path).unwrap_or_default();
-    let block = format!("{BEGIN}\n{text}{END}");
-    let new = match (old.find(BEGIN), old.find(END)) {
-        (Some(b), Some(e)) if e > b => format!("{}{block}{}", &old[..b], &old[e + END.len()..]),
+    let block = format!("{begin}\n{text}{end}");
+    let new = match (old.find(&begin), old.find(&end)) {
+        (Some(b), Some(e)) if e > b => format!("{}{block}{}", &old[..b], &old[e + end.len()..]),
         _ => format!("{old}{}{block}\n", if old.is_empty() || old.ends_with('\n') { "" } else { "\n" }),
     };
     let tmp = path.with_extension("md.tmp");

@@ -38,28 +38,7 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
     let demos_path = a.run_dir.join("demos.safetensors");
     let conditions: Vec<usize> = (0..a.conditions.clamp(1, 32)).collect();
     if !demos_path.exists() {
-        let mut sampler = Sampler::connect(env, &SamplerOptions::default())?;
-        let (dx, du) = sampler.dims();
-        let mut config = OptimizeConfig {
-            conditions: conditions.clone(),
-            iterations: a.expert_iterations,
-            init: Init::Lqr,
-            ..OptimizeConfig::default()
-        };
-        config.algorithm.traj_opt.kl_step = 1.0;
-        let task = TaskInfo::new(sampler.spec(), dx, du, &config)?;
-        let cost = gcl::cost::true_cost(sampler.spec(), dx, du)?;
-        let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(&mut sampler, &task, &config)?)?;
-        eprintln!("gcl demo: optimizing the expert controllers under the true cost ({} starts, {} iterations)", conditions.len(), a.expert_iterations);
-        optimize::run(&mut sampler, &task, &mut alg, cost.as_ref(), &config, |_, _| Ok(()))?;
-        let policies = alg.policies();
-        let mut trajs = optimize::sample_conditions(&mut sampler, &task, &policies, 2, 0xD3_05, Some(u64::MAX - 2))?;
-        // 40 demos from 32 starts: two from the first eight, one from the rest.
-        let extra = (40usize.saturating_sub(conditions.len())).min(conditions.len());
-        for (m, t) in trajs.iter_mut().enumerate() {
-            t.truncate(if m < extra { 2 } else { 1 });
-        }
-        let d = Demos::from_rollouts(&task, &sampler.spec().metadata, &policies, &trajs, "gcl demo".into())?;
+        let d = expert_demos(&conditions, a.expert_iterations)?;
         d.save(&demos_path)?;
         eprintln!("gcl demo: {} demos written to {}", d.len(), demos_path.display());
     }
@@ -107,6 +86,31 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Nav2D demos: the policy step under the true cost on `conditions` for `iterations`, then 40
+/// noisy rollouts of the final controllers (two from the first starts, one from the others).
+pub(crate) fn expert_demos(conditions: &[usize], iterations: usize) -> Result<Demos> {
+    let mut sampler = Sampler::connect("local:Nav2D-v0", &SamplerOptions::default())?;
+    let (dx, du) = sampler.dims();
+    let mut config =
+        OptimizeConfig { conditions: conditions.to_vec(), iterations, init: Init::Lqr, ..OptimizeConfig::default() };
+    config.algorithm.traj_opt.kl_step = 1.0;
+    let task = TaskInfo::new(sampler.spec(), dx, du, &config)?;
+    let cost = gcl::cost::true_cost(sampler.spec(), dx, du)?;
+    let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(&mut sampler, &task, &config)?)?;
+    eprintln!(
+        "gcl demo: optimizing the expert controllers under the true cost ({} starts, {iterations} iterations)",
+        conditions.len()
+    );
+    optimize::run(&mut sampler, &task, &mut alg, cost.as_ref(), &config, |_, _| Ok(()))?;
+    let policies = alg.policies();
+    let mut trajs = optimize::sample_conditions(&mut sampler, &task, &policies, 2, 0xD3_05, Some(u64::MAX - 2))?;
+    let extra = 40usize.saturating_sub(conditions.len()).min(conditions.len());
+    for (m, t) in trajs.iter_mut().enumerate() {
+        t.truncate(if m < extra { 2 } else { 1 });
+    }
+    Ok(Demos::from_rollouts(&task, &sampler.spec().metadata, &policies, &trajs, "gcl demo".into())?)
 }
 
 /// The goal of the Nav2D task from the demos' metadata.

@@ -293,11 +293,11 @@ impl NeuralCostParams {
         NeuralCost { dx: self.dx, hidden, p, c0, action_weight: self.config.action_weight }
     }
 
-    /// θ as burn tensors on `device` (F64), each a leaf that requires grad when `device` is an
-    /// autodiff device: `[(W_lᵀ [in, out], b_l [1, out])…, (Aᵀ [F, F], b [1, F])]`.
-    pub fn to_tensors(&self, device: &Device) -> Vec<(Tensor<2>, Tensor<2>)> {
+    /// θ as burn tensors of `dtype` on `device`, each a leaf that requires grad when `device` is
+    /// an autodiff device: `[(W_lᵀ [in, out], b_l [1, out])…, (Aᵀ [F, F], b [1, F])]`.
+    pub fn to_tensors(&self, device: &Device, dtype: DType) -> Vec<(Tensor<2>, Tensor<2>)> {
         let leaf = |v: &[f64], shape: [usize; 2]| {
-            let t = Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), (device, DType::F64));
+            let t = Tensor::<2>::from_data(TensorData::new(v.to_vec(), shape), (device, dtype));
             if device.is_autodiff() { t.require_grad() } else { t }
         };
         let mut out = Vec::with_capacity(self.layers.len() + 1);
@@ -368,13 +368,18 @@ fn transpose(v: &[f64], rows: usize, cols: usize) -> Vec<f64> {
 pub fn state_cost_tensor(params: &[(Tensor<2>, Tensor<2>)], x: Tensor<2>) -> Tensor<1> {
     let n = params.len();
     let mut h = x;
-    for (l, (w, b)) in params.iter().enumerate() {
-        h = h.matmul(w.clone()) + b.clone();
-        if l + 2 < n {
-            h = relu(h);
-        }
+    for (w, b) in &params[..n.saturating_sub(2)] {
+        h = relu(h.matmul(w.clone()) + b.clone());
     }
-    h.square().sum_dim(1).squeeze_dim::<1>(1)
+    // r = A (W_L h + b_L) + b = h (W_Lᵀ Aᵀ) + (b_Lᵀ Aᵀ + bᵀ): the [h_last, F]·[F, F] product
+    // once per step instead of a [rows, F]·[F, F] one per row, which is most of the work for
+    // the peg's F = 100. Autodiff carries the gradient to W_L, b_L and A alike.
+    let r = match params {
+        [.., (w, bl), (a, b)] => h.matmul(w.clone().matmul(a.clone())) + (bl.clone().matmul(a.clone()) + b.clone()),
+        [(a, b)] => h.matmul(a.clone()) + b.clone(),
+        [] => h,
+    };
+    r.square().sum_dim(1).squeeze_dim::<1>(1)
 }
 
 /// The neural cost frozen at one θ, as a [`Cost`] for the policy step.
@@ -616,7 +621,7 @@ mod tests {
         let device = Device::flex();
         let xs: Vec<f64> = (0..6 * dx).map(|i| ((i * 37 % 11) as f64 - 5.0) * 0.21).collect();
         let x = Tensor::<2>::from_data(TensorData::new(xs.clone(), [6, dx]), (&device, DType::F64));
-        let got = state_cost_tensor(&p.to_tensors(&device), x).into_data().convert::<f64>().try_into_vec::<f64>().unwrap();
+        let got = state_cost_tensor(&p.to_tensors(&device, DType::F64), x).into_data().convert::<f64>().try_into_vec::<f64>().unwrap();
         let cost = p.cost();
         for r in 0..6 {
             let want = cost.state_cost(&xs[r * dx..(r + 1) * dx]);

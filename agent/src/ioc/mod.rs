@@ -17,7 +17,7 @@ pub mod weights;
 
 use std::time::Instant;
 
-use burn::tensor::Device;
+use burn::tensor::{DType, Device};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -43,6 +43,29 @@ pub struct IocConfig {
     pub regularization: Regularization,
     /// `false`: every `z = 1` (the "no importance weights" ablation).
     pub importance_weights: bool,
+    /// Float type of the loss and its gradient (θ and Adam stay `f64`); default `f32`, three
+    /// times faster here (docs/bench.md).
+    pub precision: Precision,
+}
+
+/// Float type of the IOC tensors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// Double: the loss agrees with the `f64` reference to round-off (tests, the NumPy peer).
+    F64,
+    /// Single: about twice as fast; the loss to ~1e-6 relative, ample for Adam's noisy steps.
+    F32,
+}
+
+impl Precision {
+    /// burn's dtype.
+    pub fn dtype(self) -> DType {
+        match self {
+            Precision::F64 => DType::F64,
+            Precision::F32 => DType::F32,
+        }
+    }
 }
 
 impl Default for IocConfig {
@@ -54,6 +77,7 @@ impl Default for IocConfig {
             adam: AdamConfig::default(),
             regularization: Regularization::default(),
             importance_weights: true,
+            precision: Precision::F32,
         }
     }
 }
@@ -135,7 +159,7 @@ impl Ioc {
                 rand::seq::index::sample(&mut rng, demos.len(), nd).into_iter().map(|i| &demos[i]).collect();
             let s: Vec<&IocTrajectory> =
                 rand::seq::index::sample(&mut rng, samples.len(), ns).into_iter().map(|i| &samples[i]).collect();
-            let tensors = next.params.to_tensors(&device);
+            let tensors = next.params.to_tensors(&device, config.precision.dtype());
             let (loss, terms) = loss_tensor(
                 &tensors,
                 next.params.dx(),
@@ -144,6 +168,7 @@ impl Ioc {
                 horizon,
                 &config.regularization,
                 &device,
+                config.precision.dtype(),
             )?;
             let at = || format!("GCL iteration {iteration}, IOC step {step}");
             terms.check_finite(at)?;
@@ -164,5 +189,51 @@ impl Ioc {
             steps: config.steps,
             seconds: start.elapsed().as_secs_f64(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cost::neural::{CostInit, NeuralCostConfig};
+
+    fn setup() -> (Ioc, Vec<IocTrajectory>, Vec<IocTrajectory>) {
+        let c = NeuralCostConfig { hidden: vec![6], features: 3, action_weight: 0.1, init: CostInit::Identity };
+        let ioc = Ioc::new(NeuralCostParams::init(&c, 2, 1).unwrap());
+        let traj = |k: usize, log_q: f64| IocTrajectory {
+            states: (0..10).map(|i| ((i + k) % 5) as f64 * 0.2 - 0.4).collect(),
+            action_cost: 0.3,
+            log_q,
+        };
+        (ioc, vec![traj(0, -2.0), traj(1, -1.0)], vec![traj(2, -4.0), traj(3, -3.0), traj(4, -6.0)])
+    }
+
+    #[test]
+    fn an_update_lowers_the_full_batch_loss_and_is_reproducible() {
+        let (mut ioc, d, s) = setup();
+        let config = IocConfig { steps: 100, demo_batch: 2, sample_batch: 3, ..IocConfig::default() };
+        let reg = config.regularization;
+        let dr: Vec<&IocTrajectory> = d.iter().collect();
+        let sr: Vec<&IocTrajectory> = s.iter().collect();
+        let before = objective::loss_reference(&ioc.params, &dr, &sr, 5, &reg).unwrap().total;
+        let mut again = ioc.clone();
+        ioc.update(&config, &d, &s, 5, 7, 0).unwrap();
+        let after = objective::loss_reference(&ioc.params, &dr, &sr, 5, &reg).unwrap().total;
+        assert!(after < before - 1e-3, "{before} → {after}");
+        assert_eq!(ioc.adam.t, 100);
+        // Same seed, same θ: bit for bit.
+        again.update(&config, &d, &s, 5, 7, 0).unwrap();
+        assert_eq!(again, ioc);
+    }
+
+    #[test]
+    fn a_nan_stops_the_update_naming_the_term_and_the_step_and_changes_nothing() {
+        let (mut ioc, mut d, s) = setup();
+        d[1].action_cost = f64::NAN;
+        let before = ioc.clone();
+        let config = IocConfig { steps: 5, ..IocConfig::default() };
+        let e = ioc.update(&config, &d, &s, 5, 0, 3).unwrap_err().to_string();
+        assert!(e.contains("IOC loss demo cost term") && e.contains("GCL iteration 3, IOC step 0"), "{e}");
+        assert_eq!(ioc, before);
     }
 }

@@ -151,7 +151,9 @@ pub fn loss_reference(
 }
 
 /// The objective as a burn graph on `device`, differentiable in `tensors` (from
-/// [`NeuralCostParams::to_tensors`] on the same device). Returns `L(θ)` `[1]` and its terms.
+/// [`NeuralCostParams::to_tensors`] on the same device, of `dtype`). Returns `L(θ)` `[1]` and its
+/// terms.
+#[allow(clippy::too_many_arguments)]
 pub fn loss_tensor(
     tensors: &[(Tensor<2>, Tensor<2>)],
     dx: usize,
@@ -160,6 +162,7 @@ pub fn loss_tensor(
     horizon: usize,
     reg: &Regularization,
     device: &Device,
+    dtype: DType,
 ) -> Result<(Tensor<1>, LossTerms)> {
     check_batch(demos, samples, horizon, dx)?;
     let (nd, b) = (demos.len(), demos.len() + samples.len());
@@ -170,7 +173,7 @@ pub fn loss_tensor(
         fixed.push(t.action_cost);
         log_q.push(t.log_q);
     }
-    let data = |v: Vec<f64>, shape: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, shape), (device, DType::F64));
+    let data = |v: Vec<f64>, shape: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, shape), (device, dtype));
     let x = data(x, [b * horizon, dx]);
     // c_t per trajectory and step [B, T].
     let c = state_cost_tensor(tensors, x).reshape([b, horizon]);
@@ -201,7 +204,7 @@ pub fn loss_tensor(
         total = total + m.clone().mul_scalar(reg.mono_weight);
     }
     // One read of the four terms.
-    let zero = || Tensor::<1>::from_data(TensorData::new(vec![0.0f64], [1]), (device, DType::F64));
+    let zero = || Tensor::<1>::from_data(TensorData::new(vec![0.0f64], [1]), (device, dtype));
     let terms = Tensor::cat(
         vec![demo_cost, log_partition, lcr.unwrap_or_else(zero), mono.unwrap_or_else(zero)],
         0,
@@ -272,7 +275,7 @@ mod tests {
         let r = loss_reference(&p, &refs(&d), &refs(&s), T, &reg()).unwrap();
         assert!((r.total - want).abs() < 1e-12, "reference {} vs formula {want}", r.total);
         let dev = device();
-        let (loss, terms) = loss_tensor(&p.to_tensors(&dev), DX, &refs(&d), &refs(&s), T, &reg(), &dev).unwrap();
+        let (loss, terms) = loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64).unwrap();
         let v = loss.into_data().convert::<f64>().try_into_vec::<f64>().unwrap()[0];
         assert!((v - want).abs() < 1e-10, "burn {v} vs formula {want}");
         assert!((terms.total - want).abs() < 1e-10 && (terms.mono - mono_mean).abs() < 1e-10);
@@ -283,8 +286,8 @@ mod tests {
         let p = params();
         let (d, s) = batch();
         let dev = device();
-        let tensors = p.to_tensors(&dev);
-        let (loss, _) = loss_tensor(&tensors, DX, &refs(&d), &refs(&s), T, &reg(), &dev).unwrap();
+        let tensors = p.to_tensors(&dev, DType::F64);
+        let (loss, _) = loss_tensor(&tensors, DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64).unwrap();
         let g = p.gradient(&tensors, &loss.backward()).unwrap();
         let h = 1e-6;
         let mut checked = 0;
@@ -303,6 +306,24 @@ mod tests {
     }
 
     #[test]
+    fn single_precision_agrees_with_double_to_its_round_off() {
+        let p = params();
+        let (d, s) = batch();
+        let dev = device();
+        let run = |dtype: DType| {
+            let tensors = p.to_tensors(&dev, dtype);
+            let (loss, terms) = loss_tensor(&tensors, DX, &refs(&d), &refs(&s), T, &reg(), &dev, dtype).unwrap();
+            (terms.total, p.gradient(&tensors, &loss.backward()).unwrap())
+        };
+        let ((l64, g64), (l32, g32)) = (run(DType::F64), run(DType::F32));
+        assert!((l32 - l64).abs() < 1e-5 * (1.0 + l64.abs()), "{l32} vs {l64}");
+        let scale = g64.iter().fold(1.0f64, |m, g| m.max(g.abs()));
+        for (a, b) in g32.iter().zip(&g64) {
+            assert!((a - b).abs() < 1e-4 * scale, "{a} vs {b}");
+        }
+    }
+
+    #[test]
     fn log_partition_survives_large_costs_and_densities() {
         let p = params();
         let (mut d, mut s) = batch();
@@ -311,7 +332,7 @@ mod tests {
             t.action_cost += 3000.0;
         }
         let dev = device();
-        let (_, terms) = loss_tensor(&p.to_tensors(&dev), DX, &refs(&d), &refs(&s), T, &reg(), &dev).unwrap();
+        let (_, terms) = loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64).unwrap();
         let r = loss_reference(&p, &refs(&d), &refs(&s), T, &reg()).unwrap();
         assert!(terms.total.is_finite() && (terms.total - r.total).abs() < 1e-8 * r.total.abs());
     }

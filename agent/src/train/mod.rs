@@ -108,8 +108,10 @@ pub struct DemoData {
     density_of_demo: Vec<usize>,
     /// Per run condition: its demo density in `densities`.
     density_of_condition: Vec<usize>,
-    /// The demo densities.
+    /// The demo densities, one per demos-file condition.
     pub densities: Vec<LinearGaussianPolicy>,
+    /// Per run condition, the controller fitted to its demos (only for [`PolicyInit::Demos`]).
+    fitted: Vec<LinearGaussianPolicy>,
     /// All demos as one sample set (plots, evaluation).
     pub samples: SampleSet,
 }
@@ -149,35 +151,40 @@ impl DemoData {
         let fit = |idx: &[usize]| -> Result<LinearGaussianPolicy> {
             let s: Vec<&[f64]> = idx.iter().map(|&i| &demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx]).collect();
             let a: Vec<&[f64]> = idx.iter().map(|&i| &demos.commanded[i * t * du..(i + 1) * t * du]).collect();
-            LinearGaussianPolicy::fit(&s, &a, t, dx, du, config.demo_fit_regularization, config.demo_fit_min_var)
+            let p = LinearGaussianPolicy::fit(&s, &a, t, dx, du, config.demo_fit_regularization, config.demo_fit_min_var)?;
+            // The regression's residual covariance is the maximum-likelihood one, short by
+            // (N − dX − 1)/N: with 10 demos in 4 dimensions the fitted density would be half
+            // as wide as the demos' and weight them as far likelier than they are. Where there
+            // are enough demos, the unbiased estimate.
+            let n = idx.len();
+            if n > dx + 1 { scale_covariance(&p, n as f64 / (n - dx - 1) as f64) } else { Ok(p) }
         };
-        // One density per demos-file condition (index c into `demos.conditions`), plus, for
-        // fitted densities, a pooled one where a condition has a single demo.
-        let mut densities = Vec::new();
-        let mut of_file_condition = Vec::with_capacity(demos.conditions.len());
-        match config.demo_density {
-            DemoDensity::True => {
-                densities.extend(demos.controllers.iter().cloned());
-                of_file_condition.extend(0..demos.conditions.len());
-            }
-            DemoDensity::Fitted => {
-                let pooled = if all.len() >= 2 { Some(fit(&all)?) } else { None };
-                for c in 0..demos.conditions.len() {
+        // Fitted densities, one per demos-file condition (index c into `demos.conditions`):
+        // from its own demos where it has ≥ 2, else from all demos.
+        let fit_all = || -> Result<Vec<LinearGaussianPolicy>> {
+            let pooled = if all.len() >= 2 { Some(fit(&all)?) } else { None };
+            (0..demos.conditions.len())
+                .map(|c| {
                     let idx: Vec<usize> = all.iter().copied().filter(|&i| demos.condition[i] == c).collect();
-                    let p = if idx.len() >= 2 {
-                        fit(&idx)?
+                    if idx.len() >= 2 {
+                        fit(&idx)
                     } else {
                         pooled.clone().ok_or_else(|| Error::TooFewSamples {
                             what: "a fitted demo density (demos in all)".into(),
                             got: all.len(),
                             need: 2,
-                        })?
-                    };
-                    of_file_condition.push(densities.len());
-                    densities.push(p);
-                }
-            }
-        }
+                        })
+                    }
+                })
+                .collect()
+        };
+        let needs_fit = config.demo_density == DemoDensity::Fitted || config.init == PolicyInit::Demos;
+        let fits = if needs_fit { fit_all()? } else { Vec::new() };
+        let densities = match config.demo_density {
+            DemoDensity::True => demos.controllers.clone(),
+            DemoDensity::Fitted => fits.clone(),
+        };
+        let of_file_condition: Vec<usize> = (0..demos.conditions.len()).collect();
         let density_of_demo = demos.condition.iter().map(|&c| of_file_condition[c]).collect();
         let density_of_condition = task
             .conditions
@@ -191,6 +198,11 @@ impl DemoData {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        let fitted = if config.init == PolicyInit::Demos {
+            density_of_condition.iter().map(|&c| fits[c].clone()).collect()
+        } else {
+            Vec::new()
+        };
         let samples = SampleSet::with_commanded(
             demos.len(),
             t,
@@ -207,6 +219,7 @@ impl DemoData {
             density_of_demo,
             density_of_condition,
             densities,
+            fitted,
             samples,
         })
     }
@@ -285,9 +298,7 @@ impl Gcl {
             }
             PolicyInit::Demos => {
                 let var = config.run.init_var.unwrap_or_else(|| optimize::default_init_var(sampler.spec()));
-                (0..task.conditions.len())
-                    .map(|m| widen(&demos.densities[demos.density_of_condition[m]], var))
-                    .collect::<Result<Vec<_>>>()?
+                demos.fitted.iter().map(|p| widen(p, var)).collect::<Result<Vec<_>>>()?
             }
         };
         let n = policies.len();
@@ -386,7 +397,7 @@ impl Gcl {
         let ioc_seconds = ioc_started.elapsed().as_secs_f64();
         let cost = next.ioc.params.cost();
         let policy_started = Instant::now();
-        let reports = next.algorithm.iteration(&sets, &cost, Some(&previous))?;
+        let reports = next.algorithm.iteration(&sets, &cost, Some(&previous)).map_err(|e| at_iteration(itr, e))?;
         let policy_wall = policy_started.elapsed().as_secs_f64();
         // Conditions run on parallel threads, so their own clocks overlap; the wall time of the
         // step is split between dynamics and policy in the ratio of their summed clocks.
@@ -443,6 +454,28 @@ impl Gcl {
         }
         Ok(out)
     }
+}
+
+/// Says in which GCL iteration the policy step failed (a NaN in the learned cost's
+/// quadratization, an indefinite Q_uu), keeping the error's kind.
+fn at_iteration(itr: usize, e: Error) -> Error {
+    match e {
+        Error::NonFinite { what, at, value } => {
+            Error::NonFinite { what: format!("GCL iteration {itr}, policy step under the learned cost: {what}"), at, value }
+        }
+        Error::InvalidArgument(s) => Error::InvalidArgument(format!("GCL iteration {itr}, policy step: {s}")),
+        other => other,
+    }
+}
+
+/// `p` with every Σ_t multiplied by `factor`.
+fn scale_covariance(p: &LinearGaussianPolicy, factor: f64) -> Result<LinearGaussianPolicy> {
+    let t = p.horizon();
+    LinearGaussianPolicy::new(
+        (0..t).map(|i| p.gain(i).clone()).collect(),
+        (0..t).map(|i| p.bias(i).clone()).collect(),
+        (0..t).map(|i| p.covar(i) * factor).collect(),
+    )
 }
 
 /// `p` with `var·I` added to every Σ_t.
