@@ -24,8 +24,8 @@ use serde_json::json;
 use crate::cost::neural::{CostInit, NeuralCostConfig, NeuralCostParams};
 use crate::error::{Error, Result};
 use crate::ioc::adam::{Adam, AdamConfig};
-use crate::ioc::{Precision, device};
 use crate::ioc::objective::{IocTrajectory, Regularization, loss_tensor};
+use crate::ioc::{Precision, device};
 
 /// One size's timing.
 #[derive(Clone, Debug, Serialize)]

@@ -1,4 +1,4 @@
-//! `gcl`: the policy step of guided cost learning from the command line.
+//! `gcl`: guided cost learning from the command line.
 //!
 //! - `gcl optimize --env ADDRESS --cost true`: trajectory optimization of one controller per
 //!   condition under the task's true cost; prints per-iteration cost, KL, step_mult and the
@@ -9,7 +9,9 @@
 //!   (`gcl::train`), into a run folder.
 //! - `gcl eval RUN_DIR`: the final metric per condition of a run's controllers.
 //! - `gcl demo`: the whole method on Nav2D in-process (expert, demos, GCL, summary, plots).
-//! - `gcl bench`: timings of the numerical routines (`gcl::bench`).
+//! - `gcl consistency`: the paper's Appendix B evaluation over variants and seeds.
+//! - `gcl bench`: timings of the policy step's routines (`gcl::bench`); `gcl bench-train`: of
+//!   the IOC step and of a GCL iteration's parts.
 
 mod cli;
 
@@ -317,21 +319,28 @@ fn main() -> ExitCode {
                 json,
             })
         }
-        Command::Consistency { seeds, iterations, ioc_steps, demos_per_condition, variants, markdown, cost_init, json } => {
-            cli::consistency::run_consistency(&cli::consistency::ConsistencyArgs {
-                seeds,
-                iterations,
-                ioc_steps,
-                demos_per_condition,
-                variants: &variants,
-                markdown: markdown.as_deref(),
-                cost_init: match cost_init {
-                    CostInitArg::Identity => gcl::cost::neural::CostInit::Identity,
-                    CostInitArg::Random => gcl::cost::neural::CostInit::Random,
-                },
-                json,
-            })
-        }
+        Command::Consistency {
+            seeds,
+            iterations,
+            ioc_steps,
+            demos_per_condition,
+            variants,
+            markdown,
+            cost_init,
+            json,
+        } => cli::consistency::run_consistency(&cli::consistency::ConsistencyArgs {
+            seeds,
+            iterations,
+            ioc_steps,
+            demos_per_condition,
+            variants: &variants,
+            markdown: markdown.as_deref(),
+            cost_init: match cost_init {
+                CostInitArg::Identity => gcl::cost::neural::CostInit::Identity,
+                CostInitArg::Random => gcl::cost::neural::CostInit::Random,
+            },
+            json,
+        }),
         Command::BenchTrain { repeats, iterations, write_inputs, json } => {
             cli::bench::run_bench(repeats, iterations, write_inputs.as_deref(), json)
         }
@@ -592,10 +601,7 @@ impl RunDir {
 
     /// Writes `name` atomically (a temporary file renamed over it).
     fn write(&self, name: &str, text: &str) -> Result<()> {
-        let tmp = self.dir.join(format!(".{name}.tmp"));
-        std::fs::write(&tmp, text)
-            .and_then(|_| std::fs::rename(&tmp, self.dir.join(name)))
-            .with_context(|| format!("writing {}/{name}", self.dir.display()))
+        cli::write_atomic(&self.dir, name, text.as_bytes())
     }
 
     fn write_metrics(&self) -> Result<()> {

@@ -57,7 +57,18 @@ fn write_config(dir: &Path, demos: &Path, iterations: usize) -> PathBuf {
 fn gcl_demo_runs_the_main_job_and_writes_its_plots() {
     let dir = tmp("demo");
     let out = gcl_bin()
-        .args(["demo", "--conditions", "4", "--expert-iterations", "3", "--iterations", "2", "--ioc-steps", "10", "--json"])
+        .args([
+            "demo",
+            "--conditions",
+            "4",
+            "--expert-iterations",
+            "3",
+            "--iterations",
+            "2",
+            "--ioc-steps",
+            "10",
+            "--json",
+        ])
         .arg("--run-dir")
         .arg(&dir)
         .output()
@@ -224,7 +235,15 @@ fn controllers_initialized_from_the_demos_start_where_the_demos_are() {
     let first_true_cost = |extra: &str, name: &str| -> f64 {
         let cfg = dir.join(format!("{name}.toml"));
         std::fs::write(&cfg, extra.to_string() + &base).unwrap();
-        let out = ok(&gcl_bin().arg("train").arg("--config").arg(&cfg).arg("--run-dir").arg(dir.join(name)).arg("--json").output().unwrap());
+        let out = ok(&gcl_bin()
+            .arg("train")
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(dir.join(name))
+            .arg("--json")
+            .output()
+            .unwrap());
         last_json(&out)["history"][0]["true_cost"].as_f64().unwrap()
     };
     let zero = first_true_cost("init = \"zero\"\n", "zero");

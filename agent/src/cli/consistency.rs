@@ -24,12 +24,8 @@ use gcl::sampler::{Sampler, SamplerOptions};
 use gcl::train::{DemoData, DemoDensity, Gcl, GclConfig, PolicyInit, default_algorithm};
 
 /// The variants, their names and the paper's numbers (KL summed over 100 steps).
-pub(crate) const VARIANTS: [(&str, &str); 4] = [
-    ("true", "230.66"),
-    ("estimated", "272.71"),
-    ("no_iw", "variance overestimated"),
-    ("no_maxent", "variance → 0"),
-];
+pub(crate) const VARIANTS: [(&str, &str); 4] =
+    [("true", "230.66"), ("estimated", "272.71"), ("no_iw", "variance overestimated"), ("no_maxent", "variance → 0")];
 
 pub(crate) struct ConsistencyArgs<'a> {
     pub(crate) seeds: usize,
@@ -120,7 +116,10 @@ pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
             let kl = r.per_condition.iter().map(|c| c.kl).sum::<f64>() / n;
             let ratio = r.per_condition.iter().map(|c| c.variance_ratio).sum::<f64>() / n;
             let gap = r.per_condition.iter().map(|c| c.final_mean_gap).sum::<f64>() / n;
-            eprintln!("gcl consistency: {name:>9} seed {seed}: KL {kl:9.2}  variance ratio {ratio:6.3}  final mean gap {gap:.4}  ({:.1} s)", r.seconds);
+            eprintln!(
+                "gcl consistency: {name:>9} seed {seed}: KL {kl:9.2}  variance ratio {ratio:6.3}  final mean gap {gap:.4}  ({:.1} s)",
+                r.seconds
+            );
             kls.push(kl);
             ratios.push(ratio);
             gaps.push(gap);
@@ -183,8 +182,7 @@ fn write_between_markers(path: &Path, marker: &str, text: &str) -> Result<()> {
         (Some(b), Some(e)) if e > b => format!("{}{block}{}", &old[..b], &old[e + end.len()..]),
         _ => format!("{old}{}{block}\n", if old.is_empty() || old.ends_with('\n') { "" } else { "\n" }),
     };
-    let tmp = path.with_extension("md.tmp");
-    std::fs::write(&tmp, new)
-        .and_then(|_| std::fs::rename(&tmp, path))
-        .with_context(|| format!("writing {}", path.display()))
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().and_then(|n| n.to_str()).context("the Markdown path has no file name")?;
+    super::write_atomic(dir, name, new.as_bytes())
 }

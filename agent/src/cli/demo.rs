@@ -70,7 +70,12 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
     let learned_samples = mean(&evals.iter().map(|e| pick(e, true)).collect::<Vec<_>>());
     let demo_mean = mean(&demo_dist);
     let secs = started.elapsed().as_secs_f64();
-    println!("gcl demo: Nav2D-v0, {} conditions, {} demos, {} GCL iterations", evals.len(), demos.len(), t.gcl.iteration_count());
+    println!(
+        "gcl demo: Nav2D-v0, {} conditions, {} demos, {} GCL iterations",
+        evals.len(),
+        demos.len(),
+        t.gcl.iteration_count()
+    );
     println!("  distance to goal at the last step (mean over conditions):");
     println!("    demos                          {demo_mean:.4}");
     println!("    learned controllers, means     {learned_mean:.4}");

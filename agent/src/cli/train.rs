@@ -92,7 +92,8 @@ impl RunFolder {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let config_toml = toml::to_string(&session.resolved).context("writing the resolved config")?;
         let ckpt = dir.join("checkpoint.safetensors");
-        let resumed = checkpoint::load_if_present(&ckpt, session.config.run.algorithm, &session.config.cost, session.task.dx)?;
+        let resumed =
+            checkpoint::load_if_present(&ckpt, session.config.run.algorithm, &session.config.cost, session.task.dx)?;
         let mut history = Vec::new();
         let gcl = match resumed {
             Some((gcl, saved)) => {
@@ -104,9 +105,7 @@ impl RunFolder {
                         differ.join(", ")
                     );
                 }
-                if gcl.algorithm.conditions().len() != session.task.conditions.len() {
-                    bail!("{}: the checkpoint has {} conditions, the config {}", ckpt.display(), gcl.algorithm.conditions().len(), session.task.conditions.len());
-                }
+                check_conditions(&ckpt, &gcl, &session.task)?;
                 // Metrics of checkpointed iterations only: a kill may fall between the metrics
                 // line and the checkpoint.
                 let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
@@ -124,10 +123,7 @@ impl RunFolder {
     }
 
     fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
-        let tmp = self.dir.join(format!(".{name}.tmp"));
-        std::fs::write(&tmp, bytes)
-            .and_then(|_| std::fs::rename(&tmp, self.dir.join(name)))
-            .with_context(|| format!("writing {}/{name}", self.dir.display()))
+        super::write_atomic(&self.dir, name, bytes)
     }
 
     fn write_metrics(&self) -> Result<()> {
@@ -159,6 +155,19 @@ impl RunFolder {
         }
         Ok(())
     }
+}
+
+/// A checkpoint must hold as many conditions as the config trains.
+fn check_conditions(ckpt: &Path, gcl: &Gcl, task: &TaskInfo) -> Result<()> {
+    if gcl.algorithm.conditions().len() != task.conditions.len() {
+        bail!(
+            "{}: the checkpoint has {} conditions, the config {}",
+            ckpt.display(),
+            gcl.algorithm.conditions().len(),
+            task.conditions.len()
+        );
+    }
+    Ok(())
 }
 
 /// The top-level keys whose values differ between two resolved configs, ignoring
@@ -292,7 +301,8 @@ pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool) -> Result<Trai
     );
     let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(c.run.iterations as u64) };
     bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}").expect("valid template"),
+        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}")
+            .expect("valid template"),
     );
     bar.set_position(gcl.iteration_count().min(c.run.iterations) as u64);
     let history = {
@@ -338,7 +348,8 @@ pub(crate) fn evaluate(session: &mut Session, gcl: &Gcl, n: usize) -> Result<Vec
     let policies = gcl.algorithm.policies();
     let seed = session.config.run.seed;
     let means = optimize::sample_conditions(&mut session.sampler, &session.task, &policies, 1, seed, None)?;
-    let noisy = optimize::sample_conditions(&mut session.sampler, &session.task, &policies, n, seed, Some(u64::MAX - 1))?;
+    let noisy =
+        optimize::sample_conditions(&mut session.sampler, &session.task, &policies, n, seed, Some(u64::MAX - 1))?;
     let learned = gcl.cost();
     let mut out = Vec::new();
     for (m, (mt, nt)) in means.iter().zip(&noisy).enumerate() {
@@ -442,9 +453,7 @@ pub(crate) fn run_eval(dir: &Path, samples: usize, json_out: bool) -> Result<()>
     let mut session = Session::open(&c)?;
     let ckpt = dir.join("checkpoint.safetensors");
     let (gcl, _) = checkpoint::load(&ckpt, session.config.run.algorithm, &session.config.cost, session.task.dx)?;
-    if gcl.algorithm.conditions().len() != session.task.conditions.len() {
-        bail!("{}: {} conditions, its config.toml {}", ckpt.display(), gcl.algorithm.conditions().len(), session.task.conditions.len());
-    }
+    check_conditions(&ckpt, &gcl, &session.task)?;
     let evals = evaluate(&mut session, &gcl, samples.max(1))?;
     print_eval(&evals);
     if json_out {

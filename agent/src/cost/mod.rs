@@ -152,8 +152,8 @@ pub trait Cost {
         Ok(())
     }
 
-    /// Derivatives along one trajectory: `x` `[≥T, dX]` (a final state is ignored), `u` `[T, dU]`.
-    fn eval(&self, x: &[f64], u: &[f64], horizon: usize, dx: usize, du: usize) -> Result<CostDerivs> {
+    /// Checks the arguments of [`eval`](Self::eval).
+    fn check_trajectory(&self, x: &[f64], u: &[f64], horizon: usize, dx: usize, du: usize) -> Result<()> {
         self.check_dims(dx, du)?;
         if x.len() < horizon * dx {
             return Err(Error::dim("cost states entries (at least T·dX)", x.len(), horizon * dx));
@@ -161,6 +161,12 @@ pub trait Cost {
         if u.len() != horizon * du {
             return Err(Error::dim("cost actions entries (T·dU)", u.len(), horizon * du));
         }
+        Ok(())
+    }
+
+    /// Derivatives along one trajectory: `x` `[≥T, dX]` (a final state is ignored), `u` `[T, dU]`.
+    fn eval(&self, x: &[f64], u: &[f64], horizon: usize, dx: usize, du: usize) -> Result<CostDerivs> {
+        self.check_trajectory(x, u, horizon, dx, du)?;
         let mut d = CostDerivs::zeros(horizon, dx, du);
         for t in 0..horizon {
             self.eval_step(t, &x[t * dx..(t + 1) * dx], &u[t * du..(t + 1) * du], &mut d.step_mut(t));

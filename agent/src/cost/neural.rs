@@ -90,9 +90,7 @@ impl NeuralCostConfig {
     /// Checks the sizes against dX: nonzero, and wide enough for [`CostInit::Identity`].
     pub fn validate(&self, dx: usize) -> Result<()> {
         self.validate_sizes(dx)?;
-        if self.init == CostInit::Identity
-            && (self.features < dx || self.hidden.iter().any(|&h| h < 2 * dx))
-        {
+        if self.init == CostInit::Identity && (self.features < dx || self.hidden.iter().any(|&h| h < 2 * dx)) {
             return Err(Error::InvalidArgument(format!(
                 "the identity initialization needs every hidden layer ≥ 2·dX = {} and features ≥ dX = {dx}; \
                  got hidden = {:?}, features = {} (widen the layers or use init = \"random\")",
@@ -504,13 +502,7 @@ impl Cost for NeuralCost {
     }
 
     fn eval(&self, x: &[f64], u: &[f64], horizon: usize, dx: usize, du: usize) -> Result<CostDerivs> {
-        self.check_dims(dx, du)?;
-        if x.len() < horizon * dx {
-            return Err(Error::dim("cost states entries (at least T·dX)", x.len(), horizon * dx));
-        }
-        if u.len() != horizon * du {
-            return Err(Error::dim("cost actions entries (T·dU)", u.len(), horizon * du));
-        }
+        self.check_trajectory(x, u, horizon, dx, du)?;
         let mut d = CostDerivs::zeros(horizon, dx, du);
         let mut s = self.scratch();
         for t in 0..horizon {
@@ -621,7 +613,11 @@ mod tests {
         let device = Device::flex();
         let xs: Vec<f64> = (0..6 * dx).map(|i| ((i * 37 % 11) as f64 - 5.0) * 0.21).collect();
         let x = Tensor::<2>::from_data(TensorData::new(xs.clone(), [6, dx]), (&device, DType::F64));
-        let got = state_cost_tensor(&p.to_tensors(&device, DType::F64), x).into_data().convert::<f64>().try_into_vec::<f64>().unwrap();
+        let got = state_cost_tensor(&p.to_tensors(&device, DType::F64), x)
+            .into_data()
+            .convert::<f64>()
+            .try_into_vec::<f64>()
+            .unwrap();
         let cost = p.cost();
         for r in 0..6 {
             let want = cost.state_cost(&xs[r * dx..(r + 1) * dx]);

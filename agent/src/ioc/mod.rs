@@ -90,9 +90,8 @@ impl IocConfig {
             return Err(Error::InvalidArgument("ioc.demo_batch must be ≥ 1".into()));
         }
         let r = &self.regularization;
-        if !(r.lcr_weight >= 0.0 && r.mono_weight >= 0.0 && r.lcr_weight.is_finite() && r.mono_weight.is_finite())
-            || !r.mono_margin.is_finite()
-        {
+        let finite = r.lcr_weight.is_finite() && r.mono_weight.is_finite() && r.mono_margin.is_finite();
+        if !(finite && r.lcr_weight >= 0.0 && r.mono_weight >= 0.0) {
             return Err(Error::InvalidArgument(format!(
                 "ioc.regularization needs finite weights ≥ 0 and a finite margin, got {r:?}"
             )));
@@ -174,7 +173,11 @@ impl Ioc {
             terms.check_finite(at)?;
             let grad = next.params.gradient(&tensors, &loss.backward())?;
             if let Some(i) = grad.iter().position(|g| !g.is_finite()) {
-                return Err(Error::NonFinite { what: "IOC loss gradient".into(), at: format!("{}, θ[{i}]", at()), value: grad[i] });
+                return Err(Error::NonFinite {
+                    what: "IOC loss gradient".into(),
+                    at: format!("{}, θ[{i}]", at()),
+                    value: grad[i],
+                });
             }
             first.get_or_insert(terms);
             last = Some(terms);
@@ -182,7 +185,8 @@ impl Ioc {
         }
         crate::error::check_finite("θ after the IOC update", next.params.theta())?;
         *self = next;
-        let nan = LossTerms { demo_cost: f64::NAN, log_partition: f64::NAN, lcr: f64::NAN, mono: f64::NAN, total: f64::NAN };
+        let nan =
+            LossTerms { demo_cost: f64::NAN, log_partition: f64::NAN, lcr: f64::NAN, mono: f64::NAN, total: f64::NAN };
         Ok(IocReport {
             first: first.unwrap_or(nan),
             last: last.unwrap_or(nan),

@@ -130,7 +130,8 @@ pub fn loss_reference(
     let per_step = |t: &IocTrajectory| -> Vec<f64> {
         (0..horizon).map(|s| cost.state_cost(&t.states[s * dx..(s + 1) * dx])).collect()
     };
-    let lcr = |c: &[f64]| (1..c.len().saturating_sub(1)).map(|t| (c[t + 1] - 2.0 * c[t] + c[t - 1]).powi(2)).sum::<f64>();
+    let lcr =
+        |c: &[f64]| (1..c.len().saturating_sub(1)).map(|t| (c[t + 1] - 2.0 * c[t] + c[t - 1]).powi(2)).sum::<f64>();
     let mono = |c: &[f64]| (1..c.len()).map(|t| (c[t] - c[t - 1] + reg.mono_margin).max(0.0).powi(2)).sum::<f64>();
     let (mut demo_cost, mut lcr_sum, mut mono_sum, mut z) = (0.0, 0.0, 0.0, Vec::new());
     for t in demos {
@@ -205,21 +206,24 @@ pub fn loss_tensor(
     }
     // One read of the four terms.
     let zero = || Tensor::<1>::from_data(TensorData::new(vec![0.0f64], [1]), (device, dtype));
-    let terms = Tensor::cat(
-        vec![demo_cost, log_partition, lcr.unwrap_or_else(zero), mono.unwrap_or_else(zero)],
-        0,
-    )
-    .detach();
+    let terms =
+        Tensor::cat(vec![demo_cost, log_partition, lcr.unwrap_or_else(zero), mono.unwrap_or_else(zero)], 0).detach();
     let v = read_vec(terms)?;
     Ok((total, LossTerms::from_parts(v[0], v[1], v[2], v[3], reg)))
 }
 
 fn read_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f64>> {
-    t.into_data().convert::<f64>().try_into_vec::<f64>().map_err(|e| Error::InvalidArgument(format!("reading a burn tensor: {e:?}")))
+    t.into_data()
+        .convert::<f64>()
+        .try_into_vec::<f64>()
+        .map_err(|e| Error::InvalidArgument(format!("reading a burn tensor: {e:?}")))
 }
 
 fn read_scalar(t: Tensor<1>) -> Result<f64> {
-    read_vec(t)?.first().copied().ok_or_else(|| Error::InvalidArgument("an empty burn tensor where a scalar was expected".into()))
+    read_vec(t)?
+        .first()
+        .copied()
+        .ok_or_else(|| Error::InvalidArgument("an empty burn tensor where a scalar was expected".into()))
 }
 
 #[cfg(test)]
@@ -275,7 +279,9 @@ mod tests {
         let r = loss_reference(&p, &refs(&d), &refs(&s), T, &reg()).unwrap();
         assert!((r.total - want).abs() < 1e-12, "reference {} vs formula {want}", r.total);
         let dev = device();
-        let (loss, terms) = loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64).unwrap();
+        let (loss, terms) =
+            loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64)
+                .unwrap();
         let v = loss.into_data().convert::<f64>().try_into_vec::<f64>().unwrap()[0];
         assert!((v - want).abs() < 1e-10, "burn {v} vs formula {want}");
         assert!((terms.total - want).abs() < 1e-10 && (terms.mono - mono_mean).abs() < 1e-10);
@@ -332,7 +338,9 @@ mod tests {
             t.action_cost += 3000.0;
         }
         let dev = device();
-        let (_, terms) = loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64).unwrap();
+        let (_, terms) =
+            loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64)
+                .unwrap();
         let r = loss_reference(&p, &refs(&d), &refs(&s), T, &reg()).unwrap();
         assert!(terms.total.is_finite() && (terms.total - r.total).abs() < 1e-8 * r.total.abs());
     }

@@ -151,7 +151,8 @@ impl DemoData {
         let fit = |idx: &[usize]| -> Result<LinearGaussianPolicy> {
             let s: Vec<&[f64]> = idx.iter().map(|&i| &demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx]).collect();
             let a: Vec<&[f64]> = idx.iter().map(|&i| &demos.commanded[i * t * du..(i + 1) * t * du]).collect();
-            let p = LinearGaussianPolicy::fit(&s, &a, t, dx, du, config.demo_fit_regularization, config.demo_fit_min_var)?;
+            let p =
+                LinearGaussianPolicy::fit(&s, &a, t, dx, du, config.demo_fit_regularization, config.demo_fit_min_var)?;
             // The regression's residual covariance is the maximum-likelihood one, short by
             // (N − dX − 1)/N: with 10 demos in 4 dimensions the fitted density would be half
             // as wide as the demos' and weight them as far likelier than they are. Where there
@@ -375,7 +376,8 @@ impl Gcl {
         let mut next = self.clone();
         let policies: Vec<LinearGaussianPolicy> = next.algorithm.policies().into_iter().cloned().collect();
         let refs: Vec<&LinearGaussianPolicy> = policies.iter().collect();
-        let trajs = optimize::sample_conditions(sampler, task, &refs, run.samples_per_condition, run.seed, Some(itr as u64))?;
+        let trajs =
+            optimize::sample_conditions(sampler, task, &refs, run.samples_per_condition, run.seed, Some(itr as u64))?;
         let sampling = started.elapsed().as_secs_f64();
         let sets = sample_sets(&trajs, run.action_model)?;
         for (m, (p, s)) in policies.into_iter().zip(&sets).enumerate() {
@@ -460,9 +462,11 @@ impl Gcl {
 /// quadratization, an indefinite Q_uu), keeping the error's kind.
 fn at_iteration(itr: usize, e: Error) -> Error {
     match e {
-        Error::NonFinite { what, at, value } => {
-            Error::NonFinite { what: format!("GCL iteration {itr}, policy step under the learned cost: {what}"), at, value }
-        }
+        Error::NonFinite { what, at, value } => Error::NonFinite {
+            what: format!("GCL iteration {itr}, policy step under the learned cost: {what}"),
+            at,
+            value,
+        },
         Error::InvalidArgument(s) => Error::InvalidArgument(format!("GCL iteration {itr}, policy step: {s}")),
         other => other,
     }
@@ -482,7 +486,11 @@ fn scale_covariance(p: &LinearGaussianPolicy, factor: f64) -> Result<LinearGauss
 fn widen(p: &LinearGaussianPolicy, var: f64) -> Result<LinearGaussianPolicy> {
     let t = p.horizon();
     let covar = (0..t).map(|i| p.covar(i) + nalgebra::DMatrix::identity(p.du(), p.du()) * var).collect();
-    LinearGaussianPolicy::new((0..t).map(|i| p.gain(i).clone()).collect(), (0..t).map(|i| p.bias(i).clone()).collect(), covar)
+    LinearGaussianPolicy::new(
+        (0..t).map(|i| p.gain(i).clone()).collect(),
+        (0..t).map(|i| p.bias(i).clone()).collect(),
+        covar,
+    )
 }
 
 /// Rollouts grouped by condition as sample sets of the actions `model` says.
