@@ -1,5 +1,6 @@
-//! Guided cost learning: guided policy search under unknown dynamics (Levine & Abbeel 2014) as
-//! the GCL paper uses it (Finn, Levine & Abbeel 2016, App. A), its sampler and its files.
+//! Guided cost learning (Finn, Levine & Abbeel 2016): a neural cost learned from demonstrations
+//! by sample-based MaxEnt IOC, interleaved with guided policy search under unknown dynamics
+//! (Levine & Abbeel 2014, the paper's App. A); its sampler and its files.
 //!
 //! # Layout
 //! Numerics (no I/O):
@@ -9,17 +10,23 @@
 //! - [`dynamics`]: per-timestep linear-Gaussian fit with a normal-inverse-Wishart prior, the GMM
 //!   fitted by EM that the prior comes from, and the initial-state distribution.
 //! - [`cost`]: per-timestep quadratizations (`l, lx, lu, lxx, luu, lux`) of quadratic,
-//!   distance, summed and Nav2D costs, the averaged quadratic model the LQR uses, and the true
-//!   cost of a task rebuilt from its handshake.
+//!   distance, summed, Nav2D and neural costs (`cost::neural`: `‖A f_θ(x) + b‖² + w_u‖u‖²`
+//!   in burn and in `f64`, exact ReLU Jacobians), the averaged quadratic model the LQR uses, and
+//!   the true cost of a task rebuilt from its handshake.
 //! - [`traj_opt`]: the KL-constrained MaxEnt LQR (backward/forward passes, trajectory KL, the η
 //!   search) and the step-size rule.
 //! - [`algorithm`]: the loop of dynamics fit, step size and policy step (GPS AlgorithmTrajOpt).
+//! - [`ioc`]: the importance-weighted IOC objective with its regularizers, Adam, the cost update
+//!   (Algorithm 2).
+//! - [`train`]: the GCL loop (Algorithm 1), its TOML config and checkpoint.
+//! - [`consistency`]: the paper's Appendix B evaluation.
 //!
 //! Around them:
 //! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`), the only networking.
 //! - [`optimize`]: the policy step on its own with a known cost (`gcl optimize`, `gcl demos`).
 //! - [`demos`], [`checkpoint`], [`tensor_file`]: demonstrations and checkpoints as safetensors.
-//! - [`plot`]: the SVG progress chart of run directories; [`bench`](mod@bench): timings (`gcl bench`).
+//! - [`plot`], [`plot_png`]: the SVG and PNG charts of run directories.
+//! - [`bench`](mod@bench), [`bench_ioc`]: timings (`gcl bench`, `gcl bench-train`).
 //! - [`error`]: the one error enum.
 //!
 //! Names follow GPS (`Fm`, `fv`, `dyn_covar`, `cc/cv/Cm`, `kl_step`, `step_mult`, `eta`).

@@ -5,7 +5,9 @@
 //!
 //! Variants, as in the paper's Figure 4:
 //! - `true`: importance weights with the true demo density (the controllers that made them);
-//! - `estimated`: importance weights with a demo density fitted to the demos;
+//! - `estimated`: importance weights with a demo density fitted to the demos, each demo's own
+//!   density fitted without it (leave one out);
+//! - `estimated_in_sample`: the same with every demo under the density fitted to it too;
 //! - `no_iw`: every importance weight 1;
 //! - `no_maxent`: estimated weights, and the policy step without its entropy term (ν = 0).
 
@@ -24,8 +26,13 @@ use gcl::sampler::{Sampler, SamplerOptions};
 use gcl::train::{DemoData, DemoDensity, Gcl, GclConfig, PolicyInit, default_algorithm};
 
 /// The variants, their names and the paper's numbers (KL summed over 100 steps).
-pub(crate) const VARIANTS: [(&str, &str); 4] =
-    [("true", "230.66"), ("estimated", "272.71"), ("no_iw", "variance overestimated"), ("no_maxent", "variance → 0")];
+pub(crate) const VARIANTS: [(&str, &str); 5] = [
+    ("true", "230.66"),
+    ("estimated", "272.71"),
+    ("estimated_in_sample", "—"),
+    ("no_iw", "variance overestimated"),
+    ("no_maxent", "variance → 0"),
+];
 
 pub(crate) struct ConsistencyArgs<'a> {
     pub(crate) seeds: usize,
@@ -74,7 +81,11 @@ pub(crate) fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &Consi
             ..NeuralCostConfig::for_task("PointMass-v0", dx, consistency::ACTION_WEIGHT)
         },
         ioc: IocConfig { steps: a.ioc_steps, importance_weights: variant != "no_iw", ..IocConfig::default() },
-        demo_density: if variant == "true" { DemoDensity::True } else { DemoDensity::Fitted },
+        demo_density: match variant {
+            "true" => DemoDensity::True,
+            "estimated_in_sample" => DemoDensity::FittedInSample,
+            _ => DemoDensity::Fitted,
+        },
         ..GclConfig::default()
     };
     let data = DemoData::new(&demos, &task, &config)?;

@@ -88,7 +88,7 @@ pub(crate) struct RunFolder {
 impl RunFolder {
     /// Opens `dir` for `session`; resumes the checkpoint there when its settings match (but for
     /// [`RESUMABLE_CHANGES`]), refusing it, with the settings that differ, when they do not.
-    pub(crate) fn open(dir: &Path, session: &mut Session) -> Result<(RunFolder, Option<Gcl>)> {
+    pub(crate) fn open(dir: &Path, session: &Session) -> Result<(RunFolder, Option<Gcl>)> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let config_toml = toml::to_string(&session.resolved).context("writing the resolved config")?;
         let ckpt = dir.join("checkpoint.safetensors");
@@ -272,11 +272,11 @@ pub(crate) struct Trained {
     pub(crate) seconds: f64,
 }
 
-/// Runs (or resumes) GCL into `dir`; `iterations` overrides the config's.
+/// Runs (or resumes) GCL into `dir`; `quiet` hides the progress bar and the per-iteration lines.
 pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool) -> Result<Trained> {
     let started = Instant::now();
     let mut session = Session::open(train)?;
-    let (mut folder, resumed) = RunFolder::open(dir, &mut session)?;
+    let (mut folder, resumed) = RunFolder::open(dir, &session)?;
     let mut gcl = match resumed {
         Some(g) => {
             eprintln!("gcl train: resuming {} after iteration {}", dir.display(), g.iteration_count());

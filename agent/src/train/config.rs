@@ -10,7 +10,7 @@
 //! seed = 0
 //! init = "zero"                   # zero | lqr | demos
 //! action_model = "applied"        # applied | commanded
-//! demo_density = "fitted"         # fitted | true
+//! demo_density = "fitted"         # fitted | fitted_in_sample | true
 //!
 //! [policy]                        # the KL-constrained MaxEnt policy step
 //! kl_step = 1.0

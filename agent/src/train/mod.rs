@@ -54,8 +54,12 @@ pub enum PolicyInit {
 #[serde(rename_all = "snake_case")]
 pub enum DemoDensity {
     /// A linear-Gaussian controller fitted to the demos by per-step regression: per condition
-    /// where it has ≥ 2 demos, else one fitted to all demos.
+    /// where it has ≥ 2 demos, else one fitted to all demos; a demo's own density is fitted
+    /// without it (leave one out), where that leaves ≥ 2.
     Fitted,
+    /// As `Fitted`, but every demo evaluated under the density fitted to it as well (the plain
+    /// estimate; it overstates the demos' likelihood, see `docs/train.md`).
+    FittedInSample,
     /// The controllers that generated the demos (stored in the demos file): the paper's "true
     /// demo weights", known only for synthetic demos.
     True,
@@ -108,7 +112,7 @@ pub struct DemoData {
     density_of_demo: Vec<usize>,
     /// Per run condition: its demo density in `densities`.
     density_of_condition: Vec<usize>,
-    /// The demo densities, one per demos-file condition.
+    /// The demo densities: one per demos-file condition, then (fitted) one per demo, left out.
     pub densities: Vec<LinearGaussianPolicy>,
     /// Per run condition, the controller fitted to its demos (only for [`PolicyInit::Demos`]).
     fitted: Vec<LinearGaussianPolicy>,
@@ -179,14 +183,31 @@ impl DemoData {
                 })
                 .collect()
         };
-        let needs_fit = config.demo_density == DemoDensity::Fitted || config.init == PolicyInit::Demos;
+        let needs_fit = config.demo_density != DemoDensity::True || config.init == PolicyInit::Demos;
         let fits = if needs_fit { fit_all()? } else { Vec::new() };
         let densities = match config.demo_density {
             DemoDensity::True => demos.controllers.clone(),
-            DemoDensity::Fitted => fits.clone(),
+            DemoDensity::Fitted | DemoDensity::FittedInSample => fits.clone(),
         };
         let of_file_condition: Vec<usize> = (0..demos.conditions.len()).collect();
-        let density_of_demo = demos.condition.iter().map(|&c| of_file_condition[c]).collect();
+        let mut densities = densities;
+        let mut density_of_demo: Vec<usize> = demos.condition.iter().map(|&c| of_file_condition[c]).collect();
+        if config.demo_density == DemoDensity::Fitted {
+            // Each demo's own density is fitted without it (leave one out). Evaluated on the
+            // demos it was fitted to, a regression overstates their likelihood by about half a
+            // nat per parameter and step (hundreds of nats over T = 100), which would make the
+            // demos' importance weights vanish from the partition function.
+            for i in 0..demos.len() {
+                let own: Vec<usize> =
+                    all.iter().copied().filter(|&j| demos.condition[j] == demos.condition[i]).collect();
+                let set = if own.len() >= 2 { own } else { all.clone() };
+                if set.len() >= 3 {
+                    let rest: Vec<usize> = set.into_iter().filter(|&j| j != i).collect();
+                    density_of_demo[i] = densities.len();
+                    densities.push(fit(&rest)?);
+                }
+            }
+        }
         let density_of_condition = task
             .conditions
             .iter()
@@ -530,4 +551,71 @@ pub fn default_algorithm() -> AlgorithmConfig {
     let mut a = AlgorithmConfig::default();
     a.traj_opt.kl_step = 1.0;
     a
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Five demos of one condition, T = 4, dX = 1, dU = 1, with noisy actions.
+    fn demos_and_task() -> (Demos, TaskInfo) {
+        let (n, t) = (5, 4);
+        let mut states = Vec::new();
+        let mut actions = Vec::new();
+        for i in 0..n {
+            for s in 0..=t {
+                states.push(0.3 * i as f64 - 0.5 + 0.1 * s as f64);
+            }
+            for s in 0..t {
+                actions.push(((i * 7 + s * 3) % 5) as f64 * 0.2 - 0.4);
+            }
+        }
+        let p = LinearGaussianPolicy::constant(t, 1, &[0.0], 1.0).unwrap();
+        let demos = Demos {
+            env_id: "PointMass-v0".into(),
+            horizon: t,
+            dx: 1,
+            du: 1,
+            conditions: vec![0],
+            task: serde_json::Map::new(),
+            states,
+            commanded: actions.clone(),
+            actions,
+            rewards: vec![0.0; n * t],
+            noise: vec![0.0; n * t],
+            condition: vec![0; n],
+            controllers: vec![p],
+            created_by: "test".into(),
+        };
+        let task = TaskInfo {
+            env_id: "PointMass-v0".into(),
+            dx: 1,
+            du: 1,
+            horizon: t,
+            conditions: vec![0],
+            reset_options: vec![gymwire_proto::Dict::new()],
+            metrics: Vec::new(),
+            dt: 0.05,
+        };
+        (demos, task)
+    }
+
+    #[test]
+    fn each_demo_is_weighted_by_a_density_fitted_without_it() {
+        let (demos, task) = demos_and_task();
+        let data = |density| {
+            let config = GclConfig { demo_density: density, ..GclConfig::default() };
+            DemoData::new(&demos, &task, &config).unwrap()
+        };
+        let (loo, in_sample) = (data(DemoDensity::Fitted), data(DemoDensity::FittedInSample));
+        // Samples of the condition use the full fit either way.
+        assert_eq!(loo.densities[loo.density_of_condition[0]], in_sample.densities[0]);
+        for i in 0..demos.len() {
+            assert_ne!(loo.density_of_demo[i], in_sample.density_of_demo[i]);
+            let x = &loo.trajectories[i].states;
+            let ll = |d: &DemoData| d.densities[d.density_of_demo[i]].log_likelihood(x, &d.commanded[i]).unwrap();
+            // The fit flatters the demos it saw.
+            assert!(ll(&loo) < ll(&in_sample), "demo {i}: left out {} vs in sample {}", ll(&loo), ll(&in_sample));
+        }
+    }
 }
