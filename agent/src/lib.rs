@@ -20,6 +20,7 @@
 //!   (Algorithm 2).
 //! - [`train`]: the GCL loop (Algorithm 1), its TOML config and checkpoint.
 //! - [`consistency`]: the paper's Appendix B evaluation.
+//! - [`experiment`]: the `gcl experiment` file (the paper's simulated experiments).
 //!
 //! Around them:
 //! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`), the only networking.
@@ -44,6 +45,7 @@ pub mod cost;
 pub mod demos;
 pub mod dynamics;
 pub mod error;
+pub mod experiment;
 pub mod ioc;
 mod linalg;
 pub mod optimize;

@@ -111,6 +111,28 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// One of the paper's simulated experiments (configs/nav2d.toml, reacher.toml, peg.toml):
+    /// demos from the true cost, GCL from random and demo init against relative-entropy IRL, the
+    /// regularization ablation, generalization to held-out starts; tables and plots.
+    Experiment {
+        /// The experiment (TOML; see `gcl::experiment`).
+        #[arg(long)]
+        config: PathBuf,
+        /// Run folder (default runs/<name>, or runs/<name>-tiny); rerunning resumes.
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Also write the tables into this Markdown file, between
+        /// `<!-- experiment:NAME:begin -->` and `<!-- experiment:NAME:end -->`.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+        /// Shrink every budget to seconds (one seed, two iterations of 20 steps): the test suite's
+        /// version of the command.
+        #[arg(long)]
+        tiny: bool,
+        /// Print a machine-readable summary (JSON) as the last line.
+        #[arg(long)]
+        json: bool,
+    },
     /// The paper's Appendix B consistency evaluation: KL(learned ‖ true) on the point mass for
     /// true and estimated demo weights, no importance weights and no MaxEnt, over seeds.
     Consistency {
@@ -316,6 +338,15 @@ fn main() -> ExitCode {
                 iterations,
                 ioc_steps,
                 conditions,
+                json,
+            })
+        }
+        Command::Experiment { config, run_dir, markdown, tiny, json } => {
+            cli::experiment::run_experiment(&cli::experiment::ExperimentArgs {
+                config: &config,
+                run_dir: run_dir.as_deref(),
+                markdown: markdown.as_deref(),
+                tiny,
                 json,
             })
         }

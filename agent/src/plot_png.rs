@@ -61,6 +61,36 @@ impl Canvas {
         Ok(out)
     }
 
+    /// A canvas holding `rgb` (row-major `[height, width, 3]`), e.g. a rendered frame; `None`
+    /// when the sizes disagree.
+    pub fn from_rgb(width: u32, height: u32, rgb: Vec<u8>) -> Option<Canvas> {
+        (rgb.len() == width as usize * height as usize * 3).then_some(Canvas { width, height, rgb })
+    }
+
+    /// Decodes an 8-bit RGB or RGBA PNG (what [`Canvas::to_png`] and renderers write).
+    pub fn from_png(bytes: &[u8]) -> Option<Canvas> {
+        let mut reader = png::Decoder::new(std::io::Cursor::new(bytes)).read_info().ok()?;
+        let mut buf = vec![0; reader.output_buffer_size()?];
+        let info = reader.next_frame(&mut buf).ok()?;
+        let (w, h) = (info.width, info.height);
+        let px = &buf[..info.buffer_size()];
+        let rgb = match (info.color_type, info.bit_depth) {
+            (png::ColorType::Rgb, png::BitDepth::Eight) => px.to_vec(),
+            (png::ColorType::Rgba, png::BitDepth::Eight) => px.chunks(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+            _ => return None,
+        };
+        Canvas::from_rgb(w, h, rgb)
+    }
+
+    /// Copies `src` with its top-left corner at `(x, y)`, clipped to this canvas.
+    pub fn blit(&mut self, src: &Canvas, x: u32, y: u32) {
+        for sy in 0..src.height {
+            for sx in 0..src.width {
+                self.put(i64::from(x + sx), i64::from(y + sy), src.pixel(sx, sy));
+            }
+        }
+    }
+
     /// Draws `text` with its top-left corner at `(x, y)` in the built-in 5×7 font, each font pixel
     /// a `scale`×`scale` square (clamped to 1..=16). Characters outside the font draw as a box.
     pub fn draw_text(&mut self, x: i32, y: i32, text: &str, color: [u8; 3], scale: u32) {
@@ -379,6 +409,22 @@ fn color_range(values: impl Iterator<Item = f64>) -> Option<(f64, f64, bool)> {
     }
 }
 
+/// Legend entries laid out in rows from `left` within `width`: each entry's `(x, row)` and the
+/// number of rows.
+fn legend_layout<'a>(labels: impl Iterator<Item = &'a str>, left: i64, width: i64) -> (Vec<(i64, i64)>, i64) {
+    let mut items = Vec::new();
+    let (mut lx, mut rows) = (left, 1i64);
+    for label in labels {
+        let w = 34 + text_width(label, 1) + 18;
+        if lx + w > width - 8 && lx > left {
+            (lx, rows) = (left, rows + 1);
+        }
+        items.push((lx, rows - 1));
+        lx += w;
+    }
+    (items, rows)
+}
+
 /// A 2D scalar field as a heat map with trajectories drawn over it.
 ///
 /// `field` is row-major `[ny, nx]`, sampled on a regular grid whose first and last columns lie at
@@ -398,16 +444,7 @@ pub fn heat_map(
 ) -> Canvas {
     // Lay the legend out first: its rows set the image height.
     let width = MAP_LEFT + MAP_W + BAR_GAP + BAR_W + MAP_RIGHT;
-    let mut items = Vec::new();
-    let (mut lx, mut rows) = (MAP_LEFT, 1i64);
-    for o in overlays {
-        let w = 34 + text_width(o.label, 1) + 18;
-        if lx + w > width - 8 && lx > MAP_LEFT {
-            (lx, rows) = (MAP_LEFT, rows + 1);
-        }
-        items.push((lx, rows - 1));
-        lx += w;
-    }
+    let (items, rows) = legend_layout(overlays.iter().map(|o| o.label), MAP_LEFT, width);
     let legend_top = MAP_TOP + MAP_H + 24;
     let height = legend_top + if overlays.is_empty() { 0 } else { rows * 16 } + 8;
     let mut c = Canvas::new(width as u32, height as u32);
@@ -476,6 +513,100 @@ pub fn heat_map(
             marker(&mut c, ((x + 24) as f64, (y + 3) as f64), o.color, (0, 0, width, height));
         }
         c.draw_text((x + 34) as i32, y as i32, o.label, TEXT, 1);
+    }
+    c
+}
+
+/// One series of an [`xy_chart`].
+pub struct Series<'a> {
+    /// The legend entry.
+    pub label: &'a str,
+    /// Line and dot color.
+    pub color: [u8; 3],
+    /// Polylines in data coordinates (one for a curve, several for a bundle of trajectories).
+    pub lines: Vec<Vec<(f64, f64)>>,
+    /// Dots at the points (curves of few points) or none (trajectories).
+    pub dots: bool,
+}
+
+/// Distinguishable line colors for series, in order.
+pub const PALETTE: [[u8; 3]; 6] =
+    [[31, 119, 180], [214, 39, 40], [44, 160, 44], [255, 127, 14], [148, 103, 189], [90, 90, 90]];
+
+/// Series of points on shared axes with a legend: curves (distance against samples, cost
+/// against time) or 2D trajectory sketches (`equal_aspect`: one unit is as long on both axes).
+/// Axis labels show the data range; non-finite points break a line.
+pub fn xy_chart(title: &str, x_label: &str, y_label: &str, series: &[Series], equal_aspect: bool) -> Canvas {
+    const LEFT: i64 = 72;
+    const TOP: i64 = 46;
+    const W: i64 = 560;
+    const H: i64 = 400;
+    let width = LEFT + W + 24;
+    let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
+    for &(x, y) in series.iter().flat_map(|s| s.lines.iter().flatten()) {
+        if x.is_finite() && y.is_finite() {
+            lo = (lo.0.min(x), lo.1.min(y));
+            hi = (hi.0.max(x), hi.1.max(y));
+        }
+    }
+    // No finite point at all: a unit frame.
+    if lo.0 > hi.0 {
+        (lo, hi) = ((0.0, 0.0), (1.0, 1.0));
+    }
+    let pad = |a: f64, b: f64| if b > a { 0.04 * (b - a) } else { 0.5 * a.abs().max(1.0) };
+    let (mut xr, mut yr) =
+        ((lo.0 - pad(lo.0, hi.0), hi.0 + pad(lo.0, hi.0)), (lo.1 - pad(lo.1, hi.1), hi.1 + pad(lo.1, hi.1)));
+    if equal_aspect {
+        // Widen the narrower range so that data units per pixel agree.
+        let per_px = ((xr.1 - xr.0) / W as f64).max((yr.1 - yr.0) / H as f64);
+        let (cx, cy) = (0.5 * (xr.0 + xr.1), 0.5 * (yr.0 + yr.1));
+        xr = (cx - 0.5 * per_px * W as f64, cx + 0.5 * per_px * W as f64);
+        yr = (cy - 0.5 * per_px * H as f64, cy + 0.5 * per_px * H as f64);
+    }
+    let (items, rows) = legend_layout(series.iter().map(|s| s.label), LEFT, width);
+    let legend_top = TOP + H + 34;
+    let height = legend_top + rows * 16 + 8;
+    let mut c = Canvas::new(width as u32, height as u32);
+    let scale = if text_width(title, 2) <= width - LEFT { 2 } else { 1 };
+    c.draw_text(LEFT as i32, 8, title, TEXT, scale as u32);
+    let plot: Rect = (LEFT, TOP, LEFT + W - 1, TOP + H - 1);
+    c.frame(plot, FRAME);
+    let (xl, xh) = (fmt_num(xr.0), fmt_num(xr.1));
+    c.draw_text(plot.0 as i32, plot.3 as i32 + 6, &xl, TEXT, 1);
+    c.draw_text((plot.2 - text_width(&xh, 1)) as i32, plot.3 as i32 + 6, &xh, TEXT, 1);
+    c.draw_text(((plot.0 + plot.2) / 2 - text_width(x_label, 1) / 2) as i32, plot.3 as i32 + 18, x_label, TEXT, 1);
+    for (label, y) in [(fmt_num(yr.1), plot.1), (fmt_num(yr.0), plot.3 - 6)] {
+        c.draw_text((plot.0 - 6 - text_width(&label, 1)) as i32, y as i32, &label, TEXT, 1);
+    }
+    c.draw_text(LEFT as i32, (TOP - 12) as i32, y_label, TEXT, 1);
+    let to_px = |(x, y): (f64, f64)| {
+        let u = (x - xr.0) / (xr.1 - xr.0);
+        let v = (y - yr.0) / (yr.1 - yr.0);
+        (LEFT as f64 + u * (W - 1) as f64, TOP as f64 + (1.0 - v) * (H - 1) as f64)
+    };
+    for s in series {
+        for line in &s.lines {
+            let mut prev: Option<(f64, f64)> = None;
+            for &p in line {
+                if !(p.0.is_finite() && p.1.is_finite()) {
+                    prev = None;
+                    continue;
+                }
+                let q = to_px(p);
+                if let Some(r) = prev {
+                    c.line(r, q, 2, s.color, plot);
+                }
+                if s.dots {
+                    c.disc(q.0.round() as i64, q.1.round() as i64, 3, s.color, plot);
+                }
+                prev = Some(q);
+            }
+        }
+    }
+    for (s, &(x, row)) in series.iter().zip(&items) {
+        let y = legend_top + row * 16;
+        c.line((x as f64, (y + 3) as f64), ((x + 24) as f64, (y + 3) as f64), 2, s.color, (0, 0, width, height));
+        c.draw_text((x + 34) as i32, y as i32, s.label, TEXT, 1);
     }
     c
 }

@@ -8,13 +8,15 @@
 //! - `grpc://HOST:PORT`: one session with several env instances on the server and one
 //!   `Rollout` request for the whole batch, each spec carrying its own controller; the server
 //!   runs the controllers next to the physics and spreads the specs over its instances.
+//! - `spawn:ENV_ID`: as `grpc://`, against a `gymwire-serve ENV_ID` (the Python server) that
+//!   the sampler starts on a free loopback port and stops when it is dropped.
 //!
 //! The sampler checks once, at connect time, that the env has flat Box spaces (the state is
 //! the flattened observation, the action a vector), so the hot path only moves numbers.
 
 use std::num::NonZeroUsize;
 
-use gymwire_bridge::{Address, BridgeError, Client, ClientConfig, OpenOptions, Session};
+use gymwire_bridge::{Address, BridgeError, Client, ClientConfig, OpenOptions, Session, SpawnOptions, SpawnedServer};
 use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::rollout::{RolloutSpec, Trajectory, rollout};
 use gymwire_proto::{Env, EnvSpec, Space};
@@ -43,12 +45,20 @@ pub struct Sampler {
 }
 
 enum Backend {
-    Local { envs: Vec<Box<dyn Env>> },
-    Grpc { runtime: tokio::runtime::Runtime, session: Box<Option<Session>> },
+    Local {
+        envs: Vec<Box<dyn Env>>,
+    },
+    /// Fields drop in order: the server of a `spawn:` address stops after the session.
+    Grpc {
+        runtime: tokio::runtime::Runtime,
+        session: Box<Option<Session>>,
+        server: Option<SpawnedServer>,
+    },
 }
 
 impl Sampler {
-    /// Connects to `address` (`local:ENV_ID` or `grpc://HOST:PORT`) and checks the env's spaces.
+    /// Connects to `address` (`local:ENV_ID`, `grpc://HOST:PORT` or `spawn:ENV_ID`) and checks the
+    /// env's spaces.
     pub fn connect(address: &str, opts: &SamplerOptions) -> Result<Sampler> {
         let env_err = |reason: String| Error::Env { address: address.to_string(), reason };
         let bridge_err = |e: BridgeError| env_err(e.to_string());
@@ -67,25 +77,15 @@ impl Sampler {
                 let envs = (0..n).map(|_| registry.make(&env_id, None)).collect::<gymwire_proto::Result<Vec<_>>>()?;
                 (envs[0].spec().clone(), Backend::Local { envs })
             }
-            Address::Grpc { authority } => {
-                let runtime = tokio::runtime::Builder::new_multi_thread()
-                    .worker_threads(1)
-                    .thread_name("gcl-sampler")
-                    .enable_all()
-                    .build()
-                    .map_err(|e| env_err(format!("cannot start the client runtime: {e}")))?;
-                let mut options = OpenOptions::env(opts.env_id.clone().unwrap_or_default());
-                options.num_envs = u32::try_from(opts.parallel).unwrap_or(u32::MAX);
-                let session = runtime.block_on(async {
-                    let client = Client::connect(&authority, opts.client.clone()).await?;
-                    if opts.parallel > 0 {
-                        let h = client.handshake(&options.env_id).await?;
-                        options.num_envs = options.num_envs.min(h.max_num_envs.max(1));
-                    }
-                    Ok::<_, BridgeError>(client.open(&options).await?)
-                });
-                let session = session.map_err(bridge_err)?;
-                (session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)) })
+            Address::Grpc { authority } => connect_grpc(&authority, opts, None).map_err(bridge_err)?,
+            Address::Spawn { env_id } => {
+                let spawn = SpawnOptions {
+                    max_num_envs: (opts.parallel > 0).then(|| u32::try_from(opts.parallel).unwrap_or(u32::MAX)),
+                    ..SpawnOptions::default()
+                };
+                let server = SpawnedServer::start(&env_id, &spawn).map_err(bridge_err)?;
+                let authority = server.authority().to_string();
+                connect_grpc(&authority, opts, Some(server)).map_err(bridge_err)?
             }
         };
         let (dx, du) = flat_box_dims(&spec)?;
@@ -100,6 +100,14 @@ impl Sampler {
     /// (dX, dU): the flattened observation and action sizes.
     pub fn dims(&self) -> (usize, usize) {
         (self.dx, self.du)
+    }
+
+    /// Peak resident memory of the server this sampler started (`spawn:` addresses), in bytes.
+    pub fn server_peak_rss_bytes(&self) -> Option<u64> {
+        match &self.backend {
+            Backend::Grpc { server: Some(s), .. } => s.peak_rss_bytes(),
+            _ => None,
+        }
     }
 
     /// The address this sampler was connected with.
@@ -131,7 +139,7 @@ impl Sampler {
         let address = &self.address;
         let out = match &mut self.backend {
             Backend::Local { envs } => sample_local(envs, horizon, batch)?,
-            Backend::Grpc { runtime, session } => {
+            Backend::Grpc { runtime, session, .. } => {
                 let session = session
                     .as_mut()
                     .as_mut()
@@ -162,13 +170,42 @@ impl Sampler {
 
 impl Drop for Sampler {
     fn drop(&mut self) {
-        if let Backend::Grpc { runtime, session } = &mut self.backend
+        if let Backend::Grpc { runtime, session, .. } = &mut self.backend
             && let Some(s) = session.take()
         {
             // Best effort: the server closes the instances when the stream ends anyway.
             let _ = runtime.block_on(s.close());
         }
     }
+}
+
+/// One session on the server at `authority`, with as many instances as `opts.parallel` asks
+/// (at most the server's limit).
+fn connect_grpc(
+    authority: &str,
+    opts: &SamplerOptions,
+    server: Option<SpawnedServer>,
+) -> std::result::Result<(EnvSpec, Backend), BridgeError> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("gcl-sampler")
+        .enable_all()
+        .build()
+        .map_err(|e| BridgeError::Connect {
+            addr: authority.to_string(),
+            reason: format!("cannot start the client runtime: {e}"),
+        })?;
+    let mut options = OpenOptions::env(opts.env_id.clone().unwrap_or_default());
+    options.num_envs = u32::try_from(opts.parallel).unwrap_or(u32::MAX);
+    let session = runtime.block_on(async {
+        let client = Client::connect(authority, opts.client.clone()).await?;
+        if opts.parallel > 0 {
+            let h = client.handshake(&options.env_id).await?;
+            options.num_envs = options.num_envs.min(h.max_num_envs.max(1));
+        }
+        Ok::<_, BridgeError>(client.open(&options).await?)
+    })?;
+    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server }))
 }
 
 /// Splits the batch into contiguous chunks, one per env, run on scoped threads.

@@ -3,28 +3,18 @@
 //! the consistency command, and the refusals of bad configs and checkpoints.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn gcl_bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gcl"))
 }
 
+mod common;
+use common::{last_json, ok};
+
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gymwire-gcl-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn ok(out: &Output) -> String {
-    let (o, e) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "gcl failed\nstdout:\n{o}\nstderr:\n{e}");
-    o.to_string()
-}
-
-fn last_json(stdout: &str) -> serde_json::Value {
-    serde_json::from_str(stdout.lines().last().unwrap()).unwrap()
+    common::tmp("gcl-train", name)
 }
 
 /// Demos for PointMass conditions 0 and 1 (3 each), from `gcl demos`.

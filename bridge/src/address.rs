@@ -17,6 +17,12 @@ pub enum Address {
         /// The env id.
         env_id: String,
     },
+    /// A Python server (`gymwire-serve ENV_ID`) started for the caller on a free loopback port
+    /// and stopped afterwards, `spawn:ENV_ID` (see [`crate::spawn`]).
+    Spawn {
+        /// The env id, as `gymwire-serve` takes it (a Gymnasium id, `module:Class`, ...).
+        env_id: String,
+    },
 }
 
 impl Address {
@@ -38,7 +44,13 @@ impl Address {
             }
             return Ok(Address::Local { env_id: id.to_string() });
         }
-        Err(bad("expected grpc://HOST:PORT or local:ENV_ID"))
+        if let Some(id) = s.strip_prefix("spawn:") {
+            if id.is_empty() {
+                return Err(bad("expected spawn:ENV_ID, e.g. spawn:gymwire/Reacher3Link-v0"));
+            }
+            return Ok(Address::Spawn { env_id: id.to_string() });
+        }
+        Err(bad("expected grpc://HOST:PORT, local:ENV_ID or spawn:ENV_ID"))
     }
 }
 
@@ -47,6 +59,7 @@ impl fmt::Display for Address {
         match self {
             Address::Grpc { authority } => write!(f, "grpc://{authority}"),
             Address::Local { env_id } => write!(f, "local:{env_id}"),
+            Address::Spawn { env_id } => write!(f, "spawn:{env_id}"),
         }
     }
 }
@@ -62,7 +75,11 @@ mod tests {
             Address::Grpc { authority: "127.0.0.1:50051".into() }
         );
         assert_eq!(Address::parse("local:Nav2D-v0").unwrap(), Address::Local { env_id: "Nav2D-v0".into() });
-        for bad in ["127.0.0.1:50051", "grpc://host", "grpc://h:99999", "local:", "zmq://x"] {
+        assert_eq!(
+            Address::parse("spawn:gymwire/PegInsertion-v0").unwrap(),
+            Address::Spawn { env_id: "gymwire/PegInsertion-v0".into() }
+        );
+        for bad in ["127.0.0.1:50051", "grpc://host", "grpc://h:99999", "local:", "spawn:", "zmq://x"] {
             let e = Address::parse(bad).unwrap_err().to_string();
             assert!(e.contains("expected"), "{bad}: {e}");
         }

@@ -28,6 +28,14 @@ pub enum BridgeError {
         /// Why.
         reason: String,
     },
+    /// A `spawn:` server could not be started.
+    #[error("cannot start gymwire-serve for {env_id}: {reason}")]
+    Spawn {
+        /// The env it was to serve.
+        env_id: String,
+        /// What went wrong.
+        reason: String,
+    },
     /// The server stopped with an error.
     #[error("server failed: {0}")]
     Serve(String),

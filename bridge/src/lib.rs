@@ -1,7 +1,8 @@
 //! gymwire transports.
 //!
 //! # Layout
-//! - [`address`]: `grpc://HOST:PORT` and `local:ENV_ID`.
+//! - [`address`]: `grpc://HOST:PORT`, `local:ENV_ID` and `spawn:ENV_ID`.
+//! - [`spawn`]: the Python server started for a `spawn:` address.
 //! - [`config`]: [`ServerConfig`] and [`ClientConfig`], with defaults.
 //! - [`session`]: the server side of one session, transport-independent (validation, autoreset,
 //!   rollouts). Every transport's server drives this one type.
@@ -19,6 +20,7 @@ pub mod grpc_client;
 pub mod grpc_server;
 pub mod remote_env;
 pub mod session;
+pub mod spawn;
 
 pub use address::Address;
 pub use config::{ClientConfig, ServerConfig};
@@ -26,3 +28,4 @@ pub use error::BridgeError;
 pub use grpc_client::{BatchStep, Client, Handshake, OpenOptions, Session};
 pub use grpc_server::{EnvServer, RunningServer, spawn};
 pub use remote_env::{RemoteEnv, make_env};
+pub use spawn::{SpawnOptions, SpawnedServer};

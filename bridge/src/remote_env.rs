@@ -20,6 +20,9 @@ pub struct RemoteEnv {
     session: Mutex<Option<Session>>,
     spec: EnvSpec,
     supports_state: bool,
+    /// The server of a `spawn:` address, stopped after the session closes (fields drop after
+    /// `Drop::drop` has closed it).
+    server: Option<crate::spawn::SpawnedServer>,
 }
 
 impl RemoteEnv {
@@ -40,7 +43,7 @@ impl RemoteEnv {
         })?;
         let spec = session.spec().clone();
         let supports_state = session.handshake().has("state");
-        Ok(RemoteEnv { runtime, session: Mutex::new(Some(session)), spec, supports_state })
+        Ok(RemoteEnv { runtime, session: Mutex::new(Some(session)), spec, supports_state, server: None })
     }
 
     /// Runs `f` on the open session.
@@ -94,5 +97,11 @@ pub fn make_env(address: &str, config: ClientConfig) -> Result<Box<dyn Env>, Bri
     match Address::parse(address)? {
         Address::Local { env_id } => Ok(gymwire_envs::registry().make(&env_id, None)?),
         Address::Grpc { authority } => Ok(Box::new(RemoteEnv::connect(&authority, &OpenOptions::default(), config)?)),
+        Address::Spawn { env_id } => {
+            let server = crate::spawn::SpawnedServer::start(&env_id, &crate::spawn::SpawnOptions::default())?;
+            let mut env = RemoteEnv::connect(server.authority(), &OpenOptions::default(), config)?;
+            env.server = Some(server);
+            Ok(Box::new(env))
+        }
     }
 }

@@ -168,7 +168,7 @@ pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
     println!("{table}\n{note}");
     if let Some(path) = a.markdown {
         let marker = if a.cost_init == CostInit::Identity { "consistency" } else { "consistency-random-init" };
-        write_between_markers(path, marker, &format!("{table}\n{note}"))?;
+        super::write_between_markers(path, marker, &format!("{table}\n{note}"))?;
         eprintln!("gcl consistency: wrote the table into {}", path.display());
     }
     if a.json {
@@ -181,19 +181,4 @@ pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
         println!("{}", json!({"consistency": v}));
     }
     Ok(())
-}
-
-/// Replaces the text between the consistency markers of `path` (appending the markers and
-/// the text when the file has none; creating the file when it does not exist). Atomic.
-fn write_between_markers(path: &Path, marker: &str, text: &str) -> Result<()> {
-    let (begin, end) = (format!("<!-- {marker}:begin -->"), format!("<!-- {marker}:end -->"));
-    let old = std::fs::read_to_string(path).unwrap_or_default();
-    let block = format!("{begin}\n{text}{end}");
-    let new = match (old.find(&begin), old.find(&end)) {
-        (Some(b), Some(e)) if e > b => format!("{}{block}{}", &old[..b], &old[e + end.len()..]),
-        _ => format!("{old}{}{block}\n", if old.is_empty() || old.ends_with('\n') { "" } else { "\n" }),
-    };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().and_then(|n| n.to_str()).context("the Markdown path has no file name")?;
-    super::write_atomic(dir, name, new.as_bytes())
 }

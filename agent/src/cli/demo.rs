@@ -97,25 +97,58 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
 /// noisy rollouts of the final controllers (two from the first starts, one from the others).
 pub(crate) fn expert_demos(conditions: &[usize], iterations: usize) -> Result<Demos> {
     let mut sampler = Sampler::connect("local:Nav2D-v0", &SamplerOptions::default())?;
-    let (dx, du) = sampler.dims();
     let mut config =
         OptimizeConfig { conditions: conditions.to_vec(), iterations, init: Init::Lqr, ..OptimizeConfig::default() };
     config.algorithm.traj_opt.kl_step = 1.0;
-    let task = TaskInfo::new(sampler.spec(), dx, du, &config)?;
-    let cost = gcl::cost::true_cost(sampler.spec(), dx, du)?;
-    let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(&mut sampler, &task, &config)?)?;
-    eprintln!(
-        "gcl demo: optimizing the expert controllers under the true cost ({} starts, {iterations} iterations)",
-        conditions.len()
-    );
-    optimize::run(&mut sampler, &task, &mut alg, cost.as_ref(), &config, |_, _| Ok(()))?;
-    let policies = alg.policies();
-    let mut trajs = optimize::sample_conditions(&mut sampler, &task, &policies, 2, 0xD3_05, Some(u64::MAX - 2))?;
     let extra = 40usize.saturating_sub(conditions.len()).min(conditions.len());
-    for (m, t) in trajs.iter_mut().enumerate() {
-        t.truncate(if m < extra { 2 } else { 1 });
+    let per_condition: Vec<usize> = (0..conditions.len()).map(|m| if m < extra { 2 } else { 1 }).collect();
+    Ok(expert_demos_from(&mut sampler, &config, &per_condition, "gcl demo".into())?.0)
+}
+
+/// Demonstrations as the paper made them: the policy step under the task's true cost with
+/// `config`, then `per_condition[m]` noisy rollouts of condition m's final controller. Returns
+/// the demos and their rollouts (with the env's `info`) by condition.
+pub(crate) fn expert_demos_from(
+    sampler: &mut Sampler,
+    config: &OptimizeConfig,
+    per_condition: &[usize],
+    created_by: String,
+) -> Result<(Demos, Vec<Vec<gymwire_proto::rollout::Trajectory>>)> {
+    let (dx, du) = sampler.dims();
+    let task = TaskInfo::new(sampler.spec(), dx, du, config)?;
+    if per_condition.len() != task.conditions.len() || per_condition.contains(&0) {
+        anyhow::bail!(
+            "every one of the {} expert conditions needs at least one demonstration ({} asked for)",
+            task.conditions.len(),
+            per_condition.iter().sum::<usize>()
+        );
     }
-    Ok(Demos::from_rollouts(&task, &sampler.spec().metadata, &policies, &trajs, "gcl demo".into())?)
+    let cost = gcl::cost::true_cost(sampler.spec(), dx, du)?;
+    let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(sampler, &task, config)?)?;
+    eprintln!(
+        "gcl: optimizing the expert controllers under the true cost ({} conditions, {} iterations)",
+        task.conditions.len(),
+        config.iterations
+    );
+    let bar = indicatif::ProgressBar::new(config.iterations as u64);
+    let last = optimize::run(sampler, &task, &mut alg, cost.as_ref(), config, |s, _| {
+        bar.inc(1);
+        bar.set_message(format!("cost {:.3}", s.cost));
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    if let Some(s) = last.last() {
+        let m: String = s.metrics.iter().map(|(k, v)| format!(" {k} {v:.4}")).collect();
+        eprintln!("gcl: expert after {} iterations: cost {:.3}{m}", s.iteration + 1, s.cost);
+    }
+    let policies = alg.policies();
+    let most = per_condition.iter().copied().max().unwrap_or(1);
+    let mut trajs = optimize::sample_conditions(sampler, &task, &policies, most, 0xD3_05, Some(u64::MAX - 2))?;
+    for (t, &n) in trajs.iter_mut().zip(per_condition) {
+        t.truncate(n);
+    }
+    let d = Demos::from_rollouts(&task, &sampler.spec().metadata, &policies, &trajs, created_by)?;
+    Ok((d, trajs))
 }
 
 /// The goal of the Nav2D task from the demos' metadata.

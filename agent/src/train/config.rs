@@ -235,7 +235,7 @@ impl TrainConfig {
 }
 
 /// A TOML error with, for an unknown key, the nearest valid one.
-fn explain(e: &toml::de::Error) -> String {
+pub(crate) fn explain(e: &toml::de::Error) -> String {
     let msg = e.message().to_string();
     let mut out = msg.clone();
     if let Some(rest) = msg.strip_prefix("unknown field `")
@@ -267,19 +267,23 @@ fn edit_distance(a: &str, b: &str) -> usize {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    #[test]
-    fn the_documented_example_parses_to_the_defaults() {
-        let doc = include_str!("config.rs");
-        let example: String = doc
+    /// The first ```` ```toml ```` block of a module's `//!` docs, as a file.
+    pub(crate) fn toml_example(source: &str) -> String {
+        source
             .lines()
             .skip_while(|l| !l.starts_with("//! ```toml"))
             .skip(1)
             .take_while(|l| !l.starts_with("//! ```"))
             .map(|l| l.trim_start_matches("//!").trim_start().to_string() + "\n")
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn the_documented_example_parses_to_the_defaults() {
+        let example = toml_example(include_str!("config.rs"));
         let c = TrainConfig::parse(&example, "example").unwrap();
         let d = TrainConfig::default();
         assert_eq!((c.iterations, c.ioc, c.policy, c.env), (d.iterations, d.ioc, d.policy, d.env));

@@ -384,8 +384,42 @@ impl Gcl {
         demos: &DemoData,
         true_cost: Option<&(dyn Cost + Sync)>,
     ) -> Result<GclSummary> {
+        self.step(sampler, task, config, demos, true_cost, true)
+    }
+
+    /// One iteration of the relative-entropy IRL baseline (Boularias et al. 2011) in this
+    /// framework: sampling and the cost update as in [`Self::iteration`], but no policy step, so
+    /// every sample comes from the initial controllers (a fixed sampling distribution, whose
+    /// density is the importance weight's). What GCL adds over it is exactly the adaptation of
+    /// the sampler to the current cost. [`Self::iteration_count`] does not advance;
+    /// [`Self::sampled_iterations`] does.
+    pub fn fixed_sampling_iteration(
+        &mut self,
+        sampler: &mut Sampler,
+        task: &TaskInfo,
+        config: &GclConfig,
+        demos: &DemoData,
+        true_cost: Option<&(dyn Cost + Sync)>,
+    ) -> Result<GclSummary> {
+        self.step(sampler, task, config, demos, true_cost, false)
+    }
+
+    /// Iterations whose samples are in the background set (for GCL, [`Self::iteration_count`]).
+    pub fn sampled_iterations(&self) -> usize {
+        self.history.first().map_or(0, Vec::len)
+    }
+
+    fn step(
+        &mut self,
+        sampler: &mut Sampler,
+        task: &TaskInfo,
+        config: &GclConfig,
+        demos: &DemoData,
+        true_cost: Option<&(dyn Cost + Sync)>,
+        policy_step: bool,
+    ) -> Result<GclSummary> {
         let started = Instant::now();
-        let itr = self.iteration_count();
+        let itr = self.sampled_iterations();
         let run = &config.run;
         if run.samples_per_condition < 2 {
             return Err(Error::TooFewSamples {
@@ -420,7 +454,11 @@ impl Gcl {
         let ioc_seconds = ioc_started.elapsed().as_secs_f64();
         let cost = next.ioc.params.cost();
         let policy_started = Instant::now();
-        let reports = next.algorithm.iteration(&sets, &cost, Some(&previous)).map_err(|e| at_iteration(itr, e))?;
+        let reports = if policy_step {
+            next.algorithm.iteration(&sets, &cost, Some(&previous)).map_err(|e| at_iteration(itr, e))?
+        } else {
+            Vec::new()
+        };
         let policy_wall = policy_started.elapsed().as_secs_f64();
         // Conditions run on parallel threads, so their own clocks overlap; the wall time of the
         // step is split between dynamics and policy in the ratio of their summed clocks.
@@ -432,13 +470,16 @@ impl Gcl {
             Some(c) => Some(mean_cost(c, &sets)?),
             None => None,
         };
-        let mean = |f: &dyn Fn(&ConditionReport) -> f64| reports.iter().map(f).sum::<f64>() / reports.len() as f64;
+        let mean = |f: &dyn Fn(&ConditionReport) -> f64| {
+            if reports.is_empty() { 0.0 } else { reports.iter().map(f).sum::<f64>() / reports.len() as f64 }
+        };
+        let learned_cost = if policy_step { mean(&|r| r.sample_cost) } else { mean_cost(&cost, &sets)? };
         let summary = GclSummary {
             iteration: itr,
             ioc_first: report.first,
             ioc_last: report.last,
             ioc_steps_per_second: if report.seconds > 0.0 { report.steps as f64 / report.seconds } else { 0.0 },
-            learned_cost: mean(&|r| r.sample_cost),
+            learned_cost,
             true_cost,
             kl: mean(&|r| r.kl),
             kl_target: mean(&|r| r.kl_target),

@@ -159,6 +159,16 @@ async fn run(cmd: Command) -> Result<ExitCode> {
 pub(crate) async fn with_server<T>(address: &str, f: impl AsyncFnOnce(String) -> Result<T>) -> Result<(T, String)> {
     match Address::parse(address)? {
         Address::Grpc { authority } => Ok((f(authority).await?, address.to_string())),
+        Address::Spawn { env_id } => {
+            let server = tokio::task::spawn_blocking(move || {
+                gymwire_bridge::SpawnedServer::start(&env_id, &gymwire_bridge::SpawnOptions::default())
+            })
+            .await??;
+            let authority = server.authority().to_string();
+            let out = f(authority.clone()).await;
+            drop(server);
+            Ok((out?, format!("{address} (gymwire-serve on grpc://{authority})")))
+        }
         Address::Local { env_id } => {
             let registry = gymwire_envs::registry().only(&env_id)?;
             // The in-process server gets a runtime of its own, as a separate server process

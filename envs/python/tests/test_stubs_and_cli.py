@@ -58,6 +58,24 @@ def test_serve_a_class_from_a_module_with_kwargs_and_stop_on_sigterm() -> None:
             proc.kill()
 
 
+def test_stop_on_stdin_eof_ends_the_server_with_its_parent() -> None:
+    # What gcl's spawn: addresses rely on: the parent holds the pipe, and when it goes (however it
+    # dies) the server stops cleanly instead of lingering.
+    exe = Path(sys.executable).with_name("gymwire-serve")
+    proc = subprocess.Popen([str(exe), "CartPole-v1", "--listen", "127.0.0.1:0", "--stop-on-stdin-eof"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdin is not None
+        assert "grpc://127.0.0.1:" in proc.stdout.readline()
+        time.sleep(0.2)
+        assert proc.poll() is None, "the server must keep serving while the pipe is open"
+        proc.stdin.close()
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 def test_serve_with_kwargs() -> None:
     proc, address = _serve("Reacher-v5", "--kwargs", '{"frame_skip": 4}')
     try:

@@ -352,6 +352,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="what per-step calls do with out-of-bounds actions")
     p.add_argument("--max-message-bytes", type=int, default=64 << 20, help="largest message accepted")
     p.add_argument("--max-sessions", type=int, default=64, help="most sessions open at once")
+    p.add_argument("--stop-on-stdin-eof", action="store_true",
+                   help="stop when standard input closes: a parent that starts the server for itself (gcl's "
+                        "spawn: addresses) keeps the pipe open, so the server ends with it, even after a SIGKILL")
     return p.parse_args(argv)
 
 
@@ -379,6 +382,13 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if args.stop_on_stdin_eof:
+        def watch_stdin() -> None:
+            # read() returns at EOF: the parent closed the pipe or died.
+            while sys.stdin.buffer.read(4096):
+                pass
+            stop.set()
+        threading.Thread(target=watch_stdin, name="gymwire-stdin-watch", daemon=True).start()
     stop.wait()
     servicer.closing.set()
     server.stop(grace=5).wait()

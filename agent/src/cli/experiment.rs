@@ -1,0 +1,1005 @@
+//! `gcl experiment --config configs/TASK.toml`: one of the paper's simulated experiments, from
+//! the demonstrations to the tables and plots (see `docs/experiments.md`).
+//!
+//! 1. **Demonstrations**: the policy step under the true cost on the `[expert]` conditions,
+//!    then noisy rollouts of the final controllers (`demos.safetensors`).
+//! 2. **Main comparison** (the paper's Figure 2): GCL from each `[main] inits` over `seeds` runs
+//!    on the `[train] conditions`, and the relative-entropy IRL baseline on the same conditions
+//!    with the same samples per iteration: its cost learned from samples of the fixed initial
+//!    controllers, then re-optimized by the policy step; the task metric at the last step of
+//!    noisy samples against the number of samples used, the demos' own value as reference.
+//! 3. **Regularization ablation** (Appendix E): full, without lcr, without mono.
+//! 4. **Generalization**: each learned cost re-optimized from the held-out starts, against the
+//!    controllers learned during IOC on the training conditions.
+//!
+//! The run folder (`runs/NAME` by default) holds `experiment.toml` (the resolved settings), the
+//! demos, one `gcl train` run folder per GCL run (resumed per iteration after a kill), a
+//! `result.json` per finished unit (skipped when rerun), `results.json`, `results.md` and the
+//! plots. `--markdown FILE` puts the tables between `<!-- experiment:NAME:begin/end -->` there.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use gcl::algorithm::TrajOptAlgorithm;
+use gcl::cost::Cost;
+use gcl::cost::neural::NeuralCost;
+use gcl::experiment::{ExperimentConfig, Variant, reset_options};
+use gcl::optimize::{self, Init, OptimizeConfig, TaskInfo};
+use gcl::plot_png::{self, PALETTE, Series};
+use gcl::sample::SampleSet;
+use gcl::sampler::{Sampler, SamplerOptions};
+use gcl::train::config::TrainConfig;
+use gcl::train::{Gcl, PolicyInit};
+use gymwire_bridge::{Address, SpawnOptions, SpawnedServer};
+use gymwire_proto::rollout::Trajectory;
+
+use super::train::{Session, train};
+
+/// What the command line sets.
+pub(crate) struct ExperimentArgs<'a> {
+    pub(crate) config: &'a Path,
+    pub(crate) run_dir: Option<&'a Path>,
+    pub(crate) markdown: Option<&'a Path>,
+    /// Every budget shrunk to seconds (the test suite's version of the command).
+    pub(crate) tiny: bool,
+    pub(crate) json: bool,
+}
+
+/// The task metric (and success rate) of one set of controllers.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+struct Score {
+    /// Mean over conditions and noisy samples of the metric at the last step (JSON `null` where
+    /// it is not a number).
+    #[serde(deserialize_with = "nan_if_null")]
+    samples: f64,
+    /// Mean over conditions of the metric of the controllers' means (no noise); the demos have
+    /// none.
+    means: Option<f64>,
+    /// Fraction of noisy samples that succeed, where the task has a success metric.
+    success_samples: Option<f64>,
+    /// Fraction of conditions whose mean controller succeeds.
+    success_means: Option<f64>,
+}
+
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// What a unit of the experiment keeps (its `result.json`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+struct UnitResult {
+    /// `gcl-zero-s0`, `relent-s1`, `no_lcr-demos-s0`, ...
+    label: String,
+    /// `(samples used, metric of noisy samples at the last step)`.
+    curve: Vec<(f64, f64)>,
+    /// The final controllers on the training conditions.
+    score: Score,
+    /// The learned cost re-optimized from the held-out starts.
+    held_out: Option<Score>,
+    /// Per baseline budget: `(budget in iterations, samples used, score after re-optimization)`.
+    budgets: Vec<(usize, f64, Score)>,
+    /// State-plane polylines of the final noisy samples (seed-0 runs, for the sketch).
+    sketch: Vec<Vec<(f64, f64)>>,
+    /// Learned cost per time step, mean over the demos and over the final samples; the true
+    /// cost likewise where known.
+    cost_along: Option<CostAlong>,
+    seconds: f64,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+struct CostAlong {
+    demos_learned: Vec<f64>,
+    samples_learned: Vec<f64>,
+    demos_true: Option<Vec<f64>>,
+    samples_true: Option<Vec<f64>>,
+}
+
+/// The demonstrations' unit: their score and the time they took.
+#[derive(Serialize, Deserialize)]
+struct DemoUnit {
+    score: Score,
+    seconds: f64,
+}
+
+/// Time and memory over every invocation of one experiment (`usage.json`): a resumed or
+/// rerun experiment reports what the whole took, not what its last invocation did.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+struct Usage {
+    /// Sum of the units' own times (demos, each run), seconds.
+    compute_seconds: f64,
+    /// Largest peak resident memory of the agent process over the invocations, bytes.
+    peak_agent: Option<u64>,
+    /// Likewise for the env server it spawned.
+    peak_server: Option<u64>,
+}
+
+/// The experiment as it runs: settings, folders, the env address.
+struct Experiment {
+    cfg: ExperimentConfig,
+    dir: PathBuf,
+    address: String,
+    demos: PathBuf,
+    sketch: Option<[usize; 2]>,
+    units_done: usize,
+    started: Instant,
+    /// Sum of the units' times (see [`Usage`]).
+    compute_seconds: f64,
+}
+
+pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
+    let started = Instant::now();
+    let mut cfg = ExperimentConfig::load(a.config)?;
+    if a.tiny {
+        shrink(&mut cfg);
+    }
+    let dir = match a.run_dir {
+        Some(d) => d.to_path_buf(),
+        None => PathBuf::from("runs").join(if a.tiny { format!("{}-tiny", cfg.name) } else { cfg.name.clone() }),
+    };
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let resolved = toml::to_string(&cfg).context("writing the resolved config")?;
+    if let Ok(saved) = std::fs::read_to_string(dir.join("experiment.toml"))
+        && saved != resolved
+    {
+        bail!(
+            "{} holds an experiment with other settings (its experiment.toml differs); use another --run-dir, \
+             or delete it to start over",
+            dir.display()
+        );
+    }
+    super::write_atomic(&dir, "experiment.toml", resolved.as_bytes())?;
+
+    // One server for the whole experiment: every GCL run reconnects to it.
+    let server = match gymwire_bridge::Address::parse(&cfg.env).map_err(|e| anyhow::anyhow!("{e}"))? {
+        Address::Spawn { env_id } => {
+            eprintln!("gcl experiment: starting gymwire-serve {env_id}");
+            let opts = SpawnOptions { max_num_envs: Some(cfg.parallel.max(1) as u32), ..SpawnOptions::default() };
+            Some(SpawnedServer::start(&env_id, &opts)?)
+        }
+        _ => None,
+    };
+    let address = server.as_ref().map_or_else(|| cfg.env.clone(), |s| format!("grpc://{}", s.authority()));
+    let sketch = sketch_axes(&cfg);
+    let mut x = Experiment {
+        demos: dir.join("demos.safetensors"),
+        cfg,
+        dir,
+        address,
+        sketch,
+        units_done: 0,
+        started,
+        compute_seconds: 0.0,
+    };
+
+    let demo_score = x.demos()?;
+    let main = x.main()?;
+    let ablation = x.ablation(&main)?;
+    let tables = Tables { demo: demo_score, main, ablation };
+    let seconds = started.elapsed().as_secs_f64();
+    let saved: Usage = std::fs::read_to_string(x.dir.join("usage.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let max = |a: Option<u64>, b: Option<u64>| a.max(b);
+    let usage = Usage {
+        compute_seconds: x.compute_seconds,
+        peak_agent: max(saved.peak_agent, gymwire_bridge::spawn::peak_rss_of("/proc/self/status")),
+        peak_server: max(saved.peak_server, server.as_ref().and_then(SpawnedServer::peak_rss_bytes)),
+    };
+    super::write_atomic(&x.dir, "usage.json", serde_json::to_string(&usage)?.as_bytes())?;
+    let md = x.markdown(&tables, &usage, a);
+    super::write_atomic(&x.dir, "results.md", md.as_bytes())?;
+    // The frames are rendered through the server, so it stops only after the plots.
+    x.plots(&tables)?;
+    drop(server);
+    let summary = x.summary_json(&tables, seconds, &usage);
+    super::write_atomic(&x.dir, "results.json", format!("{summary:#}\n").as_bytes())?;
+    if let Some(path) = a.markdown {
+        super::write_between_markers(path, &format!("experiment:{}", x.cfg.name), &md)?;
+    }
+    println!("{md}");
+    println!("run folder {}; {seconds:.0} s", x.dir.display());
+    if a.json {
+        println!("{summary}");
+    }
+    Ok(())
+}
+
+/// The test suite's budget: one seed, two iterations of 20 steps, a handful of IOC steps; the
+/// structure (every method, arm, held-out start) stays.
+fn shrink(c: &mut ExperimentConfig) {
+    let horizon = Some(20);
+    c.expert.iterations = 2;
+    c.expert.conditions = c.train.conditions.clone();
+    c.expert.demos = c.train.conditions.len().max(1) + 1;
+    c.train.iterations = 2;
+    c.train.horizon = horizon;
+    c.train.ioc.steps = 5;
+    c.main.seeds = 1;
+    c.main.baseline_budgets = if c.main.baseline_budgets.is_empty() { Vec::new() } else { vec![1, 2] };
+    c.main.reoptimize_iterations = 1;
+    c.ablation.seeds = 1;
+    c.generalization.held_out.truncate(2);
+    c.generalization.reoptimize_iterations = 1;
+}
+
+/// The two state entries the trajectory sketch plots, by task.
+fn sketch_axes(c: &ExperimentConfig) -> Option<[usize; 2]> {
+    match c.sketch.as_slice() {
+        [a, b] => Some([*a, *b]),
+        _ => None,
+    }
+}
+
+impl Experiment {
+    fn progress(&mut self, what: &str) {
+        self.units_done += 1;
+        eprintln!(
+            "gcl experiment {}: [{}] {what} ({:.0} s)",
+            self.cfg.name,
+            self.units_done,
+            self.started.elapsed().as_secs_f64()
+        );
+    }
+
+    fn sampler(&self) -> Result<Sampler> {
+        let opts = SamplerOptions { parallel: self.cfg.parallel, ..Default::default() };
+        Ok(Sampler::connect(&self.address, &opts)?)
+    }
+
+    /// The demonstrations (made once) and their own score on the training conditions
+    /// (`demos_score.json`, written with them).
+    fn demos(&mut self) -> Result<Score> {
+        let score_path = self.dir.join("demos_score.json");
+        if self.demos.exists()
+            && let Ok(text) = std::fs::read_to_string(&score_path)
+        {
+            let d: DemoUnit =
+                serde_json::from_str(&text).with_context(|| format!("reading {}", score_path.display()))?;
+            self.compute_seconds += d.seconds;
+            return Ok(d.score);
+        }
+        self.progress("expert demonstrations under the true cost");
+        let started = Instant::now();
+        let e = &self.cfg.expert;
+        let mut oc = e.optimize_config();
+        oc.horizon = self.cfg.train.horizon;
+        let mut sampler = self.sampler()?;
+        let n = if oc.conditions.is_empty() {
+            let (dx, du) = sampler.dims();
+            TaskInfo::new(sampler.spec(), dx, du, &oc)?.conditions.len()
+        } else {
+            oc.conditions.len()
+        };
+        let created_by = format!("gcl experiment {} (gcl {})", self.cfg.name, env!("CARGO_PKG_VERSION"));
+        let (d, trajs) = super::demo::expert_demos_from(&mut sampler, &oc, &e.per_condition(n), created_by)?;
+        // The demos' metric at their last step, on the training conditions (all demos where none
+        // is on them).
+        let on_train: Vec<&Vec<Trajectory>> = d
+            .conditions
+            .iter()
+            .zip(&trajs)
+            .filter(|(c, _)| self.cfg.train.conditions.contains(c))
+            .map(|p| p.1)
+            .collect();
+        let pick: Vec<Vec<Trajectory>> =
+            if on_train.is_empty() { trajs.clone() } else { on_train.into_iter().cloned().collect() };
+        let (dx, du) = sampler.dims();
+        let task = TaskInfo::new(sampler.spec(), dx, du, &oc)?;
+        let metric = |name: &str| {
+            optimize::metric_means(&TaskInfo { metrics: vec![name.to_string()], ..task.clone() }, &pick)
+                .first()
+                .map(|p| p.1)
+        };
+        let score = Score {
+            samples: metric(&self.cfg.metric).unwrap_or(f64::NAN),
+            means: None,
+            success_samples: (!self.cfg.success.is_empty()).then(|| metric(&self.cfg.success)).flatten(),
+            success_means: None,
+        };
+        d.save(&self.demos).with_context(|| format!("writing {}", self.demos.display()))?;
+        let unit = DemoUnit { score, seconds: started.elapsed().as_secs_f64() };
+        self.compute_seconds += unit.seconds;
+        super::write_atomic(&self.dir, "demos_score.json", serde_json::to_string(&unit)?.as_bytes())?;
+        eprintln!(
+            "gcl experiment: {} demonstrations, {} {:.4} at the last step",
+            d.len(),
+            self.cfg.metric,
+            score.samples
+        );
+        Ok(score)
+    }
+
+    fn train_config(&self, init: PolicyInit, seed: u64, variant: Variant) -> TrainConfig {
+        let mut t = variant.apply(&self.cfg.train);
+        t.env = self.address.clone();
+        t.demos = std::path::absolute(&self.demos).unwrap_or_else(|_| self.demos.clone());
+        t.init = init;
+        t.seed = seed;
+        t.parallel = self.cfg.parallel;
+        t
+    }
+
+    fn load_unit(path: &Path) -> Option<UnitResult> {
+        serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+    }
+
+    fn save_unit(dir: &Path, r: &UnitResult) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        super::write_atomic(dir, "result.json", serde_json::to_string(r)?.as_bytes())
+    }
+
+    /// One GCL run into `sub/label`, with its score, curve and (with held-out starts) the
+    /// re-optimized cost from them.
+    fn gcl_run(&mut self, sub: &str, init: PolicyInit, seed: u64, variant: Variant) -> Result<UnitResult> {
+        let label =
+            format!("{}-{}-s{seed}", if variant == Variant::Full { "gcl" } else { variant.name() }, init_name(init));
+        let dir = self.dir.join(sub).join(&label);
+        if let Some(r) = Self::load_unit(&dir.join("result.json")) {
+            self.compute_seconds += r.seconds;
+            if seed == 0 && sub == "main" && !dir.join("frame.png").exists() {
+                // A unit finished before frames were rendered: its checkpoint has the controllers.
+                let t = train(&self.train_config(init, seed, variant), &dir.join("run"), true)?;
+                self.save_frame(&dir, &t.session.task, &t.gcl.algorithm.policies())?;
+            }
+            return Ok(r);
+        }
+        self.progress(&format!("{sub}/{label}"));
+        let started = Instant::now();
+        let t = train(&self.train_config(init, seed, variant), &dir.join("run"), false)?;
+        let mut session = t.session;
+        let per_itr = (session.task.conditions.len() * session.config.run.samples_per_condition) as f64;
+        let history = std::fs::read_to_string(dir.join("run/metrics.jsonl")).context("the run's metrics.jsonl")?;
+        let mut curve: Vec<(f64, f64)> = history
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .enumerate()
+            .filter_map(|(k, h)| h["metrics"][&self.cfg.metric].as_f64().map(|v| (k as f64 * per_itr, v)))
+            .collect();
+        let cost = t.gcl.cost();
+        let policies = t.gcl.algorithm.policies();
+        let (score, trajs) = self.score(&mut session.sampler, &session.task, &policies, seed)?;
+        if score.samples.is_finite() {
+            curve.push((t.gcl.iteration_count() as f64 * per_itr, score.samples));
+        }
+        let held_out = self.held_out(&mut session, &cost, seed)?;
+        let keep_plots = seed == 0;
+        if keep_plots && sub == "main" {
+            self.save_frame(&dir, &session.task, &policies)?;
+        }
+        let r = UnitResult {
+            label,
+            curve,
+            score,
+            held_out,
+            sketch: if keep_plots { self.sketch_lines(&trajs) } else { Vec::new() },
+            cost_along: if keep_plots { Some(cost_along(&session, &cost, &trajs)?) } else { None },
+            seconds: started.elapsed().as_secs_f64(),
+            ..UnitResult::default()
+        };
+        Self::save_unit(&dir, &r)?;
+        self.compute_seconds += r.seconds;
+        Ok(r)
+    }
+
+    /// The relative-entropy IRL baseline for one seed: the cost learned from samples of the
+    /// fixed initial controllers (demos in the background set, importance weights as GCL's),
+    /// re-optimized by the policy step after each budget.
+    fn relent_run(&mut self, seed: u64) -> Result<UnitResult> {
+        let label = format!("relent-s{seed}");
+        let dir = self.dir.join("main").join(&label);
+        if let Some(r) = Self::load_unit(&dir.join("result.json")) {
+            self.compute_seconds += r.seconds;
+            return Ok(r);
+        }
+        self.progress(&format!("main/{label}"));
+        let started = Instant::now();
+        let train_cfg = self.train_config(PolicyInit::Zero, seed, Variant::Full);
+        let mut session = Session::open(&train_cfg)?;
+        let mut gcl = Gcl::new(&mut session.sampler, &session.task, &session.config, &session.demos)?;
+        let per_itr = (session.task.conditions.len() * session.config.run.samples_per_condition) as f64;
+        let mut budgets = self.cfg.main.baseline_budgets.clone();
+        budgets.sort_unstable();
+        budgets.dedup();
+        let mut out = UnitResult { label, ..UnitResult::default() };
+        let mut last_trajs = Vec::new();
+        let mut last_cost = None;
+        let mut last_policies = Vec::new();
+        for &b in &budgets {
+            while gcl.sampled_iterations() < b {
+                let Session { sampler, task, config, demos, .. } = &mut session;
+                gcl.fixed_sampling_iteration(sampler, task, config, demos, None)?;
+            }
+            let cost = gcl.cost();
+            let alg = reoptimize(
+                &mut session.sampler,
+                &session.task,
+                &cost,
+                &session.config.run,
+                self.cfg.main.reoptimize_iterations,
+            )?;
+            let (score, trajs) = self.score(&mut session.sampler, &session.task, &alg.policies(), seed)?;
+            eprintln!(
+                "  relent budget {b}: {} {:.4} (samples) {:.4} (means)",
+                self.cfg.metric,
+                score.samples,
+                score.means.unwrap_or(f64::NAN)
+            );
+            out.budgets.push((b, b as f64 * per_itr, score));
+            if score.samples.is_finite() {
+                out.curve.push((b as f64 * per_itr, score.samples));
+            }
+            out.score = score;
+            last_trajs = trajs;
+            last_cost = Some(cost);
+            last_policies = alg.policies().into_iter().cloned().collect::<Vec<_>>();
+        }
+        if let Some(cost) = &last_cost {
+            out.held_out = self.held_out(&mut session, cost, seed)?;
+            if seed == 0 {
+                self.save_frame(&dir, &session.task, &last_policies.iter().collect::<Vec<_>>())?;
+                out.sketch = self.sketch_lines(&last_trajs);
+                out.cost_along = Some(cost_along(&session, cost, &last_trajs)?);
+            }
+        }
+        out.seconds = started.elapsed().as_secs_f64();
+        Self::save_unit(&dir, &out)?;
+        self.compute_seconds += out.seconds;
+        Ok(out)
+    }
+
+    /// The learned cost re-optimized from the held-out starts, scored there.
+    fn held_out(&self, session: &mut Session, cost: &NeuralCost, seed: u64) -> Result<Option<Score>> {
+        let g = &self.cfg.generalization;
+        if g.held_out.is_empty() {
+            return Ok(None);
+        }
+        let mut task = session.task.clone();
+        task.reset_options =
+            g.held_out.iter().map(|t| reset_options(t).map_err(anyhow::Error::msg)).collect::<Result<Vec<_>>>()?;
+        task.conditions = (0..task.reset_options.len()).collect();
+        let alg = reoptimize(&mut session.sampler, &task, cost, &session.config.run, g.reoptimize_iterations)?;
+        Ok(Some(self.score(&mut session.sampler, &task, &alg.policies(), seed)?.0))
+    }
+
+    /// Scores `policies`: 5 noisy samples and the mean of each, the metric at the last step.
+    fn score(
+        &self,
+        sampler: &mut Sampler,
+        task: &TaskInfo,
+        policies: &[&gcl::policy::LinearGaussianPolicy],
+        seed: u64,
+    ) -> Result<(Score, Vec<Vec<Trajectory>>)> {
+        let noisy = optimize::sample_conditions(sampler, task, policies, 5, seed, Some(u64::MAX - 1))?;
+        let means = optimize::sample_conditions(sampler, task, policies, 1, seed, None)?;
+        let metric = |trajs: &[Vec<Trajectory>], name: &str| -> Option<f64> {
+            optimize::metric_means(&TaskInfo { metrics: vec![name.to_string()], ..task.clone() }, trajs)
+                .first()
+                .map(|p| p.1)
+        };
+        let success = (!self.cfg.success.is_empty()).then_some(self.cfg.success.as_str());
+        let score = Score {
+            samples: metric(&noisy, &self.cfg.metric).unwrap_or(f64::NAN),
+            means: metric(&means, &self.cfg.metric),
+            success_samples: success.and_then(|s| metric(&noisy, s)),
+            success_means: success.and_then(|s| metric(&means, s)),
+        };
+        Ok((score, noisy))
+    }
+
+    /// `dir/frame.png`: the last frame of the first condition's controller mean, where the env
+    /// renders `rgb_array` (MuJoCo headless through EGL, the native envs' own raster).
+    fn save_frame(&self, dir: &Path, task: &TaskInfo, policies: &[&gcl::policy::LinearGaussianPolicy]) -> Result<()> {
+        let Some(p) = policies.first() else { return Ok(()) };
+        if let Some(frame) = self.render_final(task, p, 0)? {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            super::write_atomic(dir, "frame.png", &frame.to_png().context("encoding a PNG")?)?;
+        }
+        Ok(())
+    }
+
+    /// Runs `policy`'s mean from condition `m` of `task` on an env opened with
+    /// `render_mode = "rgb_array"` and returns the last frame; `None` where the env has no such
+    /// mode.
+    fn render_final(
+        &self,
+        task: &TaskInfo,
+        policy: &gcl::policy::LinearGaussianPolicy,
+        m: usize,
+    ) -> Result<Option<plot_png::Canvas>> {
+        use gymwire_proto::Env;
+        let mode = Some("rgb_array");
+        let mut env: Box<dyn Env> = match Address::parse(&self.address).map_err(|e| anyhow::anyhow!("{e}"))? {
+            Address::Local { env_id } => {
+                let registry = gymwire_envs::registry();
+                let probe = registry.make(&env_id, None)?;
+                if !probe.spec().render_modes.iter().any(|r| r == "rgb_array") {
+                    return Ok(None);
+                }
+                registry.make(&env_id, mode)?
+            }
+            Address::Grpc { authority } => {
+                let opts = gymwire_bridge::OpenOptions {
+                    render_mode: mode.map(String::from),
+                    ..gymwire_bridge::OpenOptions::env("")
+                };
+                match gymwire_bridge::RemoteEnv::connect(&authority, &opts, gymwire_bridge::ClientConfig::default()) {
+                    Ok(e) => Box::new(e),
+                    // A server whose env cannot render refuses the mode at open.
+                    Err(e) if e.to_string().contains("render_mode") => return Ok(None),
+                    Err(e) => return Err(e.into()),
+                }
+            }
+            Address::Spawn { .. } => bail!("internal: the experiment's address is resolved before rendering"),
+        };
+        let spec = gymwire_proto::rollout::RolloutSpec {
+            reset_seed: Some(optimize::derive_seed(self.cfg.train.seed, &[1, m as u64])),
+            reset_options: task.reset_options[m].clone(),
+            noise: gymwire_proto::rollout::Noise::Zero,
+        };
+        gymwire_proto::rollout::rollout(env.as_mut(), &policy.to_controller()?, &spec, task.horizon)?;
+        let frame = env.render()?;
+        env.close();
+        let (shape, rgb) = (frame.shape().to_vec(), frame.as_slice::<u8>().map(<[u8]>::to_vec));
+        Ok(match (shape.as_slice(), rgb) {
+            ([h, w, 3], Some(rgb)) => plot_png::Canvas::from_rgb(*w as u32, *h as u32, rgb),
+            _ => None,
+        })
+    }
+
+    fn sketch_lines(&self, trajs: &[Vec<Trajectory>]) -> Vec<Vec<(f64, f64)>> {
+        let Some([i, j]) = self.sketch else { return Vec::new() };
+        trajs
+            .iter()
+            .flatten()
+            .map(|t| {
+                let dx = t.states.len() / (t.length + 1).max(1);
+                t.states.chunks(dx.max(1)).filter(|x| x.len() > i.max(j)).map(|x| (x[i], x[j])).collect()
+            })
+            .collect()
+    }
+
+    fn main(&mut self) -> Result<MainResults> {
+        let mut gcl = Vec::new();
+        for &init in &self.cfg.main.inits.clone() {
+            let runs = (0..self.cfg.main.seeds as u64)
+                .map(|s| self.gcl_run("main", init, s, Variant::Full))
+                .collect::<Result<Vec<_>>>()?;
+            gcl.push((init, runs));
+        }
+        let relent = if self.cfg.main.baseline_budgets.is_empty() {
+            Vec::new()
+        } else {
+            (0..self.cfg.main.seeds as u64).map(|s| self.relent_run(s)).collect::<Result<Vec<_>>>()?
+        };
+        Ok(MainResults { gcl, relent })
+    }
+
+    fn ablation(&mut self, main: &MainResults) -> Result<Vec<(Variant, PolicyInit, Vec<UnitResult>)>> {
+        let a = self.cfg.ablation.clone();
+        let mut out = Vec::new();
+        for &variant in &a.variants {
+            for &init in &a.inits {
+                let mut runs = Vec::new();
+                for seed in 0..a.seeds as u64 {
+                    let reused = (variant == Variant::Full)
+                        .then(|| main.gcl.iter().find(|(i, _)| *i == init))
+                        .flatten()
+                        .and_then(|(_, r)| r.get(seed as usize).cloned());
+                    runs.push(match reused {
+                        Some(r) => r,
+                        None => self.gcl_run("ablation", init, seed, variant)?,
+                    });
+                }
+                out.push((variant, init, runs));
+            }
+        }
+        Ok(out)
+    }
+}
+
+struct MainResults {
+    gcl: Vec<(PolicyInit, Vec<UnitResult>)>,
+    relent: Vec<UnitResult>,
+}
+
+struct Tables {
+    demo: Score,
+    main: MainResults,
+    ablation: Vec<(Variant, PolicyInit, Vec<UnitResult>)>,
+}
+
+/// The policy step alone under `cost`, from zero-mean controllers, for `iterations`.
+fn reoptimize(
+    sampler: &mut Sampler,
+    task: &TaskInfo,
+    cost: &NeuralCost,
+    run: &OptimizeConfig,
+    iterations: usize,
+) -> Result<TrajOptAlgorithm> {
+    let config = OptimizeConfig { init: Init::Zero, iterations, ..run.clone() };
+    let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(sampler, task, &config)?)?;
+    optimize::run(sampler, task, &mut alg, cost, &config, |_, _| Ok(()))?;
+    Ok(alg)
+}
+
+/// Mean per time step of the learned (and true) cost along the demos and along `trajs`.
+fn cost_along(session: &Session, cost: &NeuralCost, trajs: &[Vec<Trajectory>]) -> Result<CostAlong> {
+    let sets = gcl::train::sample_sets(trajs, session.config.run.action_model)?;
+    let demos = std::slice::from_ref(&session.demos.samples);
+    let along = |c: &dyn Cost, sets: &[SampleSet]| -> Result<Vec<f64>> {
+        let mut sum: Vec<f64> = Vec::new();
+        let mut n = 0usize;
+        for s in sets {
+            for d in c.eval_samples(s)? {
+                if sum.is_empty() {
+                    sum = vec![0.0; d.l.len()];
+                }
+                for (a, b) in sum.iter_mut().zip(&d.l) {
+                    *a += b;
+                }
+                n += 1;
+            }
+        }
+        Ok(sum.into_iter().map(|v| v / n.max(1) as f64).collect())
+    };
+    let truth = session.true_cost.as_deref();
+    Ok(CostAlong {
+        demos_learned: along(cost, demos)?,
+        samples_learned: along(cost, &sets)?,
+        demos_true: truth.map(|c| along(c, demos)).transpose()?,
+        samples_true: truth.map(|c| along(c, &sets)).transpose()?,
+    })
+}
+
+fn init_name(i: PolicyInit) -> &'static str {
+    match i {
+        PolicyInit::Zero => "zero",
+        PolicyInit::Lqr => "lqr",
+        PolicyInit::Demos => "demos",
+    }
+}
+
+fn method_name(i: PolicyInit) -> &'static str {
+    match i {
+        PolicyInit::Zero => "GCL, random init",
+        PolicyInit::Lqr => "GCL, LQR init",
+        PolicyInit::Demos => "GCL, demo init",
+    }
+}
+
+fn mean(v: &[f64]) -> f64 {
+    let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if f.is_empty() { f64::NAN } else { f.iter().sum::<f64>() / f.len() as f64 }
+}
+
+fn sd(v: &[f64]) -> f64 {
+    let m = mean(v);
+    let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if f.len() < 2 { 0.0 } else { (f.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (f.len() - 1) as f64).sqrt() }
+}
+
+fn pm(v: &[f64]) -> String {
+    if v.len() > 1 { format!("{:.4} ± {:.4}", mean(v), sd(v)) } else { format!("{:.4}", mean(v)) }
+}
+
+fn pct(v: &[Option<f64>]) -> String {
+    let f: Vec<f64> = v.iter().flatten().copied().collect();
+    if f.is_empty() { "—".into() } else { format!("{:.0}%", 100.0 * mean(&f)) }
+}
+
+/// The value of a curve at `x` samples: the last point at or before it.
+fn at(curve: &[(f64, f64)], x: f64) -> f64 {
+    curve.iter().rev().find(|p| p.0 <= x + 1e-9).map_or(f64::NAN, |p| p.1)
+}
+
+impl Experiment {
+    fn markdown(&self, t: &Tables, usage: &Usage, a: &ExperimentArgs<'_>) -> String {
+        let c = &self.cfg;
+        let m = &c.metric;
+        let per_itr = (c.train.conditions.len() * c.train.samples_per_condition) as f64;
+        let mut s = String::new();
+        let cmd = format!("gcl experiment --config {}{}", a.config.display(), if a.tiny { " --tiny" } else { "" });
+        s += &format!(
+            "Command: `{cmd}`; {:.1} min of run time (the units' own times summed over every invocation, \
+             resumes included), peak memory {} (agent) + {} (env server); 2 cores.\n\n",
+            usage.compute_seconds / 60.0,
+            mib(usage.peak_agent),
+            mib(usage.peak_server)
+        );
+        s += &format!(
+            "Training conditions {:?}, {} samples per condition and iteration, {} seeds; `{m}` at the last step \
+             (lower is better), mean ± sd over seeds of the mean over conditions.\n\n",
+            c.train.conditions, c.train.samples_per_condition, c.main.seeds
+        );
+        // Main comparison: the metric against samples.
+        let mut budgets = c.main.baseline_budgets.clone();
+        if budgets.is_empty() {
+            budgets = vec![c.train.iterations];
+        }
+        budgets.sort_unstable();
+        budgets.dedup();
+        s += "**Main comparison** (the paper's Figure 2): noisy samples of the controllers after that many samples \
+              (GCL: the controllers learned during IOC; RelEnt IRL: its cost re-optimized).\n\n";
+        s += "| method |";
+        for b in &budgets {
+            s += &format!(" {} samples |", (*b as f64 * per_itr) as usize);
+        }
+        s += " final, controller means |";
+        if !c.success.is_empty() {
+            s += &format!(" {} (samples / means) |", c.success);
+        }
+        s += "\n|---|";
+        s += &"---|".repeat(budgets.len() + 1 + usize::from(!c.success.is_empty()));
+        s += "\n";
+        let row = |name: &str, runs: &[UnitResult], at_budget: &dyn Fn(&UnitResult, usize) -> f64| {
+            let mut r = format!("| {name} |");
+            for &b in &budgets {
+                let v: Vec<f64> = runs.iter().map(|u| at_budget(u, b)).collect();
+                r += &format!(" {} |", pm(&v));
+            }
+            r += &format!(" {} |", pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>()));
+            if !c.success.is_empty() {
+                let ss: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_samples).collect();
+                let sm: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_means).collect();
+                r += &format!(" {} / {} |", pct(&ss), pct(&sm));
+            }
+            r + "\n"
+        };
+        for (init, runs) in &t.main.gcl {
+            s += &row(method_name(*init), runs, &|u, b| at(&u.curve, b as f64 * per_itr));
+        }
+        if !t.main.relent.is_empty() {
+            s += &row("RelEnt IRL (re-optimized)", &t.main.relent, &|u, b| {
+                u.budgets.iter().find(|x| x.0 == b).map_or(f64::NAN, |x| x.2.samples)
+            });
+        }
+        let demo_success = t.demo.success_samples.map(|v| format!(" {:.0}% |", 100.0 * v)).unwrap_or_default();
+        s += &format!(
+            "| demos (reference) |{} — |{}\n\n",
+            format!(" {:.4} |", t.demo.samples).repeat(budgets.len()),
+            if c.success.is_empty() { String::new() } else { demo_success }
+        );
+        // Ablation.
+        if !t.ablation.is_empty() {
+            s += "**Regularization ablation** (Appendix E): final noisy samples";
+            if c.success.is_empty() {
+                s += ".\n\n";
+            } else {
+                s += &format!(", and `{}` of samples / means.\n\n", c.success);
+            }
+            s += "| init | variant | runs | final (samples) | final (means) |";
+            s += if c.success.is_empty() {
+                "\n|---|---|---|---|---|\n"
+            } else {
+                " success |\n|---|---|---|---|---|---|\n"
+            };
+            for (variant, init, runs) in &t.ablation {
+                s += &format!(
+                    "| {} | {} | {} | {} | {} |",
+                    init_name(*init),
+                    variant.name(),
+                    runs.len(),
+                    pm(&runs.iter().map(|u| u.score.samples).collect::<Vec<_>>()),
+                    pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>())
+                );
+                if !c.success.is_empty() {
+                    let ss: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_samples).collect();
+                    let sm: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_means).collect();
+                    s += &format!(" {} / {} |", pct(&ss), pct(&sm));
+                }
+                s += "\n";
+            }
+            s += "\n";
+        }
+        // Generalization.
+        if !c.generalization.held_out.is_empty() {
+            s += &format!(
+                "**Generalization**: each learned cost re-optimized ({} iterations, from zero-mean controllers) from {} \
+                 held-out starts, against the controllers learned during IOC on the training conditions; noisy \
+                 samples / controller means.\n\n| method | IOC controllers, training conditions | re-optimized cost, \
+                 held-out starts |\n|---|---|---|\n",
+                c.generalization.reoptimize_iterations,
+                c.generalization.held_out.len()
+            );
+            let mut rows: Vec<(String, &Vec<UnitResult>)> =
+                t.main.gcl.iter().map(|(i, r)| (method_name(*i).to_string(), r)).collect();
+            if !t.main.relent.is_empty() {
+                rows.push(("RelEnt IRL (largest budget)".into(), &t.main.relent));
+            }
+            for (name, runs) in rows {
+                let train_cell = if name.starts_with("RelEnt") {
+                    "— (no controllers of its own)".to_string()
+                } else {
+                    format!(
+                        "{} / {}",
+                        pm(&runs.iter().map(|u| u.score.samples).collect::<Vec<_>>()),
+                        pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>())
+                    )
+                };
+                let h: Vec<&Score> = runs.iter().filter_map(|u| u.held_out.as_ref()).collect();
+                s += &format!(
+                    "| {name} | {train_cell} | {} / {} |\n",
+                    pm(&h.iter().map(|x| x.samples).collect::<Vec<_>>()),
+                    pm(&h.iter().map(|x| x.means.unwrap_or(f64::NAN)).collect::<Vec<_>>())
+                );
+            }
+            s += "\n";
+        }
+        let plots = ["distance_vs_samples.png", "cost_along_trajectories.png", "trajectories.png", "frames.png"];
+        s += &format!(
+            "Plots in the run folder ({}): {}.\n",
+            self.dir.display(),
+            plots.iter().map(|p| format!("`{p}`")).collect::<Vec<_>>().join(", ")
+        );
+        s
+    }
+
+    fn plots(&self, t: &Tables) -> Result<()> {
+        let m = &self.cfg.metric;
+        let png = |c: &plot_png::Canvas, name: &str| -> Result<()> {
+            super::write_atomic(&self.dir, name, &c.to_png().context("encoding a PNG")?)
+        };
+        // The metric against samples, averaged over seeds.
+        let mean_curve = |runs: &[UnitResult]| -> Vec<(f64, f64)> {
+            let xs: Vec<f64> = runs.first().map(|r| r.curve.iter().map(|p| p.0).collect()).unwrap_or_default();
+            xs.iter().map(|&x| (x, mean(&runs.iter().map(|r| at(&r.curve, x)).collect::<Vec<_>>()))).collect()
+        };
+        let mut labels: Vec<String> = t.main.gcl.iter().map(|(i, _)| method_name(*i).to_string()).collect();
+        labels.push("RelEnt IRL (re-optimized)".into());
+        labels.push("demos".into());
+        let mut series = Vec::new();
+        for (k, (_, runs)) in t.main.gcl.iter().enumerate() {
+            series.push(Series { label: &labels[k], color: PALETTE[k], lines: vec![mean_curve(runs)], dots: true });
+        }
+        let n = t.main.gcl.len();
+        if !t.main.relent.is_empty() {
+            series.push(Series {
+                label: &labels[n],
+                color: PALETTE[3],
+                lines: vec![mean_curve(&t.main.relent)],
+                dots: true,
+            });
+        }
+        let xmax = series.iter().flat_map(|s| s.lines.iter().flatten()).map(|p| p.0).fold(0.0, f64::max);
+        series.push(Series {
+            label: &labels[n + 1],
+            color: PALETTE[5],
+            lines: vec![vec![(0.0, t.demo.samples), (xmax, t.demo.samples)]],
+            dots: false,
+        });
+        let title = format!("{}: {m} at the last step", self.cfg.name);
+        png(&plot_png::xy_chart(&title, "samples used", m, &series, false), "distance_vs_samples.png")?;
+
+        // Cost along the demos and the final samples (seed 0 of the first GCL init).
+        if let Some(ca) = t.main.gcl.iter().find_map(|(_, r)| r.first()).and_then(|r| r.cost_along.as_ref()) {
+            let idx = |v: &[f64]| vec![v.iter().enumerate().map(|(k, &c)| (k as f64, c)).collect::<Vec<_>>()];
+            let mut s = vec![
+                Series { label: "learned cost, demos", color: PALETTE[0], lines: idx(&ca.demos_learned), dots: false },
+                Series {
+                    label: "learned cost, learned controllers",
+                    color: PALETTE[1],
+                    lines: idx(&ca.samples_learned),
+                    dots: false,
+                },
+            ];
+            let learned = plot_png::xy_chart("learned cost along the trajectories", "time step", "cost", &s, false);
+            s.clear();
+            if let (Some(d), Some(l)) = (&ca.demos_true, &ca.samples_true) {
+                s.push(Series { label: "true cost, demos", color: PALETTE[0], lines: idx(d), dots: false });
+                s.push(Series {
+                    label: "true cost, learned controllers",
+                    color: PALETTE[1],
+                    lines: idx(l),
+                    dots: false,
+                });
+                let truth = plot_png::xy_chart("true cost along the trajectories", "time step", "cost", &s, false);
+                png(&stack(&learned, &truth), "cost_along_trajectories.png")?;
+            } else {
+                png(&learned, "cost_along_trajectories.png")?;
+            }
+        }
+
+        // Rendered last frames of the first training condition, side by side.
+        let d = gcl::demos::Demos::load(&self.demos)?;
+        if !self.dir.join("demos_frame.png").exists()
+            && let Some(k) = d.conditions.iter().position(|c| self.cfg.train.conditions.first() == Some(c))
+        {
+            let sampler = self.sampler()?;
+            let (dx, du) = sampler.dims();
+            let oc = OptimizeConfig {
+                conditions: vec![d.conditions[k]],
+                horizon: Some(d.horizon),
+                ..OptimizeConfig::default()
+            };
+            let task = TaskInfo::new(sampler.spec(), dx, du, &oc)?;
+            drop(sampler);
+            if let Some(f) = self.render_final(&task, &d.controllers[k], 0)? {
+                png(&f, "demos_frame.png")?;
+            }
+        }
+        let mut frames: Vec<(String, plot_png::Canvas)> = Vec::new();
+        let mut add = |label: &str, path: PathBuf| {
+            if let Some(c) = std::fs::read(&path).ok().and_then(|b| plot_png::Canvas::from_png(&b)) {
+                frames.push((label.to_string(), c));
+            }
+        };
+        add("expert (demos)", self.dir.join("demos_frame.png"));
+        for (i, _) in &t.main.gcl {
+            add(method_name(*i), self.dir.join(format!("main/gcl-{}-s0/frame.png", init_name(*i))));
+        }
+        add("RelEnt IRL", self.dir.join("main/relent-s0/frame.png"));
+        if !frames.is_empty() {
+            let (w, h) = frames.iter().fold((0, 0), |(w, h), (_, c)| (w + c.width() + 8, h.max(c.height())));
+            let mut strip = plot_png::Canvas::new(w, h + 40);
+            let title = format!(
+                "{}: last frame, condition {} (seed 0)",
+                self.cfg.name,
+                self.cfg.train.conditions.first().copied().unwrap_or(0)
+            );
+            strip.draw_text(4, 4, &title, [30, 30, 30], 1);
+            let mut x = 0;
+            for (label, c) in &frames {
+                strip.draw_text(x as i32 + 4, 22, label, [30, 30, 30], 1);
+                strip.blit(c, x, 36);
+                x += c.width() + 8;
+            }
+            png(&strip, "frames.png")?;
+        }
+
+        // Sketch of the final policies in the state plane.
+        if let Some([i, j]) = self.sketch {
+            let demo_lines: Vec<Vec<(f64, f64)>> = (0..d.len())
+                .filter(|&k| self.cfg.train.conditions.contains(&d.conditions[d.condition[k]]))
+                .map(|k| {
+                    let s = &d.states[k * (d.horizon + 1) * d.dx..(k + 1) * (d.horizon + 1) * d.dx];
+                    s.chunks(d.dx).map(|x| (x[i], x[j])).collect()
+                })
+                .collect();
+            let mut series = vec![Series { label: "demos", color: PALETTE[5], lines: demo_lines, dots: false }];
+            for (k, (_, runs)) in t.main.gcl.iter().enumerate() {
+                if let Some(r) = runs.first() {
+                    series.push(Series { label: &labels[k], color: PALETTE[k], lines: r.sketch.clone(), dots: false });
+                }
+            }
+            if let Some(r) = t.main.relent.first() {
+                series.push(Series { label: &labels[n], color: PALETTE[3], lines: r.sketch.clone(), dots: false });
+            }
+            let title = format!("{}: final samples, state[{i}] vs state[{j}] (seed 0)", self.cfg.name);
+            let (xl, yl) = (format!("state[{i}]"), format!("state[{j}]"));
+            png(&plot_png::xy_chart(&title, &xl, &yl, &series, true), "trajectories.png")?;
+        }
+        Ok(())
+    }
+
+    fn summary_json(&self, t: &Tables, seconds: f64, usage: &Usage) -> serde_json::Value {
+        json!({
+            "name": self.cfg.name, "metric": self.cfg.metric, "seconds": seconds,
+            "compute_seconds": usage.compute_seconds,
+            "peak_rss_bytes": {"agent": usage.peak_agent, "server": usage.peak_server},
+            "demos": t.demo,
+            "main": {
+                "gcl": t.main.gcl.iter().map(|(i, r)| json!({"init": init_name(*i), "runs": r})).collect::<Vec<_>>(),
+                "relent": t.main.relent,
+            },
+            "ablation": t.ablation.iter().map(|(v, i, r)| json!({"variant": v.name(), "init": init_name(*i), "runs": r})).collect::<Vec<_>>(),
+        })
+    }
+}
+
+fn mib(b: Option<u64>) -> String {
+    b.map_or("—".into(), |b| format!("{:.0} MiB", b as f64 / (1u64 << 20) as f64))
+}
+
+/// Two canvases one above the other.
+fn stack(a: &plot_png::Canvas, b: &plot_png::Canvas) -> plot_png::Canvas {
+    let (w, h) = (a.width().max(b.width()), a.height() + b.height());
+    let mut c = plot_png::Canvas::new(w, h);
+    c.blit(a, 0, 0);
+    c.blit(b, 0, a.height());
+    c
+}
