@@ -18,7 +18,8 @@ use gymwire_proto::{Dict, Env, Space, Value};
 /// Arguments of `gymwire bench`.
 #[derive(clap::Args)]
 pub(crate) struct BenchArgs {
-    /// grpc://HOST:PORT, or local:ENV_ID for an in-process server.
+    /// grpc://HOST:PORT, local:ENV_ID for an in-process server, or spawn:ENV_ID for a
+    /// gymwire-serve started for the purpose.
     address: String,
     /// Timed per-step round trips per measurement (at least 10: the first tenth is warm-up).
     #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u32).range(10..))]

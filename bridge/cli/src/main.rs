@@ -56,7 +56,8 @@ enum Command {
     },
     /// Run the protocol conformance suite against a server; exits non-zero on a failure.
     Check {
-        /// grpc://HOST:PORT, or local:ENV_ID to check an in-process server.
+        /// grpc://HOST:PORT, local:ENV_ID to check an in-process server, or spawn:ENV_ID to check
+        /// a gymwire-serve started for the purpose.
         address: String,
         /// Env to check on a multi-env server (default: the server's default env).
         #[arg(long, default_value = "")]

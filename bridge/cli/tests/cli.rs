@@ -113,7 +113,7 @@ fn bad_inputs_are_clear_errors() {
     );
     let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
     assert!(!out.status.success());
-    assert!(text(&out).contains("expected grpc://HOST:PORT or local:ENV_ID"), "{}", text(&out));
+    assert!(text(&out).contains("expected grpc://HOST:PORT, local:ENV_ID or spawn:ENV_ID"), "{}", text(&out));
     let out = run(&["bench", "local:PointMass-v0", "--rollouts", "0"], Duration::from_secs(30));
     assert!(!out.status.success());
     assert!(text(&out).contains("--rollouts"), "{}", text(&out));

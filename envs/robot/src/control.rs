@@ -354,9 +354,11 @@ impl LoopCore {
             self.enter(Mode::Safe);
         }
         // E-stop first: nothing below may move the arm while it is latched.
-        if (self.driver.estop_pressed() || sh.estop_request.swap(false, Ordering::AcqRel))
-            && !sh.estop_latched.swap(true, Ordering::AcqRel)
-        {
+        // Both sources are read every period, so that a request made while the hardware input
+        // was pressed is consumed with it rather than latching again after a re-arm.
+        let requested = sh.estop_request.swap(false, Ordering::AcqRel);
+        let pressed = self.driver.estop_pressed();
+        if (pressed || requested) && !sh.estop_latched.swap(true, Ordering::AcqRel) {
             sh.events[EV_ESTOP].fetch_add(1, Ordering::Relaxed);
             sh.estop_seen_tick.store(sh.executed.load(Ordering::Relaxed), Ordering::Release);
             self.end_trial(TrialEnd::EStop);
