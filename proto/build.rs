@@ -9,6 +9,7 @@ const PROTOS: &[&str] = &[
     "gymwire/v1/env.proto",
     "gymwire/v1/rollout.proto",
     "gymwire/v1/service.proto",
+    "gymwire/v1/robot.proto",
 ];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

@@ -77,7 +77,7 @@ impl Sampler {
                 let envs = (0..n).map(|_| registry.make(&env_id, None)).collect::<gymwire_proto::Result<Vec<_>>>()?;
                 (envs[0].spec().clone(), Backend::Local { envs })
             }
-            Address::Grpc { authority } => connect_grpc(&authority, opts, None).map_err(bridge_err)?,
+            a @ Address::Grpc { .. } => connect_grpc(&a.to_string(), opts, None).map_err(bridge_err)?,
             Address::Spawn { env_id } => {
                 let spawn = SpawnOptions {
                     max_num_envs: (opts.parallel > 0).then(|| u32::try_from(opts.parallel).unwrap_or(u32::MAX)),
@@ -155,10 +155,15 @@ impl Sampler {
             });
         }
         if let Some((i, t)) = out.iter().enumerate().find(|(_, t)| t.length != horizon) {
+            // A robot's trial says why it ended early (limit_hit, estop, ...).
+            let why = match t.final_info.get("end_reason") {
+                Some(gymwire_proto::Value::Text(r)) => format!(", end_reason = {r}"),
+                _ => String::new(),
+            };
             return Err(Error::Env {
                 address: self.address.clone(),
                 reason: format!(
-                    "rollout {i} ended after {} of {horizon} steps (terminated = {}, truncated = {}); \
+                    "rollout {i} ended after {} of {horizon} steps (terminated = {}, truncated = {}{why}); \
                      the policy step needs fixed-length episodes: lower --horizon or use an env that does not terminate",
                     t.length, t.terminated, t.truncated
                 ),
@@ -198,7 +203,7 @@ fn connect_grpc(
     let mut options = OpenOptions::env(opts.env_id.clone().unwrap_or_default());
     options.num_envs = u32::try_from(opts.parallel).unwrap_or(u32::MAX);
     let session = runtime.block_on(async {
-        let client = Client::connect(authority, opts.client.clone()).await?;
+        let client = Client::connect(authority, opts.client.clone().with_env_auth()?).await?;
         if opts.parallel > 0 {
             let h = client.handshake(&options.env_id).await?;
             options.num_envs = options.num_envs.min(h.max_num_envs.max(1));

@@ -1,4 +1,5 @@
-//! Env addresses: `grpc://HOST:PORT` (a server) and `local:ENV_ID` (in-process).
+//! Env addresses: `grpc://HOST:PORT` or `grpcs://HOST:PORT` (a server, plaintext or TLS),
+//! `local:ENV_ID` (in-process) and `spawn:ENV_ID` (a Python server started for the caller).
 
 use std::fmt;
 
@@ -7,10 +8,12 @@ use crate::error::BridgeError;
 /// Where an env lives.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Address {
-    /// A gRPC server, `grpc://HOST:PORT`.
+    /// A gRPC server, `grpc://HOST:PORT`, or over TLS `grpcs://HOST:PORT`.
     Grpc {
         /// `HOST:PORT`.
         authority: String,
+        /// `grpcs://`: TLS (see [`crate::auth`]).
+        tls: bool,
     },
     /// An env of the native registry in this process, `local:ENV_ID`.
     Local {
@@ -29,14 +32,16 @@ impl Address {
     /// Parses an address, saying which forms are accepted when it is none of them.
     pub fn parse(s: &str) -> Result<Address, BridgeError> {
         let bad = |reason: &str| BridgeError::Address { address: s.to_string(), reason: reason.to_string() };
-        if let Some(rest) = s.strip_prefix("grpc://") {
+        let grpc =
+            s.strip_prefix("grpc://").map(|r| (r, false)).or_else(|| s.strip_prefix("grpcs://").map(|r| (r, true)));
+        if let Some((rest, tls)) = grpc {
             let rest = rest.trim_end_matches('/');
             let (host, port) =
                 rest.rsplit_once(':').ok_or_else(|| bad("expected grpc://HOST:PORT, e.g. grpc://127.0.0.1:50051"))?;
             if host.is_empty() || port.parse::<u16>().is_err() {
                 return Err(bad("expected grpc://HOST:PORT with a port in 0..=65535"));
             }
-            return Ok(Address::Grpc { authority: rest.to_string() });
+            return Ok(Address::Grpc { authority: rest.to_string(), tls });
         }
         if let Some(id) = s.strip_prefix("local:") {
             if id.is_empty() {
@@ -50,14 +55,15 @@ impl Address {
             }
             return Ok(Address::Spawn { env_id: id.to_string() });
         }
-        Err(bad("expected grpc://HOST:PORT, local:ENV_ID or spawn:ENV_ID"))
+        Err(bad("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), local:ENV_ID or spawn:ENV_ID"))
     }
 }
 
 impl fmt::Display for Address {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Address::Grpc { authority } => write!(f, "grpc://{authority}"),
+            Address::Grpc { authority, tls: false } => write!(f, "grpc://{authority}"),
+            Address::Grpc { authority, tls: true } => write!(f, "grpcs://{authority}"),
             Address::Local { env_id } => write!(f, "local:{env_id}"),
             Address::Spawn { env_id } => write!(f, "spawn:{env_id}"),
         }
@@ -72,8 +78,13 @@ mod tests {
     fn parses_and_rejects() {
         assert_eq!(
             Address::parse("grpc://127.0.0.1:50051").unwrap(),
-            Address::Grpc { authority: "127.0.0.1:50051".into() }
+            Address::Grpc { authority: "127.0.0.1:50051".into(), tls: false }
         );
+        assert_eq!(
+            Address::parse("grpcs://localhost:7").unwrap(),
+            Address::Grpc { authority: "localhost:7".into(), tls: true }
+        );
+        assert_eq!(Address::parse("grpcs://localhost:7").unwrap().to_string(), "grpcs://localhost:7");
         assert_eq!(Address::parse("local:Nav2D-v0").unwrap(), Address::Local { env_id: "Nav2D-v0".into() });
         assert_eq!(
             Address::parse("spawn:gymwire/PegInsertion-v0").unwrap(),

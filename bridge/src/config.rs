@@ -4,6 +4,9 @@ use std::time::Duration;
 
 use gymwire_proto::validate::ActionBounds;
 
+use crate::auth::{ClientTls, ServerTls, Token};
+use crate::error::BridgeError;
+
 /// How an env server behaves. Build with [`ServerConfig::default`] and the `with_*` methods.
 #[derive(Clone, Debug)]
 pub struct ServerConfig {
@@ -26,6 +29,15 @@ pub struct ServerConfig {
     /// On shutdown, how long open sessions may finish their in-flight calls before their
     /// connections are dropped (a session stream would otherwise hold the server up forever).
     pub shutdown_grace: Duration,
+    /// TLS, and for mutual TLS the client CA; `None`: plaintext.
+    pub tls: Option<ServerTls>,
+    /// The bearer token every `EnvService` call must carry; `None`: open.
+    pub token: Option<Token>,
+    /// Allows plaintext on a non-loopback address ([`crate::auth::check_listen`]).
+    pub insecure: bool,
+    /// The env is one physical system (a robot): sessions share it, so they are not isolated
+    /// and one at a time may drive it; the handshake says so (capability `exclusive`).
+    pub exclusive: bool,
 }
 
 impl Default for ServerConfig {
@@ -40,6 +52,10 @@ impl Default for ServerConfig {
             keepalive_interval: Some(Duration::from_secs(30)),
             keepalive_timeout: Duration::from_secs(10),
             shutdown_grace: Duration::from_secs(5),
+            tls: None,
+            token: None,
+            insecure: false,
+            exclusive: false,
         }
     }
 }
@@ -71,6 +87,16 @@ impl ServerConfig {
         self.shutdown_grace = d;
         self
     }
+    /// Sets [`ServerConfig::tls`].
+    pub fn with_tls(mut self, tls: Option<ServerTls>) -> Self {
+        self.tls = tls;
+        self
+    }
+    /// Sets [`ServerConfig::token`].
+    pub fn with_token(mut self, token: Option<Token>) -> Self {
+        self.token = token;
+        self
+    }
     /// Sets [`ServerConfig::session_idle_timeout`].
     pub fn with_session_idle_timeout(mut self, d: Duration) -> Self {
         self.session_idle_timeout = d;
@@ -89,6 +115,10 @@ pub struct ClientConfig {
     pub max_message_bytes: usize,
     /// HTTP/2 keepalive ping interval; `None` disables pings.
     pub keepalive_interval: Option<Duration>,
+    /// Used for `grpcs://` addresses: the CA to trust, the client certificate, the server name.
+    pub tls: Option<ClientTls>,
+    /// Sent as `authorization: Bearer <token>` on every call.
+    pub token: Option<Token>,
 }
 
 impl Default for ClientConfig {
@@ -98,11 +128,30 @@ impl Default for ClientConfig {
             connect_timeout: Duration::from_secs(10),
             max_message_bytes: 64 << 20,
             keepalive_interval: Some(Duration::from_secs(30)),
+            tls: None,
+            token: None,
         }
     }
 }
 
 impl ClientConfig {
+    /// The defaults, with TLS and the token from `GYMWIRE_TLS_*` and `GYMWIRE_TOKEN[_FILE]`
+    /// ([`crate::auth::client_auth_from_env`]). What the command-line tools use.
+    pub fn from_env() -> Result<ClientConfig, BridgeError> {
+        ClientConfig::default().with_env_auth()
+    }
+
+    /// Fills [`ClientConfig::tls`] and [`ClientConfig::token`] from the environment where they
+    /// are unset, so that every tool honours `GYMWIRE_TLS_*` and `GYMWIRE_TOKEN[_FILE]`.
+    pub fn with_env_auth(mut self) -> Result<ClientConfig, BridgeError> {
+        if self.tls.is_none() || self.token.is_none() {
+            let (tls, token) = crate::auth::client_auth_from_env()?;
+            self.tls = self.tls.or(tls);
+            self.token = self.token.or(token);
+        }
+        Ok(self)
+    }
+
     /// Sets [`ClientConfig::timeout`].
     pub fn with_timeout(mut self, d: Duration) -> Self {
         self.timeout = d;

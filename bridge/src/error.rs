@@ -36,6 +36,9 @@ pub enum BridgeError {
         /// What went wrong.
         reason: String,
     },
+    /// TLS or token setup failed (a file, a certificate, the listen rule).
+    #[error("{0}")]
+    Auth(String),
     /// The server stopped with an error.
     #[error("server failed: {0}")]
     Serve(String),

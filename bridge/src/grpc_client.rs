@@ -7,6 +7,7 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Streaming;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
 use gymwire_proto::controller::LinearGaussianController;
@@ -17,6 +18,7 @@ use gymwire_proto::rollout::{RolloutSpec, Trajectory};
 use gymwire_proto::validate::ActionBounds;
 use gymwire_proto::{Code, Dict, EnvSpec, Error, PROTOCOL_VERSION, Result, Step, Tensor, Value};
 
+use crate::auth::Authorization;
 use crate::config::ClientConfig;
 use crate::error::BridgeError;
 
@@ -127,9 +129,28 @@ impl OpenOptions {
 /// A connection to an env server. Cheap to clone; sessions opened from it share the channel.
 #[derive(Clone)]
 pub struct Client {
-    inner: EnvServiceClient<Channel>,
+    inner: EnvServiceClient<AuthChannel>,
+    auth: Authorization,
     channel: Channel,
     config: ClientConfig,
+}
+
+/// The channel with the token interceptor.
+pub type AuthChannel = InterceptedService<Channel, Authorization>;
+
+/// An error and its sources, one line: TLS failures say what was wrong only in their sources.
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        let t = c.to_string();
+        if !s.contains(&t) {
+            s.push_str(": ");
+            s.push_str(&t);
+        }
+        cur = c.source();
+    }
+    s
 }
 
 fn unavailable(e: impl std::fmt::Display) -> Error {
@@ -137,11 +158,17 @@ fn unavailable(e: impl std::fmt::Display) -> Error {
 }
 
 impl Client {
-    /// Connects to `HOST:PORT` (or `grpc://HOST:PORT`).
+    /// Connects to `HOST:PORT` or `grpc://HOST:PORT` in plaintext, or to `grpcs://HOST:PORT` over
+    /// TLS with `config.tls`; sends `config.token` on every call.
     pub async fn connect(address: &str, config: ClientConfig) -> Result<Client, BridgeError> {
-        let authority = address.strip_prefix("grpc://").unwrap_or(address);
-        let fail = |reason: String| BridgeError::Connect { addr: authority.to_string(), reason };
-        let mut ep = Endpoint::from_shared(format!("http://{authority}"))
+        let (authority, tls) = match address.strip_prefix("grpcs://") {
+            Some(rest) => (rest, true),
+            None => (address.strip_prefix("grpc://").unwrap_or(address), false),
+        };
+        let authority = authority.trim_end_matches('/');
+        let fail = |reason: String| BridgeError::Connect { addr: address.to_string(), reason };
+        let scheme = if tls { "https" } else { "http" };
+        let mut ep = Endpoint::from_shared(format!("{scheme}://{authority}"))
             .map_err(|e| fail(e.to_string()))?
             .tcp_nodelay(true)
             .connect_timeout(config.connect_timeout)
@@ -155,18 +182,35 @@ impl Client {
                 .keep_alive_timeout(Duration::from_secs(10))
                 .keep_alive_while_idle(true);
         }
-        let channel = ep.connect().await.map_err(|e| {
-            fail(format!("{e} ({})", std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()))
-        })?;
+        if tls {
+            let t = config.tls.as_ref().ok_or_else(|| {
+                fail(
+                    "a grpcs:// address needs the CA that signed the server's certificate: set GYMWIRE_TLS_CA \
+                      (and GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY for mutual TLS) or ClientConfig::tls"
+                        .into(),
+                )
+            })?;
+            let host = authority.rsplit_once(':').map_or(authority, |(h, _)| h);
+            ep = ep.tls_config(t.to_tonic(host)).map_err(|e| fail(format!("TLS setup: {e}")))?;
+        }
+        let channel = ep.connect().await.map_err(|e| fail(error_chain(&e)))?;
         let max = config.max_message_bytes;
-        let inner =
-            EnvServiceClient::new(channel.clone()).max_decoding_message_size(max).max_encoding_message_size(max);
-        Ok(Client { inner, channel, config })
+        let auth = Authorization::new(config.token.as_ref());
+        let inner = EnvServiceClient::with_interceptor(channel.clone(), auth.clone())
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max);
+        Ok(Client { inner, auth, channel, config })
     }
 
-    /// The generated client, for calls the typed API does not cover (conformance tests).
-    pub fn raw(&self) -> EnvServiceClient<Channel> {
+    /// The generated client, for calls the typed API does not cover (conformance tests). It
+    /// carries the token.
+    pub fn raw(&self) -> EnvServiceClient<AuthChannel> {
         self.inner.clone()
+    }
+
+    /// The token header, for requests made on [`Client::channel`] by hand.
+    pub fn authorization(&self) -> &Authorization {
+        &self.auth
     }
 
     /// The underlying channel (health checks, raw calls).
@@ -220,7 +264,7 @@ impl Client {
     pub async fn open_unary(&self, opts: &OpenOptions) -> Result<Session> {
         let resp = self.inner.clone().open_session(self.request(opts.to_pb())).await?.into_inner();
         let mut session = Session {
-            link: Link::Unary { client: self.clone(), ready: VecDeque::new() },
+            link: Link::Unary { client: Box::new(self.clone()), ready: VecDeque::new() },
             handshake: None,
             session_id: String::new(),
             next_id: 1,
@@ -233,7 +277,7 @@ impl Client {
 
 enum Link {
     Stream { tx: mpsc::Sender<pb::SessionRequest>, rx: Streaming<pb::SessionResponse> },
-    Unary { client: Client, ready: VecDeque<Result<Resp>> },
+    Unary { client: Box<Client>, ready: VecDeque<Result<Resp>> },
 }
 
 /// An open session: env instances on the server, driven by typed calls.

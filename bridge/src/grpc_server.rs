@@ -11,12 +11,14 @@ use std::time::Instant;
 
 use tokio::net::TcpListener;
 use tokio::sync::{Mutex, oneshot};
+use tonic::service::interceptor::InterceptedService;
 use tonic::{Request, Response, Status, Streaming};
 
 use gymwire_proto::pb::env_service_server::{EnvService, EnvServiceServer};
 use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
 use gymwire_proto::{Error, Registry};
 
+use crate::auth::{TokenCheck, check_listen};
 use crate::config::ServerConfig;
 use crate::error::BridgeError;
 use crate::session::{Session, handshake};
@@ -97,10 +99,14 @@ impl EnvServer {
         }
     }
 
-    /// The tonic service with this server's message-size limits.
-    pub fn into_service(self) -> EnvServiceServer<EnvServer> {
+    /// The tonic service with this server's message-size limits and its token check.
+    pub fn into_service(self) -> InterceptedService<EnvServiceServer<EnvServer>, TokenCheck> {
         let max = self.shared.config.max_message_bytes;
-        EnvServiceServer::new(self).max_decoding_message_size(max).max_encoding_message_size(max)
+        let check = TokenCheck::new(self.shared.config.token.clone());
+        InterceptedService::new(
+            EnvServiceServer::new(self).max_decoding_message_size(max).max_encoding_message_size(max),
+            check,
+        )
     }
 }
 
@@ -303,8 +309,10 @@ impl RunningServer {
     }
 }
 
-/// Binds `listen` (e.g. `127.0.0.1:0`) and serves `registry` in the background.
+/// Binds `listen` (e.g. `127.0.0.1:0`) and serves `registry` in the background. A
+/// non-loopback address without TLS is refused unless `config.insecure`.
 pub async fn spawn(registry: Registry, config: ServerConfig, listen: SocketAddr) -> Result<RunningServer, BridgeError> {
+    check_listen(listen, config.tls.is_some(), config.insecure)?;
     let listener =
         TcpListener::bind(listen).await.map_err(|e| BridgeError::Bind { addr: listen.to_string(), source: e })?;
     let local_addr = listener.local_addr().map_err(|e| BridgeError::Bind { addr: listen.to_string(), source: e })?;
@@ -322,6 +330,21 @@ pub async fn serve_listener(
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), BridgeError> {
+    serve_listener_with(registry, config, listener, shutdown, |r| r).await
+}
+
+/// [`serve_listener`] with more services beside `EnvService` (the robot's e-stop service),
+/// served under the same TLS; each extra service does its own token check.
+pub async fn serve_listener_with(
+    registry: Registry,
+    config: ServerConfig,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    extra: impl FnOnce(tonic::service::Routes) -> tonic::service::Routes,
+) -> Result<(), BridgeError> {
+    if let Ok(addr) = listener.local_addr() {
+        check_listen(addr, config.tls.is_some(), config.insecure)?;
+    }
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<EnvServiceServer<EnvServer>>().await;
     let server = EnvServer::new(registry, config.clone());
@@ -340,12 +363,16 @@ pub async fn serve_listener(
     // small reply waits for the peer's delayed ACK (~40 ms).
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
-    let serve = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &config.tls {
+        builder = builder.tls_config(tls.to_tonic()).map_err(|e| BridgeError::Auth(format!("TLS setup: {e}")))?;
+    }
+    let routes = extra(tonic::service::Routes::new(health_service).add_service(server.into_service()));
+    let serve = builder
         .tcp_nodelay(true)
         .http2_keepalive_interval(config.keepalive_interval)
         .http2_keepalive_timeout(Some(config.keepalive_timeout))
-        .add_service(health_service)
-        .add_service(server.into_service())
+        .add_routes(routes)
         .serve_with_incoming_shutdown(incoming, async {
             let _ = stop_rx.await;
         });

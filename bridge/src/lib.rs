@@ -1,7 +1,8 @@
 //! gymwire transports.
 //!
 //! # Layout
-//! - [`address`]: `grpc://HOST:PORT`, `local:ENV_ID` and `spawn:ENV_ID`.
+//! - [`address`]: `grpc://HOST:PORT`, `grpcs://HOST:PORT`, `local:ENV_ID` and `spawn:ENV_ID`.
+//! - [`auth`]: TLS, mutual TLS, the bearer token, the non-loopback rule, dev certificates.
 //! - [`spawn`]: the Python server started for a `spawn:` address.
 //! - [`config`]: [`ServerConfig`] and [`ClientConfig`], with defaults.
 //! - [`session`]: the server side of one session, transport-independent (validation, autoreset,
@@ -14,6 +15,7 @@
 //! - [`error`]: setup errors; call errors are `gymwire_proto::Error`.
 
 pub mod address;
+pub mod auth;
 pub mod config;
 pub mod error;
 pub mod grpc_client;
@@ -23,9 +25,10 @@ pub mod session;
 pub mod spawn;
 
 pub use address::Address;
+pub use auth::{ClientTls, ServerTls, Token};
 pub use config::{ClientConfig, ServerConfig};
 pub use error::BridgeError;
 pub use grpc_client::{BatchStep, Client, Handshake, OpenOptions, Session};
-pub use grpc_server::{EnvServer, RunningServer, spawn};
+pub use grpc_server::{EnvServer, RunningServer, serve_listener, serve_listener_with, spawn};
 pub use remote_env::{RemoteEnv, make_env};
 pub use spawn::{SpawnOptions, SpawnedServer};

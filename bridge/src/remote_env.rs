@@ -96,7 +96,7 @@ impl Drop for RemoteEnv {
 pub fn make_env(address: &str, config: ClientConfig) -> Result<Box<dyn Env>, BridgeError> {
     match Address::parse(address)? {
         Address::Local { env_id } => Ok(gymwire_envs::registry().make(&env_id, None)?),
-        Address::Grpc { authority } => Ok(Box::new(RemoteEnv::connect(&authority, &OpenOptions::default(), config)?)),
+        a @ Address::Grpc { .. } => Ok(Box::new(RemoteEnv::connect(&a.to_string(), &OpenOptions::default(), config)?)),
         Address::Spawn { env_id } => {
             let server = crate::spawn::SpawnedServer::start(&env_id, &crate::spawn::SpawnOptions::default())?;
             let mut env = RemoteEnv::connect(server.authority(), &OpenOptions::default(), config)?;

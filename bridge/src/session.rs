@@ -34,8 +34,12 @@ pub fn handshake(
     if spec.render_modes.iter().any(|m| m == "rgb_array") {
         caps.push("render".into());
     }
-    // Probing one instance is the only honest way to learn whether state snapshots work.
-    if registry.make(&spec.id, None).map(|e| e.supports_state()).unwrap_or(false) {
+    if config.exclusive {
+        caps.push("exclusive".into());
+    }
+    // Probing one instance is the only honest way to learn whether state snapshots work; an
+    // exclusive env (a robot) says so in its spec instead, so that a handshake never claims it.
+    if !config.exclusive && registry.make(&spec.id, None).map(|e| e.supports_state()).unwrap_or(false) {
         caps.push("state".into());
     }
     Ok(pb::HandshakeResponse {

@@ -2,7 +2,9 @@
 
 use std::sync::Arc;
 
+use crate::controller::LinearGaussianController;
 use crate::error::{Error, Result};
+use crate::rollout::{RolloutSpec, Trajectory};
 use crate::space::Space;
 use crate::tensor::Tensor;
 use crate::value::{Dict, Value};
@@ -92,6 +94,21 @@ pub trait Env: Send {
         false
     }
 
+    /// Runs a whole rollout itself, for envs that do it better than being stepped by the server:
+    /// a robot runs the controller inside its control loop (GPS's trials on the PR2) and returns
+    /// the sample. The controller and horizon are already checked against the spaces
+    /// ([`crate::rollout::check_compatible`]). The trajectory must follow [`Trajectory`]'s shapes
+    /// and contract exactly (a shorter one when the episode ended early, `final_info` saying
+    /// why). `None`, the default: the server steps the env ([`crate::rollout::rollout`]).
+    fn rollout_native(
+        &mut self,
+        _ctrl: &LinearGaussianController,
+        _spec: &RolloutSpec,
+        _horizon: usize,
+    ) -> Option<Result<Trajectory>> {
+        None
+    }
+
     /// Releases resources. Idempotent.
     fn close(&mut self) {}
 }
@@ -117,6 +134,14 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn supports_state(&self) -> bool {
         (**self).supports_state()
+    }
+    fn rollout_native(
+        &mut self,
+        ctrl: &LinearGaussianController,
+        spec: &RolloutSpec,
+        horizon: usize,
+    ) -> Option<Result<Trajectory>> {
+        (**self).rollout_native(ctrl, spec, horizon)
     }
     fn close(&mut self) {
         (**self).close()

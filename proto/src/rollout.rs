@@ -113,7 +113,8 @@ pub fn check_compatible(obs: &Space, act: &Space, ctrl: &LinearGaussianControlle
 }
 
 /// Runs one rollout: reset, then `u_t = K_t x_t + k_t + L_t eps_t`, clipped to the action Box,
-/// for up to `horizon` steps (fewer if the episode ends).
+/// for up to `horizon` steps (fewer if the episode ends). An env with its own rollout
+/// ([`Env::rollout_native`], a robot's trial) runs it instead.
 pub fn rollout(
     env: &mut dyn Env,
     ctrl: &LinearGaussianController,
@@ -122,6 +123,9 @@ pub fn rollout(
 ) -> Result<Trajectory> {
     let (obs_space, act_space) = (env.spec().observation_space.clone(), env.spec().action_space.clone());
     check_compatible(&obs_space, &act_space, ctrl, horizon)?;
+    if let Some(native) = env.rollout_native(ctrl, spec, horizon) {
+        return native;
+    }
     let bx = act_space.as_box().expect("checked");
     let (dx, du) = (ctrl.dx(), ctrl.du());
     let eps = spec.noise.materialize(horizon, du)?;

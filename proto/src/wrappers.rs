@@ -1,8 +1,10 @@
 //! Wrappers applied by [`crate::Registry::make`], as `gymnasium.make` applies its own: time
 //! limits are wrappers, not part of envs.
 
+use crate::controller::LinearGaussianController;
 use crate::env::{Env, EnvSpec, Step};
 use crate::error::{Error, Result};
+use crate::rollout::{RolloutSpec, Trajectory};
 use crate::tensor::Tensor;
 use crate::value::{Dict, Value};
 
@@ -54,6 +56,24 @@ impl<E: Env> Env for TimeLimit<E> {
     }
     fn supports_state(&self) -> bool {
         self.env.supports_state()
+    }
+    fn rollout_native(
+        &mut self,
+        ctrl: &LinearGaussianController,
+        spec: &RolloutSpec,
+        horizon: usize,
+    ) -> Option<Result<Trajectory>> {
+        // The limit bounds a native rollout as it bounds stepping: the episode ends, truncated,
+        // at `max_episode_steps`.
+        let limit = horizon.min(self.max_episode_steps as usize);
+        let r = self.env.rollout_native(ctrl, spec, limit)?;
+        Some(r.map(|mut t| {
+            self.elapsed = t.length as u32;
+            if t.length >= self.max_episode_steps as usize && !t.terminated {
+                t.truncated = true;
+            }
+            t
+        }))
     }
     fn close(&mut self) {
         self.env.close()
@@ -125,6 +145,21 @@ impl<E: Env> Env for OrderEnforcing<E> {
     }
     fn supports_state(&self) -> bool {
         self.env.supports_state()
+    }
+    fn rollout_native(
+        &mut self,
+        ctrl: &LinearGaussianController,
+        spec: &RolloutSpec,
+        horizon: usize,
+    ) -> Option<Result<Trajectory>> {
+        // A rollout resets first, so it may come at any time; afterwards the episode is where
+        // the rollout left it.
+        let r = self.env.rollout_native(ctrl, spec, horizon)?;
+        if let Ok(t) = &r {
+            self.has_reset = true;
+            self.ended = t.terminated || t.truncated;
+        }
+        Some(r)
     }
     fn close(&mut self) {
         self.env.close()

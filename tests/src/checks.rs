@@ -94,6 +94,21 @@ fn same_step(a: &Step, b: &Step, what: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// [`same_step`] where the env is deterministic; for a nondeterministic one (a robot, whose
+/// noise is the world's) only the episode flags can be expected to agree.
+fn same_outcome(c: &Ctx, a: &Step, b: &Step, what: &str) -> Result<(), String> {
+    if !c.hs.spec.nondeterministic {
+        return same_step(a, b, what);
+    }
+    if (a.terminated, a.truncated) != (b.terminated, b.truncated) {
+        return Err(format!(
+            "{what}: (terminated, truncated) differ: ({}, {}) vs ({}, {})",
+            a.terminated, a.truncated, b.terminated, b.truncated
+        ));
+    }
+    Ok(())
+}
+
 /// A deterministic valid action: the `k`-th seeded sample of the action space.
 fn action(c: &Ctx, k: u64) -> Value {
     c.hs.spec.action_space.sample(&mut ChaCha8Rng::seed_from_u64(k))
@@ -125,7 +140,7 @@ async fn unchanged_after(c: &Ctx, bad: Req, code: Code, what: &str) -> Result<St
     let a = action(c, 1);
     let after = s.step(0, &a).await.ctx(&format!("valid step after {what}"))?;
     let (_, clean) = solo(c, seed, std::slice::from_ref(&a)).await?;
-    same_step(&after, &clean[0], &format!("state after {what}"))?;
+    same_outcome(c, &after, &clean[0], &format!("state after {what}"))?;
     Ok(msg)
 }
 
@@ -396,7 +411,7 @@ async fn out_of_bounds_action(c: &Ctx) -> R {
             let msg = expect_code(s.step(0, &oob).await, Code::InvalidArgument, "out-of-bounds step")?;
             let after = s.step(0, &good).await.ctx("valid step after the refused one")?;
             let (_, clean) = solo(c, seed, std::slice::from_ref(&good)).await?;
-            same_step(&after, &clean[0], "state after the out-of-bounds step")?;
+            same_outcome(c, &after, &clean[0], "state after the out-of-bounds step")?;
             pass(format!("policy reject: INVALID_ARGUMENT ({msg}), state unchanged"))
         }
         ActionBounds::Clip => {
@@ -409,7 +424,7 @@ async fn out_of_bounds_action(c: &Ctx) -> R {
             x[i] = b.high()[i];
             let clipped = Value::Tensor(Tensor::from_f64(b.dtype(), t.shape().to_vec(), &x).ctx("tensor")?);
             let (_, clean) = solo(c, c.opts.seed, &[clipped]).await?;
-            same_step(&st, &clean[0], "clipped step vs stepping the clipped action")?;
+            same_outcome(c, &st, &clean[0], "clipped step vs stepping the clipped action")?;
             pass("policy clip: the action was clipped to the bounds and flagged in info")
         }
     }
@@ -457,7 +472,9 @@ async fn malformed_message(c: &Ctx) -> R {
     grpc.ready().await.map_err(|e| format!("channel not ready: {e}"))?;
     let path = tonic::codegen::http::uri::PathAndQuery::from_static("/gymwire.v1.EnvService/Handshake");
     let garbage = vec![0xff; 16];
-    let r = grpc.unary(tonic::Request::new(garbage), path, RawCodec).await.map_err(Error::from);
+    let mut req = tonic::Request::new(garbage);
+    c.client.authorization().apply(&mut req);
+    let r = grpc.unary(req, path, RawCodec).await.map_err(Error::from);
     let code = match r {
         Ok(_) => return Err("16 bytes of garbage were accepted as a HandshakeRequest".into()),
         Err(e) => e.code(),
@@ -470,6 +487,9 @@ async fn malformed_message(c: &Ctx) -> R {
 }
 
 async fn concurrent_sessions_isolated(c: &Ctx) -> R {
+    if c.hs.has("exclusive") {
+        return skip("the server drives one physical system (capability exclusive): one session at a time");
+    }
     let (sa, sb) = (c.opts.seed, c.opts.seed + 1);
     let acts: Vec<Value> = (10..20).map(|k| action(c, k)).collect();
     let (mut a, mut b) = (c.session().await?, c.session().await?);
@@ -496,7 +516,7 @@ async fn concurrent_sessions_isolated(c: &Ctx) -> R {
     let (_, solo_a) = solo(c, sa, &acts).await?;
     let (_, solo_b) = solo(c, sb, &acts).await?;
     for (k, (x, y)) in ra.iter().zip(&solo_a).chain(rb.iter().zip(&solo_b)).enumerate() {
-        same_step(x, y, &format!("interleaved step {k} vs the same session alone"))?;
+        same_outcome(c, x, y, &format!("interleaved step {k} vs the same session alone"))?;
     }
     pass(format!("two sessions stepped in lockstep ({} rounds) each match their solo runs", ra.len()))
 }
@@ -545,6 +565,12 @@ async fn pipelining(c: &Ctx) -> R {
         }
     }
     drop(tx);
+    if c.hs.spec.nondeterministic {
+        return pass(format!(
+            "{} requests in flight at once, replies in order (nondeterministic env: results not compared with sequential ones)",
+            n + 2
+        ));
+    }
     let (_, clean) = solo(c, c.opts.seed, &acts).await?;
     for (k, (x, y)) in steps.iter().zip(&clean).enumerate() {
         same_step(x, y, &format!("pipelined step {k}"))?;
@@ -558,7 +584,7 @@ async fn unary_session(c: &Ctx) -> R {
     let a = action(c, 5);
     let st = u.step(0, &a).await.ctx("unary step")?;
     let (_, clean) = solo(c, c.opts.seed, std::slice::from_ref(&a)).await?;
-    same_step(&st, &clean[0], "unary step vs stream step")?;
+    same_outcome(c, &st, &clean[0], "unary step vs stream step")?;
     let sid = u.session_id().to_string();
     u.close().await.ctx("unary close")?;
     let call = pb::CallRequest {
@@ -598,11 +624,30 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
     let ctrl = LinearGaussianController::new(horizon, dx, du, gain, bias, chol).ctx("controller")?;
     let spec = RolloutSpec { reset_seed: Some(c.opts.seed), reset_options: Dict::new(), noise: Noise::Seed(7) };
     let mut s = c.session().await?;
-    let trajs = s.rollout(horizon, Some(&ctrl), &[(spec.clone(), None), (spec.clone(), None)]).await.ctx("rollout")?;
+    // A nondeterministic env (a robot) cannot replay a trajectory: one rollout, checked for
+    // what holds anyway (shapes, commanded and applied actions, the noise used).
+    let replay = !c.hs.spec.nondeterministic;
+    let specs: Vec<_> = (0..if replay { 2 } else { 1 }).map(|_| (spec.clone(), None)).collect();
+    let trajs = s.rollout(horizon, Some(&ctrl), &specs).await.ctx("rollout")?;
     let tr = &trajs[0];
     // The two may run on different instances; everything but the instance index must agree.
-    if trajs.len() != 2 || (gymwire_proto::rollout::Trajectory { index: tr.index, ..trajs[1].clone() }) != *tr {
+    if trajs.len() != specs.len()
+        || (replay && (gymwire_proto::rollout::Trajectory { index: tr.index, ..trajs[1].clone() }) != *tr)
+    {
         return Err("two rollouts with the same reset seed and noise seed differ".into());
+    }
+    if tr.states.len() != (tr.length + 1) * dx || tr.rewards.len() != tr.length || tr.noise.len() != tr.length * du {
+        return Err(format!(
+            "rollout of length {} has {} state, {} reward and {} noise entries; expected (length + 1)·dX, length, length·dU",
+            tr.length,
+            tr.states.len(),
+            tr.rewards.len(),
+            tr.noise.len()
+        ));
+    }
+    let want_noise = Noise::Seed(7).materialize(horizon, du).ctx("noise")?;
+    if tr.noise[..] != want_noise[..tr.noise.len()] {
+        return Err("the rollout's noise is not the one its noise seed draws".into());
     }
     if tr.length == 0 || tr.length > horizon {
         return Err(format!("rollout length {} for horizon {horizon}", tr.length));
@@ -625,6 +670,13 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
                 b.dtype()
             ));
         }
+    }
+    if !replay {
+        return pass(format!(
+            "T = {horizon}: {} steps; commanded = K x + k + L eps; applied = clip+cast; noise from its seed \
+             (nondeterministic env: replay by hand not checked)",
+            tr.length
+        ));
     }
     // Stepping the applied actions by hand reproduces the trajectory bit for bit.
     let acts: Vec<Value> = (0..tr.length)
@@ -672,6 +724,9 @@ async fn batch_autoreset(c: &Ctx) -> R {
         return skip("the server does not offer batched stepping");
     }
     let n = 3usize;
+    if (c.hs.max_num_envs as usize) < n {
+        return skip(format!("the server allows {} instance(s) per session; the check needs {n}", c.hs.max_num_envs));
+    }
     let Some(limit) = c.hs.spec.max_episode_steps.map(|m| m as usize + 2) else {
         return skip("no time limit, so no episode is guaranteed to end");
     };

@@ -126,14 +126,18 @@ impl Ctx {
     }
 }
 
-/// Connects to `address` (`HOST:PORT` or `grpc://HOST:PORT`) and runs every check. Connection
+/// Connects to `address` (`HOST:PORT`, `grpc://HOST:PORT` or `grpcs://HOST:PORT`, with TLS and
+/// token from `GYMWIRE_TLS_*`/`GYMWIRE_TOKEN[_FILE]`) and runs every check. Connection
 /// or handshake failures are reported as a failed `connect` check rather than an error, so the
 /// caller always gets a table.
 pub async fn run(address: &str, opts: SuiteOptions) -> Report {
     let mut report = Report::default();
     let t0 = Instant::now();
-    let config = ClientConfig::default().with_timeout(opts.timeout);
-    let client = match Client::connect(address, config).await {
+    let connected = match ClientConfig::default().with_timeout(opts.timeout).with_env_auth() {
+        Ok(config) => Client::connect(address, config).await,
+        Err(e) => Err(e),
+    };
+    let client = match connected {
         Ok(c) => c,
         Err(e) => {
             report.checks.push(CheckResult {

@@ -522,12 +522,16 @@ impl Experiment {
                 }
                 registry.make(&env_id, mode)?
             }
-            Address::Grpc { authority } => {
+            a @ Address::Grpc { .. } => {
                 let opts = gymwire_bridge::OpenOptions {
                     render_mode: mode.map(String::from),
                     ..gymwire_bridge::OpenOptions::env("")
                 };
-                match gymwire_bridge::RemoteEnv::connect(&authority, &opts, gymwire_bridge::ClientConfig::default()) {
+                match gymwire_bridge::RemoteEnv::connect(
+                    &a.to_string(),
+                    &opts,
+                    gymwire_bridge::ClientConfig::from_env()?,
+                ) {
                     Ok(e) => Box::new(e),
                     // A server whose env cannot render refuses the mode at open.
                     Err(e) if e.to_string().contains("render_mode") => return Ok(None),

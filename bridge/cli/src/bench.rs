@@ -99,7 +99,7 @@ fn machine() -> String {
 }
 
 async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<String>)> {
-    let client = Client::connect(authority, ClientConfig::default()).await?;
+    let client = Client::connect(authority, ClientConfig::from_env()?).await?;
     let hs = client.handshake("").await?;
     let spec = hs.spec.clone();
     let mut rows = Vec::new();

@@ -1,6 +1,7 @@
 //! `gymwire`: serve envs over gRPC, check servers against the protocol, benchmark transports.
 
 mod bench;
+mod robot;
 
 use std::net::SocketAddr;
 use std::process::ExitCode;
@@ -53,11 +54,20 @@ enum Command {
         /// batches, renders) leave the worker while they run, so other sessions go on meanwhile.
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        #[command(flatten)]
+        auth: robot::ServerAuthArgs,
     },
+    /// Serve a robot (the simulated arm of a robot config) and control its e-stop.
+    #[command(subcommand)]
+    Robot(robot::RobotCommand),
+    /// Development certificates and tokens for TLS, mutual TLS and bearer-token servers.
+    #[command(subcommand)]
+    Tls(robot::TlsCommand),
     /// Run the protocol conformance suite against a server; exits non-zero on a failure.
     Check {
-        /// grpc://HOST:PORT, local:ENV_ID to check an in-process server, or spawn:ENV_ID to check
-        /// a gymwire-serve started for the purpose.
+        /// grpc://HOST:PORT, grpcs://HOST:PORT (TLS and token from GYMWIRE_TLS_CA/_CERT/_KEY and
+        /// GYMWIRE_TOKEN[_FILE]), local:ENV_ID to check an in-process server, or spawn:ENV_ID to
+        /// check a gymwire-serve started for the purpose.
         address: String,
         /// Env to check on a multi-env server (default: the server's default env).
         #[arg(long, default_value = "")]
@@ -92,6 +102,10 @@ fn main() -> ExitCode {
         Command::Serve { threads, .. } => {
             tokio::runtime::Builder::new_multi_thread().worker_threads((*threads).max(1)).enable_all().build()
         }
+        // A trial blocks its call for seconds; the e-stop must still get through meanwhile.
+        Command::Robot(robot::RobotCommand::Serve { .. }) => {
+            tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
+        }
         _ => tokio::runtime::Builder::new_current_thread().enable_all().build(),
     };
     let runtime = match runtime {
@@ -112,9 +126,19 @@ fn main() -> ExitCode {
 
 async fn run(cmd: Command) -> Result<ExitCode> {
     match cmd {
-        Command::Serve { env_id, listen, num_envs, max_num_envs, action_bounds, max_message_bytes, threads: _ } => {
+        Command::Serve {
+            env_id,
+            listen,
+            num_envs,
+            max_num_envs,
+            action_bounds,
+            max_message_bytes,
+            threads: _,
+            auth,
+        } => {
             let registry = gymwire_envs::registry().only(&env_id)?;
-            let mut config = ServerConfig::default()
+            let mut config = auth
+                .apply(ServerConfig::default())?
                 .with_action_bounds(match action_bounds {
                     Bounds::Reject => ActionBounds::Reject,
                     Bounds::Clip => ActionBounds::Clip,
@@ -122,11 +146,13 @@ async fn run(cmd: Command) -> Result<ExitCode> {
                 .with_max_message_bytes(max_message_bytes);
             config.max_num_envs = max_num_envs;
             config = config.with_num_envs(num_envs);
+            gymwire_bridge::auth::check_listen(listen, config.tls.is_some(), config.insecure)?;
+            let scheme = if config.tls.is_some() { "grpcs" } else { "grpc" };
             let listener =
                 tokio::net::TcpListener::bind(listen).await.with_context(|| format!("cannot listen on {listen}"))?;
             let addr = listener.local_addr()?;
             // Tests and scripts read this line to learn the port.
-            println!("gymwire: serving {env_id} on grpc://{addr}");
+            println!("gymwire: serving {env_id} on {scheme}://{addr}");
             gymwire_bridge::grpc_server::serve_listener(registry, config, listener, shutdown_signal()).await?;
             eprintln!("gymwire: stopped");
             Ok(ExitCode::SUCCESS)
@@ -146,6 +172,14 @@ async fn run(cmd: Command) -> Result<ExitCode> {
             bench::run(args).await?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Robot(cmd) => {
+            robot::run(cmd).await?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Tls(cmd) => {
+            robot::tls(cmd)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Envs => {
             for id in gymwire_envs::registry().ids() {
                 println!("{id}");
@@ -159,7 +193,7 @@ async fn run(cmd: Command) -> Result<ExitCode> {
 /// free loopback port for the duration.
 pub(crate) async fn with_server<T>(address: &str, f: impl AsyncFnOnce(String) -> Result<T>) -> Result<(T, String)> {
     match Address::parse(address)? {
-        Address::Grpc { authority } => Ok((f(authority).await?, address.to_string())),
+        a @ Address::Grpc { .. } => Ok((f(a.to_string()).await?, address.to_string())),
         Address::Spawn { env_id } => {
             let server = tokio::task::spawn_blocking(move || {
                 gymwire_bridge::SpawnedServer::start(&env_id, &gymwire_bridge::SpawnOptions::default())
@@ -195,7 +229,7 @@ pub(crate) fn server_runtime() -> Result<tokio::runtime::Runtime> {
         .build()?)
 }
 
-async fn shutdown_signal() {
+pub(crate) async fn shutdown_signal() {
     #[cfg(unix)]
     {
         let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {

@@ -113,7 +113,11 @@ fn bad_inputs_are_clear_errors() {
     );
     let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
     assert!(!out.status.success());
-    assert!(text(&out).contains("expected grpc://HOST:PORT, local:ENV_ID or spawn:ENV_ID"), "{}", text(&out));
+    assert!(
+        text(&out).contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), local:ENV_ID or spawn:ENV_ID"),
+        "{}",
+        text(&out)
+    );
     let out = run(&["bench", "local:PointMass-v0", "--rollouts", "0"], Duration::from_secs(30));
     assert!(!out.status.success());
     assert!(text(&out).contains("--rollouts"), "{}", text(&out));
@@ -148,4 +152,67 @@ fn bench_runs_with_a_tiny_budget_and_reports_every_measurement() {
     for r in j["rows"].as_array().unwrap() {
         assert!(r["p50_us"].as_f64().unwrap() > 0.0, "{r}");
     }
+}
+
+#[test]
+fn the_simulated_robot_serves_over_mutual_tls_and_its_estop_latches_until_rearmed() {
+    let pki = std::env::temp_dir().join(format!("gymwire-cli-pki-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&pki);
+    let p = |f: &str| pki.join(f).to_string_lossy().into_owned();
+    let out = run(&["tls", "init", &p("")], Duration::from_secs(30));
+    assert!(out.status.success(), "{}", text(&out));
+    let again = run(&["tls", "init", &p("")], Duration::from_secs(30));
+    assert!(!again.status.success() && text(&again).contains("does not overwrite"), "{}", text(&again));
+
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/robot.toml");
+    let mut child = Command::new(BIN)
+        .args(["robot", "serve", "--config", config, "--listen", "127.0.0.1:0"])
+        .args(["--tls-cert", &p("server.pem"), "--tls-key", &p("server.key"), "--tls-client-ca", &p("ca.pem")])
+        .args(["--token-file", &p("token")])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let server = Server { address: line.trim().rsplit(' ').next().unwrap().to_string(), child };
+    assert!(server.address.starts_with("grpcs://127.0.0.1:"), "{line}");
+
+    let robot = |args: &[&str], with_token: bool| {
+        let mut c = Command::new(BIN);
+        c.arg("robot").args(args).arg(&server.address);
+        c.env("GYMWIRE_TLS_CA", p("ca.pem"))
+            .env("GYMWIRE_TLS_CERT", p("client.pem"))
+            .env("GYMWIRE_TLS_KEY", p("client.key"));
+        c.env_remove("GYMWIRE_TOKEN");
+        if with_token {
+            c.env("GYMWIRE_TOKEN_FILE", p("token"));
+        } else {
+            c.env_remove("GYMWIRE_TOKEN_FILE");
+        }
+        c.output().unwrap()
+    };
+    let out = robot(&["estop"], false);
+    assert!(!out.status.success() && text(&out).contains("bearer token"), "{}", text(&out));
+    let out = robot(&["status"], true);
+    assert!(out.status.success() && text(&out).contains("e-stop         armed"), "{}", text(&out));
+    let out = robot(&["estop"], true);
+    assert!(out.status.success() && text(&out).contains("e-stop latched"), "{}", text(&out));
+    let out = robot(&["status", "--json"], true);
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((j["mode"].as_str(), j["estop_latched"].as_bool()), (Some("safe"), Some(true)), "{j}");
+    assert_eq!(j["events"]["estops"], 1);
+    let out = robot(&["rearm"], true);
+    assert!(out.status.success(), "{}", text(&out));
+    let out = robot(&["status", "--json"], true);
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["estop_latched"].as_bool(), Some(false), "{j}");
+    drop(server);
+
+    // Plaintext beyond loopback is refused, before anything starts.
+    let out = run(&["serve", "PointMass-v0", "--listen", "0.0.0.0:0"], Duration::from_secs(30));
+    assert!(!out.status.success() && text(&out).contains("--insecure"), "{}", text(&out));
+    let out = run(&["robot", "serve", "--config", config, "--listen", "0.0.0.0:0"], Duration::from_secs(30));
+    assert!(!out.status.success() && text(&out).contains("--insecure"), "{}", text(&out));
+    let _ = std::fs::remove_dir_all(&pki);
 }

@@ -15,6 +15,7 @@
 //! settle_angle = 0.01           # rad: settled when every joint is this close ...
 //! settle_velocity = 0.02        # ... and this slow ...
 //! settle_periods = 25           # ... for this many periods
+//! timeout_s = 10.0              # a reset not settled by then fails
 //!
 //! [limits]
 //! torque = [30.0, 20.0, 8.0]
@@ -25,6 +26,15 @@
 //! [[conditions]]
 //! name = "folded"
 //! q = [-1.2, 1.5, 0.8]
+//! target = [0.35, 0.3]          # end-effector target (m); [task].target when absent
+//!
+//! [task]                        # what `gymwire robot serve` asks of the arm
+//! episode_steps = 100           # the env's time limit
+//! target = [0.3, 0.4]
+//! w = 1.0                       # cost w‖d‖² + v log(‖d‖² + α) + w_u‖u‖² on d = p − p*
+//! v = 1.0
+//! alpha = 1e-5
+//! action_weight = 1e-3          # on the normalised action u = torque / limits.torque
 //!
 //! [sim]                         # the simulated driver (gymwire-robot's SimArm)
 //! lengths = [0.4, 0.35, 0.25]
@@ -66,11 +76,13 @@ pub struct ResetGains {
     pub settle_velocity: f64,
     /// For this many consecutive periods.
     pub settle_periods: u32,
+    /// A reset not settled after this long fails (s).
+    pub timeout_s: f64,
 }
 
 impl Default for ResetGains {
     fn default() -> Self {
-        ResetGains { kp: 30.0, kd: 6.0, settle_angle: 0.01, settle_velocity: 0.02, settle_periods: 25 }
+        ResetGains { kp: 30.0, kd: 6.0, settle_angle: 0.01, settle_velocity: 0.02, settle_periods: 25, timeout_s: 10.0 }
     }
 }
 
@@ -82,6 +94,37 @@ pub struct Condition {
     pub name: String,
     /// Joint angles, rad.
     pub q: Vec<f64>,
+    /// The end-effector target while this condition runs (m, `ee_dim` coordinates); the
+    /// `[task]` target when absent.
+    #[serde(default)]
+    pub target: Option<Vec<f64>>,
+}
+
+/// The task the served env poses (`gymwire robot serve`): the episode length, the end-effector
+/// target, and the weights of the distance cost `w‖d‖² + v log(‖d‖² + α) + w_u‖u‖²` on the
+/// offset `d = p − p*` and the normalised action `u` (as the MuJoCo reacher's, `docs/tasks.md`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Task {
+    /// Steps per episode (the env's time limit, the default rollout horizon); at most
+    /// `max_trial_steps`.
+    pub episode_steps: usize,
+    /// The target of conditions without their own.
+    pub target: Vec<f64>,
+    /// `w`
+    pub w: f64,
+    /// `v`
+    pub v: f64,
+    /// `α`
+    pub alpha: f64,
+    /// `w_u`
+    pub action_weight: f64,
+}
+
+impl Default for Task {
+    fn default() -> Self {
+        Task { episode_steps: 100, target: vec![0.3, 0.4], w: 1.0, v: 1.0, alpha: 1e-5, action_weight: 1e-3 }
+    }
 }
 
 /// The whole file.
@@ -114,6 +157,9 @@ pub struct RobotConfig {
     /// Named joint configurations.
     #[serde(default)]
     pub conditions: Vec<Condition>,
+    /// What the served env asks of the arm.
+    #[serde(default)]
+    pub task: Task,
     /// The simulated arm (for the simulated driver).
     #[serde(default)]
     pub sim: ArmModel,
@@ -155,7 +201,22 @@ impl RobotConfig {
         Self::parse(&text, &path.display().to_string(), dof)
     }
 
-    /// Controller steps per loop period: `loop_rate / trial_rate`.
+    /// Reads a config for the simulated arm: the joint count is its `[sim]` arm's.
+    pub fn load_sim(path: &Path) -> Result<RobotConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        let origin = path.display().to_string();
+        let raw: RobotConfig =
+            toml::from_str(&text).map_err(|e| Error::Config(format!("{origin}: {}", e.message())))?;
+        raw.sim.validate().map_err(|e| Error::Config(format!("{origin}: [sim]: {e}")))?;
+        Self::parse(&text, &origin, raw.sim.dof())
+    }
+
+    /// The end-effector target of condition `k`: its own, else the task's.
+    pub fn target_of(&self, k: usize) -> &[f64] {
+        self.conditions.get(k).and_then(|c| c.target.as_deref()).unwrap_or(&self.task.target)
+    }
+
+    /// Loop periods per controller step: `loop_rate / trial_rate`.
     pub fn hold_periods(&self) -> u32 {
         (self.loop_rate_hz / self.trial_rate_hz).round() as u32
     }
@@ -183,10 +244,35 @@ impl RobotConfig {
             return cfg(format!("hold_damping must be ≥ 0, got {}", self.hold_damping));
         }
         let r = &self.reset;
-        if !(r.kp > 0.0 && r.kd >= 0.0 && r.settle_angle > 0.0 && r.settle_velocity > 0.0 && r.settle_periods > 0) {
-            return cfg("[reset] needs kp > 0, kd ≥ 0 and positive settle tolerances and periods".into());
+        if !(r.kp > 0.0
+            && r.kd >= 0.0
+            && r.settle_angle > 0.0
+            && r.settle_velocity > 0.0
+            && r.settle_periods > 0
+            && r.timeout_s > 0.0
+            && r.timeout_s.is_finite())
+        {
+            return cfg("[reset] needs kp > 0, kd ≥ 0 and positive settle tolerances, periods and timeout_s".into());
         }
         self.limits.validate(dof)?;
+        let t = &self.task;
+        if !(1..=self.max_trial_steps).contains(&t.episode_steps) {
+            return cfg(format!(
+                "task.episode_steps must lie in 1..=max_trial_steps ({}), got {}",
+                self.max_trial_steps, t.episode_steps
+            ));
+        }
+        if !([t.w, t.v, t.alpha, t.action_weight].iter().all(|x| x.is_finite() && *x >= 0.0) && t.alpha > 0.0) {
+            return cfg("task needs finite w, v, action_weight ≥ 0 and alpha > 0".into());
+        }
+        if t.target.iter().chain(self.conditions.iter().flat_map(|c| c.target.iter().flatten())).any(|x| !x.is_finite())
+        {
+            return cfg("targets must be finite".into());
+        }
+        let mut names = std::collections::HashSet::new();
+        if let Some(c) = self.conditions.iter().find(|c| !names.insert(c.name.as_str())) {
+            return cfg(format!("two conditions are named {:?}; names must be unique", c.name));
+        }
         for c in &self.conditions {
             if c.q.len() != dof {
                 return cfg(format!("condition {:?} has {} angles for {dof} joints", c.name, c.q.len()));

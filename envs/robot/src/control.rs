@@ -13,9 +13,14 @@
 //! - **reset**: PD to a named condition's joint angles, reported done once settled;
 //! - **trial**: a linear-Gaussian controller `u = K_t x + k_t + L_t ε` shipped whole, evaluated
 //!   every `loop_rate / trial_rate` periods and held in between (GPS on the PR2), its states and
-//!   actions recorded; `x = [q, q̇]`;
+//!   actions recorded; `x = [q, q̇, p − p*, ṗ]` with `p` the driver's end-effector point and `p*`
+//!   the target of the condition last reset to (GPS's state layout; `dX = 2 dof + 2 ee_dim`);
 //! - **per-step**: the client's latest torque command, with a watchdog: no command within
 //!   `watchdog_ms` → safe mode, counted.
+//!
+//! Trial and per-step torques are added to the driver's gravity compensation (zero for hardware
+//! that compensates itself), so every arm looks gravity-compensated to a controller, as the
+//! PR2's did.
 //!
 //! An e-stop (the driver's hardware input, or [`RobotHandle::estop`]) latches: the loop goes to
 //! safe mode within the period and refuses every motion until [`RobotHandle::rearm`].
@@ -103,7 +108,8 @@ impl TrialEnd {
     }
 }
 
-/// A controller for one trial: `T` steps of `u = K x + k + L ε`, `x = [q, q̇]` (`dX = 2 dof`).
+/// A controller for one trial: `T` steps of `u = K x + k + L ε` in the loop's state layout
+/// ([`RobotHandle::dx`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrialSpec {
     /// Steps T.
@@ -179,6 +185,9 @@ fn store(a: &AtomicU64, v: f64) {
 /// What the loop and its clients share.
 struct Shared {
     dof: usize,
+    /// State size: `2 dof + 2 ee_dim`.
+    dx: usize,
+    ee_dim: usize,
     max_steps: usize,
     stop: AtomicBool,
     /// Scheduled periods (advances over overruns too, so deadlines in ticks are deadlines in
@@ -220,6 +229,8 @@ struct Shared {
     q: Box<[AtomicU64]>,
     qd: Box<[AtomicU64]>,
     torque: Box<[AtomicU64]>,
+    /// The state in the trial's layout.
+    x: Box<[AtomicU64]>,
     // Counters and timing.
     events: [AtomicU64; 8],
     jitter: Box<[AtomicU64]>,
@@ -228,10 +239,12 @@ struct Shared {
 }
 
 impl Shared {
-    fn new(dof: usize, max_steps: usize) -> Shared {
-        let (dx, du) = (2 * dof, dof);
+    fn new(dof: usize, ee_dim: usize, max_steps: usize) -> Shared {
+        let (dx, du) = (2 * dof + 2 * ee_dim, dof);
         Shared {
             dof,
+            dx,
+            ee_dim,
             max_steps,
             stop: AtomicBool::new(false),
             tick: AtomicU64::new(0),
@@ -265,6 +278,7 @@ impl Shared {
             q: f64_atomics(dof),
             qd: f64_atomics(dof),
             torque: f64_atomics(dof),
+            x: f64_atomics(dx),
             events: std::array::from_fn(|_| AtomicU64::new(0)),
             jitter: (0..JITTER_BUCKETS).map(|_| AtomicU64::new(0)).collect(),
             jitter_max_ns: AtomicU64::new(0),
@@ -301,6 +315,8 @@ pub struct LoopCore {
     rng: ChaCha8Rng,
     // Reset progress.
     target: [f64; MAX_DOF],
+    /// The end-effector target of the condition last reset to.
+    ee_target: [f64; MAX_DOF],
     settled_for: u32,
     dt: f64,
 }
@@ -309,10 +325,24 @@ impl LoopCore {
     /// A loop for `driver` under `config` (validated against the driver's DOF), and the handle
     /// its clients use.
     pub fn new(driver: Box<dyn Driver>, config: RobotConfig) -> Result<(LoopCore, RobotHandle)> {
-        let dof = driver.dof();
+        let (dof, ee_dim) = (driver.dof(), driver.ee_dim());
         config.validate(dof)?;
+        if ee_dim > MAX_DOF {
+            return Err(Error::Config(format!(
+                "the driver's end-effector has {ee_dim} coordinates; at most {MAX_DOF}"
+            )));
+        }
+        if ee_dim > 0
+            && let Some(k) = (0..config.conditions.len()).find(|&k| config.target_of(k).len() != ee_dim)
+        {
+            return Err(Error::Config(format!(
+                "condition {:?} has a target of {} coordinates; this driver's end-effector has {ee_dim}",
+                config.conditions[k].name,
+                config.target_of(k).len()
+            )));
+        }
         let safety = SafetyLayer::new(config.limits.clone(), dof)?;
-        let shared = Arc::new(Shared::new(dof, config.max_trial_steps));
+        let shared = Arc::new(Shared::new(dof, ee_dim, config.max_trial_steps));
         let handle = RobotHandle { shared: shared.clone(), config: config.clone(), thread: None };
         let dt = 1.0 / config.loop_rate_hz;
         Ok((
@@ -331,6 +361,7 @@ impl LoopCore {
                 held: [0.0; MAX_DOF],
                 rng: ChaCha8Rng::seed_from_u64(0),
                 target: [0.0; MAX_DOF],
+                ee_target: [0.0; MAX_DOF],
                 settled_for: 0,
                 dt,
             },
@@ -418,6 +449,13 @@ impl LoopCore {
                 }
             }
         };
+        if use_filter && matches!(mode, Mode::Trial | Mode::PerStep) && self.mode == mode {
+            let mut g = [0.0; MAX_DOF];
+            self.driver.gravity(&self.state.q[..n], &mut g[..n]);
+            for i in 0..n {
+                command[i] += g[i];
+            }
+        }
         if use_filter && self.mode != Mode::Safe {
             let before = self.safety.counters;
             if self.safety.filter(&command[..n], &self.state, &mut self.out).is_err() {
@@ -467,6 +505,10 @@ impl LoopCore {
                 let Some(c) = self.config.conditions.get(k) else { return self.enter(Mode::Safe) };
                 self.target = [0.0; MAX_DOF];
                 self.target[..c.q.len()].copy_from_slice(&c.q);
+                self.ee_target = [0.0; MAX_DOF];
+                let t = self.config.target_of(k);
+                let e = self.shared.ee_dim.min(t.len());
+                self.ee_target[..e].copy_from_slice(&t[..e]);
                 self.settled_for = 0;
                 sh.reset_done.store(false, Ordering::Release);
             }
@@ -487,7 +529,7 @@ impl LoopCore {
     /// between; records the step's state and action.
     fn trial_command(&mut self, command: &mut [f64; MAX_DOF]) -> bool {
         let sh = self.shared.clone();
-        let (n, dx) = (sh.dof, 2 * sh.dof);
+        let (n, dx) = (sh.dof, sh.dx);
         if self.hold_left == 0 {
             if self.step == self.steps {
                 self.record_state(self.step);
@@ -497,9 +539,8 @@ impl LoopCore {
             }
             let t = self.step;
             self.record_state(t);
-            let mut x = [0.0; 2 * MAX_DOF];
-            x[..n].copy_from_slice(&self.state.q[..n]);
-            x[n..dx].copy_from_slice(&self.state.qd[..n]);
+            let mut x = [0.0; 4 * MAX_DOF];
+            self.observe(&mut x[..dx]);
             let mut eps = [0.0; MAX_DOF];
             for e in eps.iter_mut().take(n) {
                 *e = StandardNormal.sample(&mut self.rng);
@@ -523,12 +564,26 @@ impl LoopCore {
         true
     }
 
+    /// The state in the trial's layout `[q, q̇, p − p*, ṗ]`.
+    fn observe(&self, x: &mut [f64]) {
+        let (n, e) = (self.shared.dof, self.shared.ee_dim);
+        x[..n].copy_from_slice(&self.state.q[..n]);
+        x[n..2 * n].copy_from_slice(&self.state.qd[..n]);
+        if e > 0 {
+            let (pos, vel) = x[2 * n..].split_at_mut(e);
+            self.driver.end_effector(&self.state.q[..n], &self.state.qd[..n], pos, &mut vel[..e]);
+            for (p, t) in pos.iter_mut().zip(&self.ee_target) {
+                *p -= t;
+            }
+        }
+    }
+
     fn record_state(&self, t: usize) {
         let sh = &self.shared;
-        let (n, dx) = (sh.dof, 2 * sh.dof);
-        for i in 0..n {
-            store(&sh.states[t * dx + i], self.state.q[i]);
-            store(&sh.states[t * dx + n + i], self.state.qd[i]);
+        let mut x = [0.0; 4 * MAX_DOF];
+        self.observe(&mut x[..sh.dx]);
+        for (a, &v) in sh.states[t * sh.dx..(t + 1) * sh.dx].iter().zip(&x) {
+            store(a, v);
         }
     }
 
@@ -567,12 +622,17 @@ impl LoopCore {
 
     fn publish(&self) {
         let sh = &self.shared;
+        let mut x = [0.0; 4 * MAX_DOF];
+        self.observe(&mut x[..sh.dx]);
         let s = sh.state_seq.fetch_add(1, Ordering::AcqRel);
         debug_assert!(s.is_multiple_of(2));
         for i in 0..sh.dof {
             store(&sh.q[i], self.state.q[i]);
             store(&sh.qd[i], self.state.qd[i]);
             store(&sh.torque[i], self.out[i]);
+        }
+        for (a, &v) in sh.x.iter().zip(&x) {
+            store(a, v);
         }
         sh.state_seq.fetch_add(1, Ordering::Release);
         let c = self.safety.counters;
@@ -645,6 +705,16 @@ impl ControlLoop {
     }
 }
 
+impl ControlLoop {
+    /// The simulated arm of `config` (`[sim]`, `[faults]`), at rest at its first condition (or
+    /// straight out when it has none), under its own loop.
+    pub fn spawn_sim(config: RobotConfig) -> Result<RobotHandle> {
+        let q0 = config.conditions.first().map_or_else(|| vec![0.0; config.sim.dof()], |c| c.q.clone());
+        let arm = crate::sim::SimArm::new(config.sim.clone(), config.faults.clone(), &q0)?;
+        ControlLoop::spawn(Box::new(arm), config)
+    }
+}
+
 /// A client's view of the loop: requests, commands, the heartbeat, statistics.
 pub struct RobotHandle {
     shared: Arc<Shared>,
@@ -658,7 +728,27 @@ impl RobotHandle {
         &self.config
     }
 
-    /// Periods run so far.
+    /// Joints (dU).
+    pub fn dof(&self) -> usize {
+        self.shared.dof
+    }
+
+    /// Size of the trial's state `[q, q̇, p − p*, ṗ]` (dX).
+    pub fn dx(&self) -> usize {
+        self.shared.dx
+    }
+
+    /// Coordinates of the driver's end-effector point (0: the driver has no kinematics).
+    pub fn ee_dim(&self) -> usize {
+        self.shared.ee_dim
+    }
+
+    /// Periods actually run so far (a request made now is taken within the next one).
+    pub fn executed(&self) -> u64 {
+        self.shared.executed.load(Ordering::Acquire)
+    }
+
+    /// Scheduled periods so far (advances over overruns too).
     pub fn tick(&self) -> u64 {
         self.shared.tick.load(Ordering::Acquire)
     }
@@ -691,6 +781,24 @@ impl RobotHandle {
             }
             if sh.state_seq.load(Ordering::Acquire) == s0 {
                 return (s, tau);
+            }
+        }
+    }
+
+    /// The latest state in the trial's layout `[q, q̇, p − p*, ṗ]` into `out[..dx]`.
+    pub fn observe(&self, out: &mut [f64]) {
+        let sh = &self.shared;
+        loop {
+            let s0 = sh.state_seq.load(Ordering::Acquire);
+            if !s0.is_multiple_of(2) {
+                std::hint::spin_loop();
+                continue;
+            }
+            for (o, a) in out.iter_mut().zip(sh.x.iter()) {
+                *o = load(a);
+            }
+            if sh.state_seq.load(Ordering::Acquire) == s0 {
+                return;
             }
         }
     }
@@ -791,7 +899,7 @@ impl RobotHandle {
         if self.mode() == Mode::Trial {
             return Err(Error::Refused("a trial is running".into()));
         }
-        let (n, dx, t) = (sh.dof, 2 * sh.dof, spec.steps);
+        let (n, dx, t) = (sh.dof, sh.dx, spec.steps);
         if t == 0 || t > sh.max_steps {
             return Err(Error::Refused(format!("a trial needs 1..={} steps, got {t}", sh.max_steps)));
         }
@@ -819,6 +927,12 @@ impl RobotHandle {
         Ok(())
     }
 
+    /// Puts the arm in safe mode (a running trial ends as [`TrialEnd::ClientGone`]): what the
+    /// server does when a session that drove the arm ends.
+    pub fn safe(&self) {
+        self.request(Mode::Safe);
+    }
+
     /// Ends the running trial as [`TrialEnd::ClientGone`] (what the server does when its client
     /// disconnects).
     pub fn cancel_trial(&self) {
@@ -836,7 +950,7 @@ impl RobotHandle {
         if self.trials_done() == 0 {
             return None;
         }
-        let (n, dx) = (sh.dof, 2 * sh.dof);
+        let (n, dx) = (sh.dof, sh.dx);
         let run = sh.trial_steps_run.load(Ordering::Relaxed) as usize;
         Some(TrialResult {
             end: TrialEnd::from_code(sh.trial_end.load(Ordering::Relaxed))?,
@@ -924,6 +1038,9 @@ mod tests {
     use super::*;
     use crate::sim::{ArmModel, Faults, SimArm};
 
+    /// The simulated 3-link arm's state: angles, velocities, fingertip offset and velocity.
+    const DX: usize = 10;
+
     fn config() -> RobotConfig {
         RobotConfig::parse(
             "loop_rate_hz = 500.0\ntrial_rate_hz = 20.0\nwatchdog_ms = 20.0\nmax_trial_steps = 200\n\
@@ -955,6 +1072,12 @@ mod tests {
         fn gravity(&self, q: &[f64], out: &mut [f64]) {
             self.arm.gravity(q, out);
         }
+        fn ee_dim(&self) -> usize {
+            self.arm.ee_dim()
+        }
+        fn end_effector(&self, q: &[f64], qd: &[f64], pos: &mut [f64], vel: &mut [f64]) {
+            self.arm.end_effector(q, qd, pos, vel);
+        }
         fn estop_pressed(&self) -> bool {
             self.estop.load(Ordering::Relaxed)
         }
@@ -976,18 +1099,29 @@ mod tests {
         let mut s = constant_trial(steps, 0.0);
         for t in 0..steps {
             for i in 0..3 {
-                s.gain[(t * 3 + i) * 6 + i] = -kp;
-                s.gain[(t * 3 + i) * 6 + 3 + i] = -kd;
+                s.gain[(t * 3 + i) * DX + i] = -kp;
+                s.gain[(t * 3 + i) * DX + 3 + i] = -kd;
                 s.bias[t * 3 + i] = kp * q0[i];
             }
         }
         s
     }
 
+    /// The applied torque less the gravity compensation the loop adds to it.
+    fn commanded(core: &LoopCore, h: &RobotHandle) -> [f64; MAX_DOF] {
+        let (s, mut tau) = h.heartbeat();
+        let mut g = [0.0; MAX_DOF];
+        core.driver().gravity(&s.q[..3], &mut g[..3]);
+        for i in 0..3 {
+            tau[i] -= g[i];
+        }
+        tau
+    }
+
     fn constant_trial(steps: usize, torque: f64) -> TrialSpec {
         TrialSpec {
             steps,
-            gain: vec![0.0; steps * 3 * 6],
+            gain: vec![0.0; steps * 3 * DX],
             bias: vec![torque; steps * 3],
             chol: vec![0.0; steps * 9],
             noise_seed: 1,
@@ -1006,12 +1140,13 @@ mod tests {
         for k in 0..100 {
             core.tick();
             assert_eq!(h.mode(), Mode::Trial, "tick {k}");
-            // 25 periods per controller step at 500 Hz / 20 Hz: the step's torque is held.
-            assert!((h.heartbeat().1[0] - 0.5 * (k / 25) as f64).abs() < 1e-12, "tick {k}");
+            // 25 periods per controller step at 500 Hz / 20 Hz: the step's torque is held (on
+            // top of gravity compensation).
+            assert!((commanded(&core, &h)[0] - 0.5 * (k / 25) as f64).abs() < 1e-9, "tick {k}");
         }
         core.tick();
         let r = h.last_trial().unwrap();
-        assert_eq!((r.end, r.steps_run, r.states.len(), r.actions.len()), (TrialEnd::Completed, 4, 5 * 6, 4 * 3));
+        assert_eq!((r.end, r.steps_run, r.states.len(), r.actions.len()), (TrialEnd::Completed, 4, 5 * DX, 4 * 3));
         assert_eq!(h.mode(), Mode::Safe);
         assert!((r.states[0] + 1.2).abs() < 1e-12 && (r.actions[9] - 1.5).abs() < 1e-12);
     }
@@ -1024,7 +1159,7 @@ mod tests {
         assert!(e(h.start_trial(&constant_trial(201, 0.0))).contains("1..=200 steps"));
         let mut s = constant_trial(3, 0.0);
         s.gain.pop();
-        assert!(e(h.start_trial(&s)).contains("gain has 53 entries"));
+        assert!(e(h.start_trial(&s)).contains("gain has 89 entries"));
         let mut s = constant_trial(3, 0.0);
         s.chol[4] = f64::NAN;
         assert!(e(h.start_trial(&s)).contains("chol[4] is NaN"));
@@ -1076,7 +1211,7 @@ mod tests {
                 let mut r = |n: usize| (0..n).map(|_| rng.random_range(-1.0..1.0) * scale).collect::<Vec<f64>>();
                 let spec = TrialSpec {
                     steps,
-                    gain: r(steps * 18),
+                    gain: r(steps * 3 * DX),
                     bias: r(steps * 3),
                     chol: r(steps * 9),
                     noise_seed: case as u64,
@@ -1203,7 +1338,7 @@ mod tests {
         for _ in 0..60 {
             core.tick();
         }
-        assert!((h.heartbeat().1[0] - 3.0).abs() < 1e-12, "the held torque while the trial runs");
+        assert!((commanded(&core, &h)[0] - 3.0).abs() < 1e-9, "the held torque while the trial runs");
         h.cancel_trial();
         core.tick();
         let r = h.last_trial().unwrap();

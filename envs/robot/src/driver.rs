@@ -22,12 +22,21 @@ pub trait Driver: Send {
     /// Applies `torques` (N·m, one per joint) until the next call. The control loop only passes
     /// torques that went through the safety layer.
     fn write(&mut self, torques: &[f64]) -> Result<()>;
-    /// The torques that hold the arm against gravity at `q`, into `out[..dof]`: what reset's PD
-    /// and the hold mode add so that the arm does not sag. Zero (the default) for hardware that
+    /// The torques that hold the arm against gravity at `q`, into `out[..dof]`: what every mode
+    /// that drives the arm adds, so that the arm does not sag. Zero (the default) for hardware that
     /// compensates gravity itself, as the PR2's arms do.
     fn gravity(&self, _q: &[f64], out: &mut [f64]) {
         out.fill(0.0);
     }
+    /// Coordinates of the end-effector point the driver's kinematics gives (2 for a planar arm,
+    /// 3 in space; 0, the default, where there is none). The trial state carries it as GPS's
+    /// end-effector point relative to the target, and its velocity.
+    fn ee_dim(&self) -> usize {
+        0
+    }
+    /// The end-effector point at `q` into `pos[..ee_dim]` and its velocity `J(q) q̇` into
+    /// `vel[..ee_dim]`. Called from the loop: no allocation.
+    fn end_effector(&self, _q: &[f64], _qd: &[f64], _pos: &mut [f64], _vel: &mut [f64]) {}
     /// Whether the hardware e-stop input is pressed (`false` where there is none).
     fn estop_pressed(&self) -> bool {
         false

@@ -15,6 +15,9 @@
 //!   linear-Gaussian controller with zero-order hold) and per-step modes, the watchdog, the
 //!   latching e-stop, jitter and overrun statistics; [`RobotHandle`](control::RobotHandle) is
 //!   how clients reach it, lock-free.
+//! - [`env`]: [`RobotEnv`](env::RobotEnv), the robot behind gymwire's `Env` trait: handshake
+//!   with GPS's state layout, reset to a named condition, per-step sessions, rollouts as trials.
+//!   `gymwire robot serve` serves it.
 //! - [`config`]: the robot's TOML file; every limit lives there, none can be set from the
 //!   network.
 //! - [`error`]: the crate's error enum.
@@ -25,6 +28,7 @@
 pub mod config;
 pub mod control;
 pub mod driver;
+pub mod env;
 pub mod error;
 pub mod safety;
 pub mod sim;

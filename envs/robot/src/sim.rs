@@ -170,6 +170,18 @@ impl ArmModel {
         kinetic + potential
     }
 
+    /// End-effector velocity `J(q) q̇` (m/s): link `i`'s tip moves with the sum of the joint rates
+    /// up to it, perpendicular to the link.
+    pub fn end_effector_velocity(&self, q: &[f64], qd: &[f64]) -> [f64; 2] {
+        let (mut theta, mut rate, mut v) = (0.0, 0.0, [0.0, 0.0]);
+        for i in 0..self.dof() {
+            theta += q[i];
+            rate += qd[i];
+            v = [v[0] - self.lengths[i] * theta.sin() * rate, v[1] + self.lengths[i] * theta.cos() * rate];
+        }
+        v
+    }
+
     /// End-effector position (m) in the base frame.
     pub fn end_effector(&self, q: &[f64]) -> [f64; 2] {
         let (mut theta, mut p) = (0.0, [0.0, 0.0]);
@@ -364,6 +376,15 @@ impl Driver for SimArm {
         self.model.inverse_dynamics(q, &[0.0; MAX_DOF], &[0.0; MAX_DOF], true, out);
     }
 
+    fn ee_dim(&self) -> usize {
+        2
+    }
+
+    fn end_effector(&self, q: &[f64], qd: &[f64], pos: &mut [f64], vel: &mut [f64]) {
+        pos[..2].copy_from_slice(&self.model.end_effector(q));
+        vel[..2].copy_from_slice(&self.model.end_effector_velocity(q, qd));
+    }
+
     fn estop_pressed(&self) -> bool {
         self.estop_input
     }
@@ -376,6 +397,21 @@ impl Driver for SimArm {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn end_effector_velocity_is_the_derivative_of_its_position() {
+        let m = ArmModel::default();
+        let (q, qd) = ([0.3, -0.7, 1.1], [0.5, -1.2, 2.0]);
+        let h = 1e-6;
+        let ahead: Vec<f64> = q.iter().zip(&qd).map(|(a, b)| a + h * b).collect();
+        let behind: Vec<f64> = q.iter().zip(&qd).map(|(a, b)| a - h * b).collect();
+        let (p1, p0) = (m.end_effector(&ahead), m.end_effector(&behind));
+        let v = m.end_effector_velocity(&q, &qd);
+        for k in 0..2 {
+            let fd = (p1[k] - p0[k]) / (2.0 * h);
+            assert!((fd - v[k]).abs() < 1e-7, "axis {k}: {fd} vs {}", v[k]);
+        }
+    }
 
     #[test]
     fn a_single_rod_matches_the_pendulum_formulas() {

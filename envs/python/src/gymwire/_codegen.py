@@ -9,7 +9,8 @@ from __future__ import annotations
 import pathlib
 import sys
 
-PROTOS = ("tensor", "space", "env", "rollout", "service")
+PROTOS = ("tensor", "space", "env", "rollout", "service", "robot")
+SERVICES = ("service", "robot")
 
 
 def repo_root() -> pathlib.Path:
@@ -41,9 +42,11 @@ def generate(out_dir: pathlib.Path, proto_root: pathlib.Path | None = None) -> l
     if protoc.main(args) != 0:
         raise RuntimeError(f"protoc failed on {files}")
     v1 = out_dir / "gymwire" / "v1"
-    # Only service.proto defines a service; the other *_pb2_grpc.py files are empty shells.
-    for p in PROTOS[:-1]:
-        (v1 / f"{p}_pb2_grpc.py").unlink(missing_ok=True)
+    # Only service.proto and robot.proto define services; the other *_pb2_grpc.py files are
+    # empty shells.
+    for p in PROTOS:
+        if p not in SERVICES:
+            (v1 / f"{p}_pb2_grpc.py").unlink(missing_ok=True)
     return sorted(v1.glob("*_pb2*"))
 
 

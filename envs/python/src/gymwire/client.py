@@ -3,6 +3,10 @@
 
 Both talk over one bidirectional session stream. Seeding follows Gymnasium: ``reset(seed=s)``
 seeds the local ``np_random`` (as ``check_env`` requires) and the remote env alike.
+
+``grpcs://HOST:PORT`` addresses use TLS; the CA, a client certificate for mutual TLS and a bearer
+token come from keyword arguments or the ``GYMWIRE_*`` environment variables (see
+:func:`gymwire.auth.resolve_client_auth`).
 """
 
 from __future__ import annotations
@@ -18,28 +22,38 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from gymwire import codec
+from gymwire import auth, codec
 from gymwire.errors import GymwireError, InvalidArgument, Unavailable, from_status
 from gymwire.v1 import env_pb2, rollout_pb2, service_pb2, service_pb2_grpc
 
 _OVER_THE_WIRE_RENDER_MODES = ("rgb_array", "depth_array")
 
 
-def _authority(address: str) -> str:
-    if address.startswith("grpc://"):
-        return address[len("grpc://") :].rstrip("/")
-    if "://" in address:
-        raise InvalidArgument(f"address {address!r}: expected grpc://HOST:PORT or HOST:PORT")
-    return address
-
-
 class _Stream:
-    """One session stream: requests go in through a queue, replies come back in order."""
+    """One session stream: requests go in through a queue, replies come back in order.
 
-    def __init__(self, address: str, max_message_bytes: int = 64 << 20) -> None:
+    Args:
+        address: ``grpc://HOST:PORT``, ``HOST:PORT`` or ``grpcs://HOST:PORT`` (TLS).
+        max_message_bytes: the largest message sent or received.
+        tls_ca, tls_cert, tls_key, token, tls_server_name: see :class:`RemoteEnv`.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        max_message_bytes: int = 64 << 20,
+        *,
+        tls_ca: auth.PathLike | None = None,
+        tls_cert: auth.PathLike | None = None,
+        tls_key: auth.PathLike | None = None,
+        token: str | None = None,
+        tls_server_name: str | None = None,
+    ) -> None:
         self.address = address
-        self.channel = grpc.insecure_channel(
-            _authority(address),
+        self.auth = auth.resolve_client_auth(address, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
+                                             token=token, tls_server_name=tls_server_name)
+        self.channel = auth.open_channel(
+            self.auth,
             options=[
                 ("grpc.max_receive_message_length", max_message_bytes),
                 ("grpc.max_send_message_length", max_message_bytes),
@@ -52,6 +66,34 @@ class _Stream:
         self._next_id = 1
         self._lock = threading.Lock()
         self.closed = False
+
+    def _transport_error(self, e: grpc.RpcError) -> GymwireError:
+        """The exception for a failed stream, with a hint where grpc's text hides a TLS mismatch."""
+        details = e.details() or str(e)
+        if e.code() == grpc.StatusCode.UNAVAILABLE and self._next_id == 2:
+            lowered = details.lower()
+            if not self.auth.tls and "socket closed" in lowered:
+                # A TLS server drops a plaintext client's connection without a word.
+                details += f" (if the server serves TLS, connect to grpcs://{self.auth.target})"
+            elif self.auth.tls and "wrong_version_number" in lowered:
+                # What a plaintext HTTP/2 server's reply to a TLS ClientHello looks like.
+                details += (f" (the server does not answer with TLS; if it is a plaintext server, connect to "
+                            f"grpc://{self.auth.target})")
+            elif self.auth.tls and any(w in lowered for w in ("socket closed", "connection reset", "broken pipe")):
+                # A mutual-TLS server ends the handshake when the client's certificate is missing
+                # or not signed by its CA; the client sees only the closed socket.
+                details += (
+                    " (the server closed the connection during the TLS handshake: if it requires client "
+                    "certificates, pass tls_cert/tls_key (or set GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY) for a "
+                    "certificate signed by the CA it trusts)"
+                )
+            elif self.auth.tls and any(w in lowered for w in ("handshake", "verification", "certificate", "ssl")):
+                details += (
+                    " (the TLS handshake failed: check that tls_ca / GYMWIRE_TLS_CA is the CA that signed the "
+                    "server's certificate, that the certificate names the host dialled or tls_server_name, and, "
+                    "if the server requires client certificates, tls_cert/tls_key)"
+                )
+        return from_status(e.code(), details)
 
     def call(self, **kind: Any) -> Any:
         """Sends one request and returns the reply's payload; an error reply raises."""
@@ -72,7 +114,7 @@ class _Stream:
                 raise Unavailable(f"{self.address} closed the session stream") from None
             except grpc.RpcError as e:
                 self.closed = True
-                raise from_status(e.code(), e.details() or str(e)) from None
+                raise self._transport_error(e) from None
         which = resp.WhichOneof("kind")
         if which == "error":
             raise from_status(resp.error.code, resp.error.message)
@@ -93,15 +135,26 @@ class RemoteEnv(gym.Env):
     """A Gymnasium env served by a gymwire server (``gymwire-serve`` or ``gymwire serve``).
 
     Args:
-        address: ``grpc://HOST:PORT`` or ``HOST:PORT``.
+        address: ``grpc://HOST:PORT`` or ``HOST:PORT`` (plaintext), ``grpcs://HOST:PORT`` (TLS).
         env_id: the env on a multi-env server; empty for its default.
         render_mode: ``"rgb_array"`` or ``"depth_array"`` if the remote env offers it.
+        tls_ca: PEM file of the CA that signed the server's certificate; needed for ``grpcs://``
+            (default: ``GYMWIRE_TLS_CA``).
+        tls_cert, tls_key: PEM client certificate and its key, for servers that require client
+            certificates (default: ``GYMWIRE_TLS_CERT``, ``GYMWIRE_TLS_KEY``).
+        token: the bearer token sent as ``authorization: Bearer <token>`` on every call
+            (default: ``GYMWIRE_TOKEN``, else the content of the file ``GYMWIRE_TOKEN_FILE``).
+        tls_server_name: the name to verify the server's certificate against when it differs
+            from the address's host (default: ``GYMWIRE_TLS_SERVER_NAME``).
 
     Attributes:
         remote_spec: the server's description of the env (id, max_episode_steps, dt, metadata).
         handshake: the raw handshake reply.
 
     Raises:
+        gymwire.errors.InvalidArgument: a bad address or TLS/token setting (e.g. ``grpcs://``
+            without a CA, a certificate without its key, an unreadable file).
+        gymwire.errors.Unauthenticated: the server requires a token and got none or a wrong one.
         gymwire.errors.GymwireError: the server refused (e.g. ``NotFound`` for an unknown env id).
     """
 
@@ -109,8 +162,21 @@ class RemoteEnv(gym.Env):
     # gymnasium.make checks a render_mode against this class attribute before construction.
     metadata = {"render_modes": list(_OVER_THE_WIRE_RENDER_MODES)}
 
-    def __init__(self, address: str, env_id: str = "", render_mode: str | None = None) -> None:
-        self._stream = _Stream(address)
+    def __init__(
+        self,
+        address: str,
+        env_id: str = "",
+        render_mode: str | None = None,
+        *,
+        tls_ca: auth.PathLike | None = None,
+        tls_cert: auth.PathLike | None = None,
+        tls_key: auth.PathLike | None = None,
+        token: str | None = None,
+        tls_server_name: str | None = None,
+    ) -> None:
+        security = {"tls_ca": tls_ca, "tls_cert": tls_cert, "tls_key": tls_key, "token": token,
+                    "tls_server_name": tls_server_name}
+        self._stream = _Stream(address, **security)
         try:
             opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=1, render_mode=render_mode or ""))
         except BaseException:
@@ -139,7 +205,7 @@ class RemoteEnv(gym.Env):
         self.spec = gym.envs.registration.EnvSpec(
             id="gymwire/Remote-v0",
             entry_point="gymwire.client:RemoteEnv",
-            kwargs={"address": address, "env_id": spec.id},
+            kwargs={"address": address, "env_id": spec.id, **_spec_security(security)},
             nondeterministic=spec.nondeterministic,
             disable_env_checker=True,
         )
@@ -234,6 +300,15 @@ class RemoteEnv(gym.Env):
             self._stream.close()
 
 
+def _spec_security(security: dict[str, Any]) -> dict[str, Any]:
+    """The explicitly given security arguments for a spec's kwargs (those from the environment
+    are read again by the copy), the token with a repr that does not print it."""
+    out = {k: v for k, v in security.items() if v is not None}
+    if "token" in out:
+        out["token"] = auth.Secret(out["token"])
+    return out
+
+
 _AUTORESET = {
     AutoresetMode.NEXT_STEP: env_pb2.AUTORESET_MODE_NEXT_STEP,
     AutoresetMode.SAME_STEP: env_pb2.AUTORESET_MODE_SAME_STEP,
@@ -245,15 +320,29 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
     """``num_envs`` instances on a gymwire server, stepped with one message per batch.
 
     Args:
-        address: ``grpc://HOST:PORT`` or ``HOST:PORT``.
+        address: ``grpc://HOST:PORT`` or ``HOST:PORT`` (plaintext), ``grpcs://HOST:PORT`` (TLS).
         num_envs: instances.
         env_id: the env on a multi-env server; empty for its default.
         autoreset_mode: Gymnasium's autoreset mode, applied by the server.
+        tls_ca, tls_cert, tls_key, token, tls_server_name: as for :class:`RemoteEnv`, with the
+            same ``GYMWIRE_*`` environment defaults.
     """
 
-    def __init__(self, address: str, num_envs: int, env_id: str = "",
-                 autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP) -> None:
-        self._stream = _Stream(address)
+    def __init__(
+        self,
+        address: str,
+        num_envs: int,
+        env_id: str = "",
+        autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP,
+        *,
+        tls_ca: auth.PathLike | None = None,
+        tls_cert: auth.PathLike | None = None,
+        tls_key: auth.PathLike | None = None,
+        token: str | None = None,
+        tls_server_name: str | None = None,
+    ) -> None:
+        self._stream = _Stream(address, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, token=token,
+                               tls_server_name=tls_server_name)
         try:
             opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=num_envs,
                                                                 autoreset_mode=_AUTORESET[autoreset_mode]))

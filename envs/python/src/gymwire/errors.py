@@ -71,10 +71,16 @@ class DeadlineExceeded(GymwireError, TimeoutError):
     code = grpc.StatusCode.DEADLINE_EXCEEDED
 
 
+class Unauthenticated(GymwireError):
+    """The server requires a bearer token and none, or a wrong one, was sent."""
+
+    code = grpc.StatusCode.UNAUTHENTICATED
+
+
 _BY_CODE: dict[int, type[GymwireError]] = {
     c.code.value[0]: c
     for c in (InvalidArgument, FailedPrecondition, NotFound, ResourceExhausted, Unimplemented, EnvFailure, Unavailable,
-              DeadlineExceeded)
+              DeadlineExceeded, Unauthenticated)
 }
 
 

@@ -4,6 +4,10 @@
 registered Gymnasium id (``Reacher-v5``, ``gymwire/Reacher3Link-v0``), ``module:EnvId`` (the
 module is imported first so it can register its envs — Gymnasium 1.x has no plugin entry points),
 or ``module:Class`` (a ``gymnasium.Env`` subclass, made with the kwargs).
+
+``--tls-cert``/``--tls-key`` serve TLS, ``--tls-client-ca`` requires client certificates,
+``--token-file`` requires a bearer token (see :mod:`gymwire.auth`); a plaintext server on a
+non-loopback address is refused unless ``--insecure``.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import gymwire
-from gymwire import codec
+from gymwire import auth, codec
 from gymwire.errors import EnvFailure, FailedPrecondition, GymwireError, InvalidArgument, NotFound, ResourceExhausted
 from gymwire.session import PROTOCOL_VERSION, ServerOptions, Session, supports_state
 from gymwire.v1 import env_pb2, service_pb2, service_pb2_grpc
@@ -304,22 +308,31 @@ def serve(
     Args:
         env: the env (see the module docstring).
         listen: ``HOST:PORT``; port 0 picks a free one.
-        options: limits and policies; defaults to :class:`ServerOptions`.
+        options: limits and policies, TLS material and the token; defaults to
+            :class:`ServerOptions` (plaintext, no token).
 
     Returns:
         The grpc server, the bound port, and the servicer (for ``closing``).
 
     Raises:
+        InvalidArgument: inconsistent or invalid TLS fields, an invalid token, a malformed listen
+            address, or a non-loopback address without TLS and without ``insecure``.
         NotFound: the env cannot be resolved.
         OSError: the address cannot be bound.
     """
     opts = options or ServerOptions()
+    # Checked before the env is made: a probe instance of a MuJoCo env costs seconds, and a
+    # refused configuration should be reported at once.
+    tls = auth.server_tls_from_bytes(opts.tls_cert, opts.tls_key, opts.tls_client_ca)
+    auth.check_listen(listen, tls is not None, opts.insecure)
+    interceptors = [] if opts.token is None else [auth.BearerTokenInterceptor(opts.token)]
     source = EnvSource(env, opts.env_kwargs)
     servicer = EnvServicer(source, opts)
     # A session stream holds a worker thread for its lifetime, so the pool is sized for the
     # session limit plus the unary and health calls beside them.
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=opts.max_sessions + 8, thread_name_prefix="gymwire"),
+        interceptors=interceptors,
         options=[
             ("grpc.max_receive_message_length", opts.max_message_bytes),
             ("grpc.max_send_message_length", opts.max_message_bytes),
@@ -334,7 +347,18 @@ def serve(
     health_servicer.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
     health_servicer.set("", health_pb2.HealthCheckResponse.SERVING)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    port = server.add_insecure_port(listen)
+    if tls is None:
+        port = server.add_insecure_port(listen)
+    else:
+        try:
+            port = server.add_secure_port(listen, tls.credentials())
+        except RuntimeError as e:
+            # grpc says "Failed to bind" both for a taken address and for a key that is not the
+            # certificate's (the PEM blocks were checked above, the pairing cannot be without files).
+            raise OSError(
+                f"cannot listen on {listen} with TLS: {e} Either the address is in use or grpc rejected the "
+                "certificate and key (is the key the one the certificate was issued for?)"
+            ) from None
     if port == 0:
         raise OSError(f"cannot listen on {listen}")
     server.start()
@@ -355,7 +379,27 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--stop-on-stdin-eof", action="store_true",
                    help="stop when standard input closes: a parent that starts the server for itself (gcl's "
                         "spawn: addresses) keeps the pipe open, so the server ends with it, even after a SIGKILL")
-    return p.parse_args(argv)
+    sec = p.add_argument_group("authentication and TLS")
+    sec.add_argument("--tls-cert", metavar="FILE", help="PEM certificate chain; with --tls-key, serve TLS (grpcs://)")
+    sec.add_argument("--tls-key", metavar="FILE", help="PEM private key of --tls-cert")
+    sec.add_argument("--tls-client-ca", metavar="FILE",
+                     help="PEM CA certificate(s): also require client certificates it signed (mutual TLS)")
+    sec.add_argument("--token-file", metavar="FILE",
+                     help="require metadata 'authorization: Bearer <token>' on every call; the token is the "
+                          "file's content, surrounding whitespace stripped (the health service stays open)")
+    sec.add_argument("--insecure", action="store_true",
+                     help="allow plaintext on a non-loopback address (refused by default: anyone on the network "
+                          "could drive the env)")
+    args = p.parse_args(argv)
+    # Incomplete TLS settings are usage errors (exit 2, with the usage line), not silent plaintext.
+    if args.tls_cert is not None and args.tls_key is None:
+        p.error("--tls-cert needs --tls-key (the private key of the certificate)")
+    if args.tls_key is not None and args.tls_cert is None:
+        p.error("--tls-key needs --tls-cert (the certificate chain the key belongs to)")
+    if args.tls_client_ca is not None and args.tls_cert is None:
+        p.error("--tls-client-ca needs --tls-cert and --tls-key: mutual TLS is TLS with the server's own "
+                "certificate, plus client certificates")
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -368,17 +412,32 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: --kwargs must be a JSON object, e.g. '{{\"frame_skip\": 5}}': {e}", file=sys.stderr)
         return 2
+    # Files, token and the listen rule are checked here, by file name, with the usage-error code;
+    # serve() checks the same again for in-process callers.
+    try:
+        tls = None if args.tls_cert is None else auth.load_server_tls(args.tls_cert, args.tls_key, args.tls_client_ca)
+        token = None if args.token_file is None else auth.read_token_file(args.token_file)
+        auth.check_listen(args.listen, tls is not None, args.insecure)
+    except InvalidArgument as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     opts = ServerOptions(num_envs=max(1, args.num_envs), max_num_envs=max(args.max_num_envs, args.num_envs),
                          action_bounds=args.action_bounds, max_message_bytes=args.max_message_bytes,
-                         max_sessions=args.max_sessions, env_kwargs=kwargs)
+                         max_sessions=args.max_sessions, env_kwargs=kwargs,
+                         tls_cert=tls.cert if tls else None, tls_key=tls.key if tls else None,
+                         tls_client_ca=tls.client_ca if tls else None, token=token, insecure=args.insecure)
     try:
         server, port, servicer = serve(args.env, args.listen, opts)
     except (GymwireError, OSError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     host = args.listen.rsplit(":", 1)[0]
-    # Scripts and tests read this line to learn the port.
-    print(f"gymwire-serve: serving {servicer.source.id} on grpc://{host}:{port}", flush=True)
+    if tls is None and args.insecure and not auth.is_loopback(auth.listen_host(args.listen) or "localhost"):
+        print(f"gymwire-serve: warning: serving plaintext on {args.listen} (--insecure): anyone who can reach it "
+              f"can drive the env{' and read the token' if token else ''}", file=sys.stderr)
+    # Scripts and tests read this line to learn the port (and, from the scheme, whether to use TLS).
+    scheme = "grpc" if tls is None else "grpcs"
+    print(f"gymwire-serve: serving {servicer.source.id} on {scheme}://{host}:{port}", flush=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

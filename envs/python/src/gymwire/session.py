@@ -48,6 +48,15 @@ class ServerOptions:
     max_sessions: int = 64
     session_idle_timeout: float = 600.0
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Transport security (see gymwire.auth). PEM bytes: with tls_cert and tls_key the server
+    # speaks TLS; tls_client_ca also requires client certificates that CA signed (mutual TLS).
+    tls_cert: bytes | None = None
+    tls_key: bytes | None = field(default=None, repr=False)
+    tls_client_ca: bytes | None = None
+    # When set, every EnvService call needs metadata "authorization: Bearer <token>".
+    token: str | None = field(default=None, repr=False)
+    # Allows plaintext on a non-loopback address, which is otherwise refused.
+    insecure: bool = False
 
 
 def _flags(inst: Instance, terminated: bool, truncated: bool) -> None:
