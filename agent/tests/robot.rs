@@ -119,6 +119,67 @@ fn gcl_optimize_runs_against_the_simulated_robot_over_mutual_tls() {
 }
 
 #[test]
+fn guided_cost_learning_runs_against_the_simulated_robot_over_mutual_tls() {
+    let f = serve("gcl");
+    let p = &f.pki;
+    let gcl = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_gcl"))
+            .args(args)
+            .env("GYMWIRE_TLS_CA", p.join("ca.pem"))
+            .env("GYMWIRE_TLS_CERT", p.join("client.pem"))
+            .env("GYMWIRE_TLS_KEY", p.join("client.key"))
+            .env("GYMWIRE_TOKEN_FILE", p.join("token"))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "gcl {args:?}: {stderr}");
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    // Demonstrations from the true cost, recorded on the robot.
+    let demos = p.join("demos.safetensors");
+    let demos_s = demos.to_string_lossy().into_owned();
+    gcl(&[
+        "demos",
+        "--env",
+        &f.address,
+        "--conditions",
+        "0",
+        "--iterations",
+        "2",
+        "--samples",
+        "2",
+        "--horizon",
+        "10",
+        "--init-var",
+        "0.003",
+        "--kl-step",
+        "0.05",
+        "--demos-per-condition",
+        "3",
+        "--out",
+        &demos_s,
+    ]);
+    // GCL from them: the learned cost, trials for its samples.
+    let config = p.join("train.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "env = \"{}\"\ndemos = \"demos.safetensors\"\niterations = 2\nsamples_per_condition = 2\ninit_var = 0.003\n\
+             [policy]\nkl_step = 0.05\n[cost]\nhidden = [24, 24]\nfeatures = 12\n[ioc]\nsteps = 20\ndemo_batch = 3\nsample_batch = 3\n",
+            f.address
+        ),
+    )
+    .unwrap();
+    let before = f.handle.trials_done();
+    let run = p.join("run");
+    let stdout = gcl(&["train", "--config", &config.to_string_lossy(), "--run-dir", &run.to_string_lossy(), "--json"]);
+    let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["iterations"], 2, "{summary}");
+    assert!(f.handle.trials_done() >= before + 4, "GCL's samples are trials");
+    assert!(run.join("config.toml").exists() && run.join("metrics.jsonl").exists());
+}
+
+#[test]
 fn an_estop_during_a_trial_stops_it_and_the_reply_says_why() {
     let f = serve("estop");
     let config = f.client_config();

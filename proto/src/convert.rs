@@ -384,6 +384,7 @@ mod tests {
         let fds = prost_types_free_decode(pb::FILE_DESCRIPTOR_SET);
         assert!(fds.contains("gymwire.v1"), "package missing");
         assert!(fds.contains("EnvService"), "service missing");
+        assert!(fds.contains("RobotService"), "robot service missing");
     }
 
     // The descriptor set is a protobuf message; decoding its raw strings is enough to show it is
@@ -409,7 +410,7 @@ mod tests {
             name: Option<String>,
         }
         let fds = Fds::decode(bytes).expect("descriptor set decodes");
-        assert_eq!(fds.file.len(), 5);
+        assert_eq!(fds.file.len(), 6);
         fds.file
             .iter()
             .map(|f| {

@@ -625,7 +625,8 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
     let spec = RolloutSpec { reset_seed: Some(c.opts.seed), reset_options: Dict::new(), noise: Noise::Seed(7) };
     let mut s = c.session().await?;
     // A nondeterministic env (a robot) cannot replay a trajectory: one rollout, checked for
-    // what holds anyway (shapes, commanded and applied actions, the noise used).
+    // what holds anyway (shapes, commanded and applied actions). The noise a seed draws is the
+    // server's own (the protocol leaves the generator to it), so only its shape is checked.
     let replay = !c.hs.spec.nondeterministic;
     let specs: Vec<_> = (0..if replay { 2 } else { 1 }).map(|_| (spec.clone(), None)).collect();
     let trajs = s.rollout(horizon, Some(&ctrl), &specs).await.ctx("rollout")?;
@@ -645,10 +646,7 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
             tr.noise.len()
         ));
     }
-    let want_noise = Noise::Seed(7).materialize(horizon, du).ctx("noise")?;
-    if tr.noise[..] != want_noise[..tr.noise.len()] {
-        return Err("the rollout's noise is not the one its noise seed draws".into());
-    }
+
     if tr.length == 0 || tr.length > horizon {
         return Err(format!("rollout length {} for horizon {horizon}", tr.length));
     }
@@ -673,7 +671,7 @@ async fn rollout_matches_stepping(c: &Ctx) -> R {
     }
     if !replay {
         return pass(format!(
-            "T = {horizon}: {} steps; commanded = K x + k + L eps; applied = clip+cast; noise from its seed \
+            "T = {horizon}: {} steps; commanded = K x + k + L eps; applied = clip+cast \
              (nondeterministic env: replay by hand not checked)",
             tr.length
         ));

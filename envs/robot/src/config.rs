@@ -22,6 +22,7 @@
 //! position_low = [-3.0, -2.6, -2.6]
 //! position_high = [3.0, 2.6, 2.6]
 //! velocity = [6.0, 8.0, 10.0]
+//! at_position_limit = "end_trial"  # a trial past a soft limit: end_trial | push_back
 //!
 //! [[conditions]]
 //! name = "folded"

@@ -38,7 +38,7 @@ use crate::MAX_DOF;
 use crate::config::{RobotConfig, SafeMode};
 use crate::driver::{Driver, JointState};
 use crate::error::{Error, Result};
-use crate::safety::{SafetyCounters, SafetyLayer};
+use crate::safety::{AtPositionLimit, SafetyCounters, SafetyLayer};
 
 /// What the loop is doing.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -180,6 +180,22 @@ fn load(a: &AtomicU64) -> f64 {
 
 fn store(a: &AtomicU64, v: f64) {
     a.store(v.to_bits(), Ordering::Relaxed);
+}
+
+/// A seqlock read: runs `read` until it ran with no write in progress and none meanwhile
+/// (writers make `seq` odd while they write).
+fn seq_read<T>(seq: &AtomicU64, mut read: impl FnMut() -> T) -> T {
+    loop {
+        let s0 = seq.load(Ordering::Acquire);
+        if !s0.is_multiple_of(2) {
+            std::hint::spin_loop();
+            continue;
+        }
+        let v = read();
+        if seq.load(Ordering::Acquire) == s0 {
+            return v;
+        }
+    }
 }
 
 /// What the loop and its clients share.
@@ -461,7 +477,10 @@ impl LoopCore {
             if self.safety.filter(&command[..n], &self.state, &mut self.out).is_err() {
                 self.end_trial(TrialEnd::Refused);
                 self.enter(Mode::Safe);
-            } else if self.mode == Mode::Trial && self.safety.counters.position_limit > before.position_limit {
+            } else if self.mode == Mode::Trial
+                && self.config.limits.at_position_limit == AtPositionLimit::EndTrial
+                && self.safety.counters.position_limit > before.position_limit
+            {
                 // The step still applies the layer's push-back; the trial ends here.
                 self.end_trial(TrialEnd::LimitHit);
                 self.enter(Mode::Safe);
@@ -604,20 +623,11 @@ impl LoopCore {
 
     fn read_command(&self, out: &mut [f64; MAX_DOF]) {
         let sh = &self.shared;
-        // Seqlock read: retry while a write is in progress or happened meanwhile.
-        loop {
-            let s0 = sh.command_seq.load(Ordering::Acquire);
-            if !s0.is_multiple_of(2) {
-                std::hint::spin_loop();
-                continue;
-            }
+        seq_read(&sh.command_seq, || {
             for i in 0..sh.dof {
                 out[i] = load(&sh.command[i]);
             }
-            if sh.command_seq.load(Ordering::Acquire) == s0 {
-                return;
-            }
-        }
+        });
     }
 
     fn publish(&self) {
@@ -766,12 +776,7 @@ impl RobotHandle {
     /// The latest joint state and the torque applied with it.
     pub fn heartbeat(&self) -> (JointState, [f64; MAX_DOF]) {
         let sh = &self.shared;
-        loop {
-            let s0 = sh.state_seq.load(Ordering::Acquire);
-            if !s0.is_multiple_of(2) {
-                std::hint::spin_loop();
-                continue;
-            }
+        seq_read(&sh.state_seq, || {
             let mut s = JointState::default();
             let mut tau = [0.0; MAX_DOF];
             for i in 0..sh.dof {
@@ -779,28 +784,18 @@ impl RobotHandle {
                 s.qd[i] = load(&sh.qd[i]);
                 tau[i] = load(&sh.torque[i]);
             }
-            if sh.state_seq.load(Ordering::Acquire) == s0 {
-                return (s, tau);
-            }
-        }
+            (s, tau)
+        })
     }
 
     /// The latest state in the trial's layout `[q, q̇, p − p*, ṗ]` into `out[..dx]`.
     pub fn observe(&self, out: &mut [f64]) {
         let sh = &self.shared;
-        loop {
-            let s0 = sh.state_seq.load(Ordering::Acquire);
-            if !s0.is_multiple_of(2) {
-                std::hint::spin_loop();
-                continue;
-            }
+        seq_read(&sh.state_seq, || {
             for (o, a) in out.iter_mut().zip(sh.x.iter()) {
                 *o = load(a);
             }
-            if sh.state_seq.load(Ordering::Acquire) == s0 {
-                return;
-            }
-        }
+        });
     }
 
     fn refuse_if_latched(&self) -> Result<()> {
@@ -1328,6 +1323,38 @@ mod tests {
         assert!(!h.estop_latched());
         h.start_trial(&constant_trial(2, 0.0)).unwrap();
         h.shutdown();
+    }
+
+    #[test]
+    fn a_soft_position_limit_ends_a_trial_or_pushes_back_as_configured() {
+        for (at, want) in
+            [(AtPositionLimit::EndTrial, TrialEnd::LimitHit), (AtPositionLimit::PushBack, TrialEnd::Completed)]
+        {
+            let (driver, _) = arm();
+            let mut c = config();
+            c.limits.at_position_limit = at;
+            let (mut core, h) = LoopCore::new(driver, c).unwrap();
+            // The last joint driven outwards at its full torque: it reaches +2.6 rad in well
+            // under the trial's 2 s.
+            let mut spec = constant_trial(40, 0.0);
+            for t in 0..40 {
+                spec.bias[t * 3 + 2] = 8.0;
+            }
+            h.start_trial(&spec).unwrap();
+            for _ in 0..(40 * 25 + 2) {
+                core.tick();
+                assert!(h.heartbeat().1[2].abs() <= 8.0 + 1e-12);
+            }
+            let r = h.last_trial().unwrap();
+            assert_eq!(r.end, want, "{at:?}");
+            assert!(h.events().safety.position_limit > 0, "{at:?}: the limit was never reached");
+            if want == TrialEnd::Completed {
+                assert_eq!(r.steps_run, 40);
+                // Pushed back: the joint went only a little past the limit.
+                let (s, _) = h.heartbeat();
+                assert!(s.q[2] < 2.6 + 0.5, "{at:?}: q = {}", s.q[2]);
+            }
+        }
     }
 
     #[test]

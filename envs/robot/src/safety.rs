@@ -36,6 +36,22 @@ pub struct Limits {
     /// Damping beyond a position or velocity limit, N·m·s/rad.
     #[serde(default = "default_damping")]
     pub limit_damping: f64,
+    /// What a trial does when a joint passes a soft position limit (the push-back applies
+    /// either way).
+    #[serde(default)]
+    pub at_position_limit: AtPositionLimit,
+}
+
+/// A trial's fate at a soft position limit.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AtPositionLimit {
+    /// End the trial (`limit_hit`) and go to safe mode: the conservative default.
+    #[default]
+    EndTrial,
+    /// Keep running against the layer's push-back, as a trial runs against a hard joint stop:
+    /// learning from samples needs them whole (GPS's PR2 trials ran into the arm's own limits).
+    PushBack,
 }
 
 fn default_stiffness() -> f64 {
@@ -190,6 +206,7 @@ mod tests {
             velocity: vec![4.0, 5.0, 6.0],
             limit_stiffness: 20.0,
             limit_damping: 2.0,
+            at_position_limit: AtPositionLimit::EndTrial,
         }
     }
 
