@@ -53,6 +53,8 @@ enum Backend {
         runtime: tokio::runtime::Runtime,
         session: Box<Option<Session>>,
         server: Option<SpawnedServer>,
+        /// The in-process bridge of a `zenoh:` address.
+        bridge: Option<Box<gymwire_bridge::zenoh_transport::LocalBridge>>,
     },
 }
 
@@ -86,6 +88,19 @@ impl Sampler {
                 let server = SpawnedServer::start(&env_id, &spawn).map_err(bridge_err)?;
                 let authority = server.authority().to_string();
                 connect_grpc(&authority, opts, Some(server)).map_err(bridge_err)?
+            }
+            Address::Zenoh { keyexpr } => {
+                // A zenoh worker through an in-process gRPC bridge (GYMWIRE_ZENOH_CONNECT etc.).
+                let zopts = gymwire_bridge::zenoh_transport::ZenohOptions::from_env();
+                let bridge =
+                    gymwire_bridge::zenoh_transport::LocalBridge::start(&keyexpr, &zopts, opts.client.connect_timeout)
+                        .map_err(bridge_err)?;
+                let authority = bridge.authority().to_string();
+                let (spec, mut backend) = connect_grpc(&authority, opts, None).map_err(bridge_err)?;
+                if let Backend::Grpc { bridge: b, .. } = &mut backend {
+                    *b = Some(Box::new(bridge));
+                }
+                (spec, backend)
             }
         };
         let (dx, du) = flat_box_dims(&spec)?;
@@ -210,7 +225,7 @@ fn connect_grpc(
         }
         Ok::<_, BridgeError>(client.open(&options).await?)
     })?;
-    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server }))
+    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server, bridge: None }))
 }
 
 /// Splits the batch into contiguous chunks, one per env, run on scoped threads.

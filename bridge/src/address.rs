@@ -20,6 +20,12 @@ pub enum Address {
         /// The env id.
         env_id: String,
     },
+    /// zenoh workers whose liveliness keys match `keyexpr`, `zenoh:<keyexpr>` (e.g.
+    /// `zenoh:gymwire/**`; see [`crate::zenoh_transport`]).
+    Zenoh {
+        /// The key expression.
+        keyexpr: String,
+    },
     /// A Python server (`gymwire-serve ENV_ID`) started for the caller on a free loopback port
     /// and stopped afterwards, `spawn:ENV_ID` (see [`crate::spawn`]).
     Spawn {
@@ -49,13 +55,21 @@ impl Address {
             }
             return Ok(Address::Local { env_id: id.to_string() });
         }
+        if let Some(k) = s.strip_prefix("zenoh:") {
+            if k.is_empty() || !k.starts_with(crate::zenoh_transport::KEY_ROOT) {
+                return Err(bad(
+                    "expected zenoh:<keyexpr> under gymwire/, e.g. zenoh:gymwire/** or zenoh:gymwire/lab/Nav2D-v0/*",
+                ));
+            }
+            return Ok(Address::Zenoh { keyexpr: k.to_string() });
+        }
         if let Some(id) = s.strip_prefix("spawn:") {
             if id.is_empty() {
                 return Err(bad("expected spawn:ENV_ID, e.g. spawn:gymwire/Reacher3Link-v0"));
             }
             return Ok(Address::Spawn { env_id: id.to_string() });
         }
-        Err(bad("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), local:ENV_ID or spawn:ENV_ID"))
+        Err(bad("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), zenoh:KEYEXPR, local:ENV_ID or spawn:ENV_ID"))
     }
 }
 
@@ -66,6 +80,7 @@ impl fmt::Display for Address {
             Address::Grpc { authority, tls: true } => write!(f, "grpcs://{authority}"),
             Address::Local { env_id } => write!(f, "local:{env_id}"),
             Address::Spawn { env_id } => write!(f, "spawn:{env_id}"),
+            Address::Zenoh { keyexpr } => write!(f, "zenoh:{keyexpr}"),
         }
     }
 }
@@ -85,6 +100,8 @@ mod tests {
             Address::Grpc { authority: "localhost:7".into(), tls: true }
         );
         assert_eq!(Address::parse("grpcs://localhost:7").unwrap().to_string(), "grpcs://localhost:7");
+        assert_eq!(Address::parse("zenoh:gymwire/**").unwrap(), Address::Zenoh { keyexpr: "gymwire/**".into() });
+        assert!(Address::parse("zenoh:other/**").is_err());
         assert_eq!(Address::parse("local:Nav2D-v0").unwrap(), Address::Local { env_id: "Nav2D-v0".into() });
         assert_eq!(
             Address::parse("spawn:gymwire/PegInsertion-v0").unwrap(),

@@ -39,6 +39,9 @@ pub enum BridgeError {
     /// TLS or token setup failed (a file, a certificate, the listen rule).
     #[error("{0}")]
     Auth(String),
+    /// Joining the zenoh network, or declaring on it, failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
     /// The server stopped with an error.
     #[error("server failed: {0}")]
     Serve(String),

@@ -224,6 +224,11 @@ impl Client {
     }
 
     fn request<T>(&self, msg: T) -> tonic::Request<T> {
+        self.timed(msg)
+    }
+
+    /// A request carrying the client's deadline (the token is added by the channel).
+    pub fn timed<T>(&self, msg: T) -> tonic::Request<T> {
         let mut r = tonic::Request::new(msg);
         r.set_timeout(self.config.timeout);
         r

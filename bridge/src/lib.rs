@@ -12,6 +12,8 @@
 //!   calls.
 //! - [`remote_env`]: [`RemoteEnv`] (a remote env behind the synchronous `Env` trait) and
 //!   [`make_env`] for any address.
+//! - [`zenoh_transport`]: the protocol over zenoh queries (workers, their liveliness tokens,
+//!   the client) and the gRPC⟷zenoh bridge.
 //! - [`error`]: setup errors; call errors are `gymwire_proto::Error`.
 
 pub mod address;
@@ -23,6 +25,7 @@ pub mod grpc_server;
 pub mod remote_env;
 pub mod session;
 pub mod spawn;
+pub mod zenoh_transport;
 
 pub use address::Address;
 pub use auth::{ClientTls, ServerTls, Token};

@@ -23,6 +23,8 @@ pub struct RemoteEnv {
     /// The server of a `spawn:` address, stopped after the session closes (fields drop after
     /// `Drop::drop` has closed it).
     server: Option<crate::spawn::SpawnedServer>,
+    /// The in-process bridge of a `zenoh:` address, stopped after the session closes.
+    bridge: Option<crate::zenoh_transport::LocalBridge>,
 }
 
 impl RemoteEnv {
@@ -43,7 +45,7 @@ impl RemoteEnv {
         })?;
         let spec = session.spec().clone();
         let supports_state = session.handshake().has("state");
-        Ok(RemoteEnv { runtime, session: Mutex::new(Some(session)), spec, supports_state, server: None })
+        Ok(RemoteEnv { runtime, session: Mutex::new(Some(session)), spec, supports_state, server: None, bridge: None })
     }
 
     /// Runs `f` on the open session.
@@ -101,6 +103,13 @@ pub fn make_env(address: &str, config: ClientConfig) -> Result<Box<dyn Env>, Bri
             let server = crate::spawn::SpawnedServer::start(&env_id, &crate::spawn::SpawnOptions::default())?;
             let mut env = RemoteEnv::connect(server.authority(), &OpenOptions::default(), config)?;
             env.server = Some(server);
+            Ok(Box::new(env))
+        }
+        Address::Zenoh { keyexpr } => {
+            let opts = crate::zenoh_transport::ZenohOptions::from_env();
+            let bridge = crate::zenoh_transport::LocalBridge::start(&keyexpr, &opts, config.connect_timeout)?;
+            let mut env = RemoteEnv::connect(bridge.authority(), &OpenOptions::default(), config)?;
+            env.bridge = Some(bridge);
             Ok(Box::new(env))
         }
     }

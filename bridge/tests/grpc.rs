@@ -57,7 +57,10 @@ fn local_addresses_make_native_envs_and_bad_ones_say_why() {
     let e = make_env("local:Nope-v1", ClientConfig::default()).err().unwrap().to_string();
     assert!(e.contains("available: PointMass-v0, Nav2D-v0"), "{e}");
     let e = make_env("tcp://x:1", ClientConfig::default()).err().unwrap().to_string();
-    assert!(e.contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), local:ENV_ID or spawn:ENV_ID"), "{e}");
+    assert!(
+        e.contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), zenoh:KEYEXPR, local:ENV_ID or spawn:ENV_ID"),
+        "{e}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -539,6 +539,9 @@ impl Experiment {
                 }
             }
             Address::Spawn { .. } => bail!("internal: the experiment's address is resolved before rendering"),
+            // Frames over zenoh would need a render-mode session through the bridge; not wired
+            // yet, so a zenoh experiment has its tables and plots but no frames.
+            Address::Zenoh { .. } => return Ok(None),
         };
         let spec = gymwire_proto::rollout::RolloutSpec {
             reset_seed: Some(optimize::derive_seed(self.cfg.train.seed, &[1, m as u64])),

@@ -33,6 +33,17 @@ pub(crate) struct BenchArgs {
     /// Also print the results as one JSON object on the last line.
     #[arg(long)]
     json: bool,
+    /// Also serve the env (a native one) as a zenoh worker in this process and time its
+    /// per-step round trip (query/reply over loopback TCP) beside gRPC's.
+    #[arg(long)]
+    zenoh: bool,
+}
+
+impl BenchArgs {
+    /// Whether the run includes the zenoh worker (which needs a multi-threaded runtime).
+    pub(crate) fn wants_zenoh(&self) -> bool {
+        self.zenoh
+    }
 }
 
 struct Stats {
@@ -61,7 +72,10 @@ fn stats(name: impl Into<String>, mut d: Vec<Duration>) -> Stats {
 
 pub(crate) async fn run(args: BenchArgs) -> Result<()> {
     let ((rows, targets), target) =
-        crate::with_server(&args.address, async |authority: String| bench(&authority, &args).await).await?;
+        crate::with_server(&args.address, &crate::zenoh_cmd::ZenohArgs::default(), async |authority: String| {
+            bench(&authority, &args).await
+        })
+        .await?;
     println!("gymwire bench {target}");
     println!("machine: {}", machine());
     println!();
@@ -169,8 +183,11 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
             u.reset(0, None, &Dict::new()).await?;
         }
     }
-    rows.push(stats("gRPC unary step", d));
+    let unary = stats("gRPC unary step", d);
+    let unary_p50 = unary.p50;
+    rows.push(unary);
     u.close().await?;
+    let zenoh_row = if args.zenoh { Some(time_zenoh(&spec.id, &action, args.steps as usize).await?) } else { None };
 
     // Batched steps (NEXT_STEP autoreset keeps every instance running).
     for &n in &args.batch {
@@ -195,6 +212,14 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     let horizon = spec.max_episode_steps.map_or(100, |m| (m as usize).min(100));
     let mut targets =
         vec![format!("session-stream step p50 / raw TCP p50 = {:.2} (target ≤ 1.3)", stream_p50 / raw_p50)];
+    if let Some(z) = zenoh_row {
+        targets.push(format!(
+            "zenoh step p50 / gRPC unary step p50 = {:.2}, / gRPC stream step p50 = {:.2} (target ≤ 1)",
+            z.p50 / unary_p50,
+            z.p50 / stream_p50
+        ));
+        rows.push(z);
+    }
     if let Space::Box(bx) = &spec.action_space {
         let (dx, du) = (spec.observation_space.flatdim(), bx.numel());
         let ctrl = LinearGaussianController::constant(horizon, dx, &vec![0.0; du], 0.01)?;
@@ -219,6 +244,58 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     }
     s.close().await?;
     Ok((rows, targets))
+}
+
+/// Per-step round trips to `env_id` served as a zenoh worker in this process, over loopback
+/// TCP: the same unary session machinery as gRPC's `Call`, carried by a zenoh query.
+async fn time_zenoh(env_id: &str, action: &Value, n: usize) -> Result<Stats> {
+    use gymwire_bridge::zenoh_transport::{Backend, ZenohClient, ZenohOptions, serve_zenoh};
+    let registry = gymwire_envs::registry()
+        .only(env_id)
+        .with_context(|| format!("--zenoh serves a native env; {env_id} is not one"))?;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let ids = registry.ids();
+    let backend =
+        std::sync::Arc::new(gymwire_bridge::EnvServer::new(registry, gymwire_bridge::ServerConfig::default()));
+    let listen = ZenohOptions { listen: vec![endpoint.clone()], ..ZenohOptions::default() };
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    // The worker gets a runtime of its own, as a separate process would have.
+    let rt = crate::server_runtime()?;
+    let worker = rt.spawn(async move {
+        serve_zenoh(backend, &ids, "bench", "w", &listen, |_| {}, async move {
+            let _ = stop_rx.await;
+        })
+        .await
+    });
+    let connect = ZenohOptions { connect: vec![endpoint], ..ZenohOptions::default() };
+    let client = ZenohClient::connect("gymwire/bench/**", &connect, Duration::from_secs(10)).await?;
+    let open = client
+        .open(pb::OpenRequest { env_id: String::new(), num_envs: 1, autoreset_mode: 0, render_mode: String::new() })
+        .await?;
+    let call = |kind| pb::CallRequest {
+        session_id: open.session_id.clone(),
+        request: Some(pb::SessionRequest { id: 0, kind: Some(kind) }),
+    };
+    let reset = || pb::session_request::Kind::Reset(pb::ResetRequest { index: 0, seed: Some(0), options: None });
+    client.call(call(reset())).await?;
+    let step = gymwire_bridge::grpc_client::step_request(0, action);
+    let mut d = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t0 = Instant::now();
+        let r = client.call(call(step.clone())).await?;
+        d.push(t0.elapsed());
+        if let Some(pb::session_response::Kind::Step(s)) = r.kind
+            && (s.terminated || s.truncated)
+        {
+            client.call(call(reset())).await?;
+        }
+    }
+    let _ = client.close(pb::CloseSessionRequest { session_id: open.session_id.clone() }).await;
+    let _ = stop_tx.send(());
+    let _ = worker.await;
+    rt.shutdown_background();
+    Ok(stats("zenoh step (query/reply, loopback TCP)", d))
 }
 
 fn time_local(env: &mut dyn Env, action: &Value, n: usize) -> Result<Vec<Duration>> {

@@ -2,6 +2,7 @@
 
 mod bench;
 mod robot;
+mod zenoh_cmd;
 
 use std::net::SocketAddr;
 use std::process::ExitCode;
@@ -56,7 +57,17 @@ enum Command {
         threads: usize,
         #[command(flatten)]
         auth: robot::ServerAuthArgs,
+        /// Serve as a zenoh worker (liveliness token gymwire/<namespace>/<env>/<worker>) instead
+        /// of on a gRPC port.
+        #[arg(long)]
+        zenoh: bool,
+        #[command(flatten)]
+        worker: zenoh_cmd::WorkerArgs,
+        #[command(flatten)]
+        zenoh_args: zenoh_cmd::ZenohArgs,
     },
+    /// Put a gRPC-only server on the zenoh network, or offer zenoh workers to gRPC-only clients.
+    Bridge(zenoh_cmd::BridgeArgs),
     /// Serve a robot (the simulated arm of a robot config) and control its e-stop.
     #[command(subcommand)]
     Robot(robot::RobotCommand),
@@ -66,8 +77,9 @@ enum Command {
     /// Run the protocol conformance suite against a server; exits non-zero on a failure.
     Check {
         /// grpc://HOST:PORT, grpcs://HOST:PORT (TLS and token from GYMWIRE_TLS_CA/_CERT/_KEY and
-        /// GYMWIRE_TOKEN[_FILE]), local:ENV_ID to check an in-process server, or spawn:ENV_ID to
-        /// check a gymwire-serve started for the purpose.
+        /// GYMWIRE_TOKEN[_FILE]), zenoh:KEYEXPR (a zenoh worker, through an in-process bridge),
+        /// local:ENV_ID to check an in-process server, or spawn:ENV_ID to check a gymwire-serve
+        /// started for the purpose.
         address: String,
         /// Env to check on a multi-env server (default: the server's default env).
         #[arg(long, default_value = "")]
@@ -81,6 +93,8 @@ enum Command {
         /// Deadline per call, in seconds.
         #[arg(long, default_value_t = 30.0)]
         timeout: f64,
+        #[command(flatten)]
+        zenoh: zenoh_cmd::ZenohArgs,
     },
     /// Benchmark per-step round trips, batched steps and rollouts against in-process stepping
     /// and a raw TCP ping-pong of the same payload sizes.
@@ -104,6 +118,14 @@ fn main() -> ExitCode {
         }
         // A trial blocks its call for seconds; the e-stop must still get through meanwhile.
         Command::Robot(robot::RobotCommand::Serve { .. }) => {
+            tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
+        }
+        // zenoh's session blocks in place while it opens, which needs a multi-threaded runtime.
+        Command::Bridge(_) => tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build(),
+        Command::Bench(a) if a.wants_zenoh() => {
+            tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()
+        }
+        Command::Check { address, .. } if address.starts_with("zenoh:") => {
             tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
         }
         _ => tokio::runtime::Builder::new_current_thread().enable_all().build(),
@@ -135,6 +157,9 @@ async fn run(cmd: Command) -> Result<ExitCode> {
             max_message_bytes,
             threads: _,
             auth,
+            zenoh,
+            worker,
+            zenoh_args,
         } => {
             let registry = gymwire_envs::registry().only(&env_id)?;
             let mut config = auth
@@ -146,6 +171,18 @@ async fn run(cmd: Command) -> Result<ExitCode> {
                 .with_max_message_bytes(max_message_bytes);
             config.max_num_envs = max_num_envs;
             config = config.with_num_envs(num_envs);
+            if zenoh {
+                if config.tls.is_some() || config.token.is_some() {
+                    anyhow::bail!(
+                        "--tls-*/--token-file secure the gRPC port; a zenoh worker's links are secured by \
+                         zenoh's own TLS and access control (--zenoh-config)"
+                    );
+                }
+                let ids = registry.ids();
+                let server = gymwire_bridge::EnvServer::new(registry, config);
+                zenoh_cmd::serve_worker(std::sync::Arc::new(server), &ids, &worker, &zenoh_args).await?;
+                return Ok(ExitCode::SUCCESS);
+            }
             gymwire_bridge::auth::check_listen(listen, config.tls.is_some(), config.insecure)?;
             let scheme = if config.tls.is_some() { "grpcs" } else { "grpc" };
             let listener =
@@ -157,9 +194,9 @@ async fn run(cmd: Command) -> Result<ExitCode> {
             eprintln!("gymwire: stopped");
             Ok(ExitCode::SUCCESS)
         }
-        Command::Check { address, env, filter, seed, timeout } => {
+        Command::Check { address, env, filter, seed, timeout, zenoh } => {
             let opts = SuiteOptions { env_id: env, seed, timeout: Duration::from_secs_f64(timeout), filter };
-            let (report, target) = with_server(&address, async |authority: String| {
+            let (report, target) = with_server(&address, &zenoh, async |authority: String| {
                 let r = gymwire_conformance::run(&authority, opts).await;
                 Ok(r)
             })
@@ -170,6 +207,10 @@ async fn run(cmd: Command) -> Result<ExitCode> {
         }
         Command::Bench(args) => {
             bench::run(args).await?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bridge(args) => {
+            zenoh_cmd::bridge(args).await?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Robot(cmd) => {
@@ -191,8 +232,13 @@ async fn run(cmd: Command) -> Result<ExitCode> {
 
 /// Runs `f` against the server at `address`; a `local:` address gets an in-process server on a
 /// free loopback port for the duration.
-pub(crate) async fn with_server<T>(address: &str, f: impl AsyncFnOnce(String) -> Result<T>) -> Result<(T, String)> {
+pub(crate) async fn with_server<T>(
+    address: &str,
+    zenoh: &zenoh_cmd::ZenohArgs,
+    f: impl AsyncFnOnce(String) -> Result<T>,
+) -> Result<(T, String)> {
     match Address::parse(address)? {
+        Address::Zenoh { keyexpr } => zenoh_cmd::with_zenoh(&keyexpr, zenoh, f).await,
         a @ Address::Grpc { .. } => Ok((f(a.to_string()).await?, address.to_string())),
         Address::Spawn { env_id } => {
             let server = tokio::task::spawn_blocking(move || {

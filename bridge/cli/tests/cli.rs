@@ -114,7 +114,9 @@ fn bad_inputs_are_clear_errors() {
     let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
     assert!(!out.status.success());
     assert!(
-        text(&out).contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), local:ENV_ID or spawn:ENV_ID"),
+        text(&out).contains(
+            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), zenoh:KEYEXPR, local:ENV_ID or spawn:ENV_ID"
+        ),
         "{}",
         text(&out)
     );
@@ -215,4 +217,81 @@ fn the_simulated_robot_serves_over_mutual_tls_and_its_estop_latches_until_rearme
     let out = run(&["robot", "serve", "--config", config, "--listen", "0.0.0.0:0"], Duration::from_secs(30));
     assert!(!out.status.success() && text(&out).contains("--insecure"), "{}", text(&out));
     let _ = std::fs::remove_dir_all(&pki);
+}
+
+/// A free loopback TCP port for a zenoh endpoint (zenoh does not report the port it picks for
+/// `:0`; the small race with another process taking it is accepted in a test).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// Starts `gymwire ARGS` and waits for a stdout line starting with `prefix`; returns the child
+/// (killed on drop) and that line's last word.
+fn start(args: &[&str], prefix: &str) -> Server {
+    let mut child = Command::new(BIN).args(args).stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let want = prefix.to_string();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if line.starts_with(&want) {
+                let _ = tx.send(line);
+            }
+        }
+    });
+    let line = rx
+        .recv_timeout(Duration::from_secs(30))
+        .unwrap_or_else(|_| panic!("gymwire {args:?} printed no {prefix:?} line"));
+    Server { address: line.rsplit(' ').next().unwrap().to_string(), child }
+}
+
+#[test]
+fn zenoh_workers_and_both_bridges_pass_the_conformance_suite() {
+    // A native env as a zenoh worker, checked over zenoh.
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let worker = start(
+        &["serve", "PointMass-v0", "--zenoh", "--namespace", "cli", "--worker-id", "w1", "--zenoh-listen", &listen],
+        "gymwire: serving on zenoh:",
+    );
+    assert_eq!(worker.address, "zenoh:gymwire/cli/PointMass-v0/w1");
+    let out = run(&["check", "zenoh:gymwire/cli/**", "--connect", &listen], Duration::from_secs(120));
+    let t = text(&out);
+    assert!(out.status.success() && t.contains("20 passed, 0 failed, 0 skipped"), "{t}");
+    assert!(t.contains("zenoh:gymwire/cli/PointMass-v0/w1 (through an in-process bridge"), "{t}");
+
+    // No worker under a key: a clear failure, not a hang.
+    let out = run(&["check", "zenoh:gymwire/nobody/**", "--connect", &listen], Duration::from_secs(60));
+    assert!(!out.status.success() && text(&out).contains("no gymwire worker"), "{}", text(&out));
+
+    // A gRPC-only server put on zenoh, then that worker offered back over gRPC.
+    let grpc = serve("Nav2D-v0", &[]);
+    let port2 = free_port();
+    let listen2 = format!("tcp/127.0.0.1:{port2}");
+    let to_zenoh = start(
+        &[
+            "bridge",
+            "--from",
+            &grpc.address,
+            "--to",
+            "zenoh:gymwire/cli2",
+            "--worker-id",
+            "b1",
+            "--zenoh-listen",
+            &listen2,
+        ],
+        "gymwire: serving on zenoh:",
+    );
+    assert_eq!(to_zenoh.address, "zenoh:gymwire/cli2/Nav2D-v0/b1");
+    let back = start(
+        &["bridge", "--from", "zenoh:gymwire/cli2/**", "--connect", &listen2, "--listen", "127.0.0.1:0"],
+        "gymwire: bridging",
+    );
+    let out = run(&["check", &back.address], Duration::from_secs(120));
+    let t = text(&out);
+    assert!(out.status.success() && t.contains("20 passed, 0 failed, 0 skipped"), "{t}");
+
+    // Bad bridge arguments say what is expected.
+    let out = run(&["bridge", "--from", &grpc.address, "--to", "zenoh:elsewhere"], Duration::from_secs(30));
+    assert!(!out.status.success() && text(&out).contains("zenoh:gymwire/<namespace>"), "{}", text(&out));
 }

@@ -1,0 +1,167 @@
+//! The zenoh side of the `gymwire` command: the flags that join a zenoh network, serving a
+//! native env as a zenoh worker, and `gymwire bridge` between gRPC and zenoh.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+
+use gymwire_bridge::zenoh_transport::{self, Backend, ZenohClient, ZenohOptions};
+use gymwire_bridge::{Address, Client, ClientConfig};
+
+/// How to join the zenoh network (every command that speaks zenoh takes these).
+#[derive(Args, Clone, Debug, Default)]
+pub(crate) struct ZenohArgs {
+    /// A zenoh config file (JSON5); the flags below apply on top of it.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// A zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable). With endpoints and
+    /// no config file, multicast scouting is off.
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// A zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).
+    #[arg(long)]
+    pub zenoh_listen: Vec<String>,
+    /// peer (default), client or router.
+    #[arg(long)]
+    pub zenoh_mode: Option<String>,
+}
+
+impl ZenohArgs {
+    /// The options; where no flag is given, `GYMWIRE_ZENOH_*` as the library tools read them.
+    pub(crate) fn options(&self) -> ZenohOptions {
+        let env = ZenohOptions::from_env();
+        ZenohOptions {
+            config_file: self.zenoh_config.clone().or(env.config_file),
+            connect: if self.connect.is_empty() { env.connect } else { self.connect.clone() },
+            listen: self.zenoh_listen.clone(),
+            mode: self.zenoh_mode.clone().or(env.mode),
+        }
+    }
+}
+
+/// Which worker this is: `gymwire/<namespace>/<env>/<worker>`.
+#[derive(Args, Clone, Debug)]
+pub(crate) struct WorkerArgs {
+    /// The key space's namespace (one per lab, cluster or experiment).
+    #[arg(long, default_value = "default")]
+    pub namespace: String,
+    /// This worker's id (default: host name and process id).
+    #[arg(long)]
+    pub worker_id: Option<String>,
+}
+
+impl WorkerArgs {
+    pub(crate) fn worker_id(&self) -> String {
+        self.worker_id.clone().unwrap_or_else(|| {
+            let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_default();
+            let host = if host.is_empty() { "host".to_string() } else { host.replace(['/', '*', '$', '?', '#'], "_") };
+            format!("{host}-{}", std::process::id())
+        })
+    }
+}
+
+/// Serves `backend`'s envs as a zenoh worker until Ctrl-C or SIGTERM, printing its keys.
+pub(crate) async fn serve_worker(
+    backend: Arc<dyn Backend>,
+    env_ids: &[String],
+    worker: &WorkerArgs,
+    z: &ZenohArgs,
+) -> Result<()> {
+    let id = worker.worker_id();
+    zenoh_transport::serve_zenoh(
+        backend,
+        env_ids,
+        &worker.namespace,
+        &id,
+        &z.options(),
+        |keys| {
+            // Tests and scripts read these lines to learn the keys.
+            for k in &keys.keys {
+                println!("gymwire: serving on zenoh:{k}");
+            }
+        },
+        crate::shutdown_signal(),
+    )
+    .await?;
+    eprintln!("gymwire: stopped");
+    Ok(())
+}
+
+/// `gymwire bridge`.
+#[derive(Args)]
+pub(crate) struct BridgeArgs {
+    /// What to bridge from: grpc://HOST:PORT / grpcs://HOST:PORT (a gRPC-only server to put on
+    /// zenoh, with --to), or zenoh:KEYEXPR (a zenoh worker to offer over gRPC, with --listen).
+    #[arg(long)]
+    from: String,
+    /// zenoh:gymwire/<namespace>: declare the gRPC server's envs as a worker in that namespace.
+    #[arg(long, conflicts_with = "listen")]
+    to: Option<String>,
+    /// HOST:PORT to serve the zenoh worker on over gRPC (port 0 picks one; printed on start).
+    #[arg(long)]
+    listen: Option<SocketAddr>,
+    /// The worker id under --to (default: host name and process id).
+    #[arg(long)]
+    worker_id: Option<String>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+pub(crate) async fn bridge(args: BridgeArgs) -> Result<()> {
+    match (Address::parse(&args.from)?, &args.to, args.listen) {
+        (a @ Address::Grpc { .. }, Some(to), None) => {
+            let ns = to
+                .strip_prefix("zenoh:")
+                .and_then(|k| k.strip_prefix(&format!("{}/", zenoh_transport::KEY_ROOT)))
+                .filter(|ns| !ns.is_empty() && !ns.contains('/'))
+                .with_context(|| format!("--to {to:?}: expected zenoh:gymwire/<namespace>"))?
+                .to_string();
+            let client = Client::connect(&a.to_string(), ClientConfig::from_env()?).await?;
+            let hs = client.handshake("").await.context("handshake with the gRPC server")?;
+            let env_ids = if hs.env_ids.is_empty() { vec![hs.spec.id.clone()] } else { hs.env_ids.clone() };
+            let worker = WorkerArgs { namespace: ns, worker_id: args.worker_id };
+            serve_worker(Arc::new(client), &env_ids, &worker, &args.zenoh).await
+        }
+        (Address::Zenoh { keyexpr }, None, Some(listen)) => {
+            gymwire_bridge::auth::check_listen(listen, false, false)?;
+            let client = ZenohClient::connect(&keyexpr, &args.zenoh.options(), Duration::from_secs(10)).await?;
+            let listener =
+                tokio::net::TcpListener::bind(listen).await.with_context(|| format!("cannot listen on {listen}"))?;
+            let addr = listener.local_addr()?;
+            println!("gymwire: bridging zenoh:{} on grpc://{addr}", client.worker());
+            zenoh_transport::serve_backend_grpc(Arc::new(client), listener, 64 << 20, crate::shutdown_signal()).await?;
+            eprintln!("gymwire: stopped");
+            Ok(())
+        }
+        _ => bail!(
+            "expected --from grpc://HOST:PORT --to zenoh:gymwire/<namespace>, or --from zenoh:KEYEXPR --listen HOST:PORT"
+        ),
+    }
+}
+
+/// Runs `f` against a zenoh worker offered on a loopback gRPC port for the duration.
+pub(crate) async fn with_zenoh<T>(
+    keyexpr: &str,
+    z: &ZenohArgs,
+    f: impl AsyncFnOnce(String) -> Result<T>,
+) -> Result<(T, String)> {
+    let client = ZenohClient::connect(keyexpr, &z.options(), Duration::from_secs(10)).await?;
+    let worker = client.worker().to_string();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    // The bridge gets a runtime of its own, as a separate process would have.
+    let rt = crate::server_runtime()?;
+    let served = rt.spawn(zenoh_transport::serve_backend_grpc(Arc::new(client), listener, 64 << 20, async move {
+        let _ = rx.await;
+    }));
+    let out = f(format!("grpc://{addr}")).await;
+    let _ = tx.send(());
+    let _ = served.await;
+    rt.shutdown_background();
+    Ok((out?, format!("zenoh:{worker} (through an in-process bridge on grpc://{addr})")))
+}
