@@ -397,10 +397,11 @@ impl EnvService for BackendService {
         }
         impl Drop for State {
             fn drop(&mut self) {
-                // The stream ended (or its client went): close the remote session.
-                if let Some(sid) = self.sid.take() {
+                // The stream ended (or its client went): close the remote session. Outside a
+                // runtime (a server torn down) the worker's idle expiry closes it instead.
+                if let (Some(sid), Ok(rt)) = (self.sid.take(), tokio::runtime::Handle::try_current()) {
                     let backend = self.backend.clone();
-                    tokio::spawn(async move {
+                    rt.spawn(async move {
                         let _ = backend.close(pb::CloseSessionRequest { session_id: sid }).await;
                     });
                 }
