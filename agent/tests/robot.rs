@@ -16,6 +16,23 @@ use gymwire_robot::config::RobotConfig;
 use gymwire_robot::control::ControlLoop;
 use gymwire_robot::env::RobotEnvFactory;
 
+/// The tiny budget every `gcl` run here uses: one condition, 2 iterations × 2 samples of 10
+/// steps, from a quiet start with small KL steps (the arm is real-time: 0.5 s a trial).
+const TINY: [&str; 12] = [
+    "--conditions",
+    "0",
+    "--iterations",
+    "2",
+    "--samples",
+    "2",
+    "--horizon",
+    "10",
+    "--init-var",
+    "0.003",
+    "--kl-step",
+    "0.05",
+];
+
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
 }
@@ -64,6 +81,24 @@ fn serve(tag: &str) -> Fixture {
 }
 
 impl Fixture {
+    /// `gcl ARGS` with the client's credentials in the environment: the CA and client
+    /// certificate always, the token when `with_token`.
+    fn gcl(&self, args: &[&str], with_token: bool) -> std::process::Output {
+        let p = &self.pki;
+        let mut c = Command::new(env!("CARGO_BIN_EXE_gcl"));
+        c.args(args)
+            .env("GYMWIRE_TLS_CA", p.join("ca.pem"))
+            .env("GYMWIRE_TLS_CERT", p.join("client.pem"))
+            .env("GYMWIRE_TLS_KEY", p.join("client.key"))
+            .env_remove("GYMWIRE_TOKEN");
+        if with_token {
+            c.env("GYMWIRE_TOKEN_FILE", p.join("token"));
+        } else {
+            c.env_remove("GYMWIRE_TOKEN_FILE");
+        }
+        c.output().unwrap()
+    }
+
     fn client_config(&self) -> ClientConfig {
         let p = &self.pki;
         ClientConfig {
@@ -79,18 +114,9 @@ impl Fixture {
 #[test]
 fn gcl_optimize_runs_against_the_simulated_robot_over_mutual_tls() {
     let f = serve("optimize");
-    let run_dir = f.pki.join("run");
-    let p = &f.pki;
-    let out = Command::new(env!("CARGO_BIN_EXE_gcl"))
-        .args(["optimize", "--env", &f.address, "--conditions", "0", "--iterations", "2", "--samples", "2"])
-        .args(["--horizon", "10", "--init-var", "0.003", "--kl-step", "0.05", "--json", "--run-dir"])
-        .arg(&run_dir)
-        .env("GYMWIRE_TLS_CA", p.join("ca.pem"))
-        .env("GYMWIRE_TLS_CERT", p.join("client.pem"))
-        .env("GYMWIRE_TLS_KEY", p.join("client.key"))
-        .env("GYMWIRE_TOKEN_FILE", p.join("token"))
-        .output()
-        .unwrap();
+    let run_dir = f.pki.join("run").to_string_lossy().into_owned();
+    let args = [&["optimize", "--env", &f.address][..], &TINY, &["--json", "--run-dir", &run_dir]].concat();
+    let out = f.gcl(&args, true);
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("gymwire/Robot-v0") && stderr.contains("iter   1"), "{stderr}");
@@ -103,16 +129,8 @@ fn gcl_optimize_runs_against_the_simulated_robot_over_mutual_tls() {
     assert!(trials >= 4, "{trials} trials");
     assert_eq!(f.handle.events().aborted_trials, 0);
 
-    // Without the client certificate, or without the token, nothing gets through.
-    let out = Command::new(env!("CARGO_BIN_EXE_gcl"))
-        .args(["optimize", "--env", &f.address, "--iterations", "1", "--horizon", "5"])
-        .env("GYMWIRE_TLS_CA", p.join("ca.pem"))
-        .env("GYMWIRE_TLS_CERT", p.join("client.pem"))
-        .env("GYMWIRE_TLS_KEY", p.join("client.key"))
-        .env_remove("GYMWIRE_TOKEN_FILE")
-        .env_remove("GYMWIRE_TOKEN")
-        .output()
-        .unwrap();
+    // With the client certificate but without the token, nothing gets through.
+    let out = f.gcl(&["optimize", "--env", &f.address, "--iterations", "1", "--horizon", "5"], false);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("bearer token"), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(f.handle.trials_done(), trials, "an unauthenticated client moved the arm");
@@ -123,14 +141,7 @@ fn guided_cost_learning_runs_against_the_simulated_robot_over_mutual_tls() {
     let f = serve("gcl");
     let p = &f.pki;
     let gcl = |args: &[&str]| {
-        let out = Command::new(env!("CARGO_BIN_EXE_gcl"))
-            .args(args)
-            .env("GYMWIRE_TLS_CA", p.join("ca.pem"))
-            .env("GYMWIRE_TLS_CERT", p.join("client.pem"))
-            .env("GYMWIRE_TLS_KEY", p.join("client.key"))
-            .env("GYMWIRE_TOKEN_FILE", p.join("token"))
-            .output()
-            .unwrap();
+        let out = f.gcl(args, true);
         let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
         assert!(out.status.success(), "gcl {args:?}: {stderr}");
         String::from_utf8_lossy(&out.stdout).into_owned()
@@ -138,27 +149,7 @@ fn guided_cost_learning_runs_against_the_simulated_robot_over_mutual_tls() {
     // Demonstrations from the true cost, recorded on the robot.
     let demos = p.join("demos.safetensors");
     let demos_s = demos.to_string_lossy().into_owned();
-    gcl(&[
-        "demos",
-        "--env",
-        &f.address,
-        "--conditions",
-        "0",
-        "--iterations",
-        "2",
-        "--samples",
-        "2",
-        "--horizon",
-        "10",
-        "--init-var",
-        "0.003",
-        "--kl-step",
-        "0.05",
-        "--demos-per-condition",
-        "3",
-        "--out",
-        &demos_s,
-    ]);
+    gcl(&[&["demos", "--env", &f.address][..], &TINY, &["--demos-per-condition", "3", "--out", &demos_s]].concat());
     // GCL from them: the learned cost, trials for its samples.
     let config = p.join("train.toml");
     std::fs::write(
