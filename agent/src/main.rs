@@ -444,10 +444,11 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
     );
     let bar = ProgressBar::new(config.iterations as u64);
     bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}")
+        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}  {prefix}")
             .expect("valid template"),
     );
     bar.set_position(algorithm.iteration_count().min(config.iterations) as u64);
+    sampler.show_pool_progress(&bar);
     let summaries = optimize::run(&mut sampler, &task, &mut algorithm, cost.as_ref(), &config, |s, alg| {
         let line = format_summary(s);
         // A hidden bar (stderr not a terminal) drops println; the log must still show the lines.
@@ -488,6 +489,13 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
             "final": {"cost": final_cost, "metrics": metrics_json(&final_metrics)},
             "final_mean": {"cost": mean_cost, "metrics": metrics_json(&mean_metrics)},
             "seconds": elapsed.as_secs_f64(),
+            // A pool's totals: every result kept once, wherever it ran.
+            "pool": sampler.pool_stats().map(|p| json!({
+                "rollouts": p.rollouts, "redispatched": p.redispatched,
+                "duplicates_dropped": p.duplicates_dropped,
+                "per_worker": p.per_worker.iter().map(|(w, n)| json!({"worker": w, "rollouts": n})).collect::<Vec<_>>(),
+                "refused": p.refused.iter().map(|(w, r)| json!({"worker": w, "reason": r})).collect::<Vec<_>>(),
+            })),
         });
         println!("{summary}");
     }

@@ -10,12 +10,18 @@
 //!   runs the controllers next to the physics and spreads the specs over its instances.
 //! - `spawn:ENV_ID`: as `grpc://`, against a `gymwire-serve ENV_ID` (the Python server) that
 //!   the sampler starts on a free loopback port and stops when it is dropped.
+//! - `zenoh:KEYEXPR`, or several addresses separated by commas (`grpc://a:50051,grpc://b:50051`,
+//!   `zenoh:gymwire/lab/**,grpc://robot:50061`): a [`WorkerPool`] over every worker matching,
+//!   one rollout per job, re-dispatched when a worker fails, workers joining as they appear
+//!   (zenoh options from `GYMWIRE_ZENOH_CONNECT`/`_CONFIG`/`_MODE`).
 //!
 //! The sampler checks once, at connect time, that the env has flat Box spaces (the state is
 //! the flattened observation, the action a vector), so the hot path only moves numbers.
 
 use std::num::NonZeroUsize;
 
+use gymwire_bridge::pool::{PoolConfig, PoolProgress, PoolStats, WorkerPool, sources_from_addresses};
+use gymwire_bridge::zenoh_transport::ZenohOptions;
 use gymwire_bridge::{Address, BridgeError, Client, ClientConfig, OpenOptions, Session, SpawnOptions, SpawnedServer};
 use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::rollout::{RolloutSpec, Trajectory, rollout};
@@ -33,6 +39,9 @@ pub struct SamplerOptions {
     pub parallel: usize,
     /// Timeouts and message sizes of the gRPC client.
     pub client: ClientConfig,
+    /// Dispatch of a worker pool (`zenoh:` and comma-separated addresses); its client settings
+    /// and, where `parallel` > 0, its rollouts in flight per worker come from the fields above.
+    pub pool: PoolConfig,
 }
 
 /// A source of trajectories: see the module docs.
@@ -53,8 +62,11 @@ enum Backend {
         runtime: tokio::runtime::Runtime,
         session: Box<Option<Session>>,
         server: Option<SpawnedServer>,
-        /// The in-process bridge of a `zenoh:` address.
-        bridge: Option<Box<gymwire_bridge::zenoh_transport::LocalBridge>>,
+    },
+    /// Dropped inside its runtime (zenoh sessions close from within one): see `Drop`.
+    Pool {
+        pool: Option<Box<WorkerPool>>,
+        runtime: tokio::runtime::Runtime,
     },
 }
 
@@ -64,7 +76,17 @@ impl Sampler {
     pub fn connect(address: &str, opts: &SamplerOptions) -> Result<Sampler> {
         let env_err = |reason: String| Error::Env { address: address.to_string(), reason };
         let bridge_err = |e: BridgeError| env_err(e.to_string());
-        let (spec, backend) = match Address::parse(address).map_err(bridge_err)? {
+        let pooled = address.contains(',') || matches!(Address::parse(address), Ok(Address::Zenoh { .. }));
+        let (spec, backend) =
+            if pooled { connect_pool(address, opts).map_err(bridge_err)? } else { Self::connect_one(address, opts)? };
+        let (dx, du) = flat_box_dims(&spec)?;
+        Ok(Sampler { address: address.to_string(), spec, dx, du, backend })
+    }
+
+    fn connect_one(address: &str, opts: &SamplerOptions) -> Result<(EnvSpec, Backend)> {
+        let env_err = |reason: String| Error::Env { address: address.to_string(), reason };
+        let bridge_err = |e: BridgeError| env_err(e.to_string());
+        Ok(match Address::parse(address).map_err(bridge_err)? {
             Address::Local { env_id } => {
                 if let Some(id) = &opts.env_id
                     && id != &env_id
@@ -89,22 +111,8 @@ impl Sampler {
                 let authority = server.authority().to_string();
                 connect_grpc(&authority, opts, Some(server)).map_err(bridge_err)?
             }
-            Address::Zenoh { keyexpr } => {
-                // A zenoh worker through an in-process gRPC bridge (GYMWIRE_ZENOH_CONNECT etc.).
-                let zopts = gymwire_bridge::zenoh_transport::ZenohOptions::from_env();
-                let bridge =
-                    gymwire_bridge::zenoh_transport::LocalBridge::start(&keyexpr, &zopts, opts.client.connect_timeout)
-                        .map_err(bridge_err)?;
-                let authority = bridge.authority().to_string();
-                let (spec, mut backend) = connect_grpc(&authority, opts, None).map_err(bridge_err)?;
-                if let Backend::Grpc { bridge: b, .. } = &mut backend {
-                    *b = Some(Box::new(bridge));
-                }
-                (spec, backend)
-            }
-        };
-        let (dx, du) = flat_box_dims(&spec)?;
-        Ok(Sampler { address: address.to_string(), spec, dx, du, backend })
+            Address::Zenoh { .. } => unreachable!("zenoh: addresses go to the pool"),
+        })
     }
 
     /// The env's spec (spaces, time limit, metadata with the task's cost and conditions).
@@ -123,6 +131,42 @@ impl Sampler {
             Backend::Grpc { server: Some(s), .. } => s.peak_rss_bytes(),
             _ => None,
         }
+    }
+
+    /// The pool now, for a `zenoh:` or multi-address sampler.
+    pub fn pool_progress(&self) -> Option<PoolProgress> {
+        match &self.backend {
+            Backend::Pool { pool: Some(p), .. } => Some(p.progress()),
+            _ => None,
+        }
+    }
+
+    /// The pool's totals (results per worker, re-dispatches, duplicates dropped).
+    pub fn pool_stats(&self) -> Option<PoolStats> {
+        match &self.backend {
+            Backend::Pool { pool: Some(p), .. } => Some(p.stats()),
+            _ => None,
+        }
+    }
+
+    /// Shows a pool's workers and rollouts in flight as `bar`'s prefix, and its events (a
+    /// worker joining or leaving, a rollout re-dispatched) as lines above it; no-op otherwise.
+    pub fn show_pool_progress(&self, bar: &indicatif::ProgressBar) {
+        let Backend::Pool { pool: Some(p), .. } = &self.backend else { return };
+        let bar = bar.clone();
+        p.set_progress_hook(std::sync::Arc::new(move |p: &PoolProgress, event| {
+            bar.set_prefix(format!(
+                "workers {} · in flight {} · rollouts {}/{}",
+                p.workers_alive, p.in_flight, p.done, p.total
+            ));
+            if let Some(e) = event {
+                if bar.is_hidden() {
+                    eprintln!("gcl: {e}");
+                } else {
+                    bar.println(format!("gcl: {e}"));
+                }
+            }
+        }));
     }
 
     /// The address this sampler was connected with.
@@ -162,6 +206,11 @@ impl Sampler {
                 let specs: Vec<_> = batch.iter().map(|(c, s)| (s.clone(), Some(*c))).collect();
                 runtime.block_on(session.rollout(horizon, None, &specs))?
             }
+            Backend::Pool { pool, runtime } => {
+                let pool = pool.as_ref().expect("the pool lives until drop");
+                let jobs: Vec<_> = batch.iter().map(|(c, s)| (s.clone(), *c)).collect();
+                runtime.block_on(pool.rollout(horizon, &jobs))?
+            }
         };
         if out.len() != batch.len() {
             return Err(Error::Env {
@@ -190,13 +239,45 @@ impl Sampler {
 
 impl Drop for Sampler {
     fn drop(&mut self) {
-        if let Backend::Grpc { runtime, session, .. } = &mut self.backend
-            && let Some(s) = session.take()
-        {
-            // Best effort: the server closes the instances when the stream ends anyway.
-            let _ = runtime.block_on(s.close());
+        match &mut self.backend {
+            Backend::Grpc { runtime, session, .. } => {
+                if let Some(s) = session.take() {
+                    // Best effort: the server closes the instances when the stream ends anyway.
+                    let _ = runtime.block_on(s.close());
+                }
+            }
+            Backend::Pool { pool, runtime } => {
+                if let Some(p) = pool.take() {
+                    runtime.block_on(async move {
+                        p.close().await;
+                        drop(p);
+                    });
+                }
+            }
+            Backend::Local { .. } => {}
         }
     }
+}
+
+/// A worker pool over `address` (a `zenoh:` key expression and/or comma-separated addresses).
+fn connect_pool(address: &str, opts: &SamplerOptions) -> std::result::Result<(EnvSpec, Backend), BridgeError> {
+    let sources = sources_from_addresses(address, &ZenohOptions::from_env())?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("gcl-pool")
+        .enable_all()
+        .build()
+        .map_err(|e| BridgeError::Connect {
+            addr: address.to_string(),
+            reason: format!("cannot start the pool runtime: {e}"),
+        })?;
+    let mut config = opts.pool.clone();
+    config.client = opts.client.clone().with_env_auth()?;
+    if opts.parallel > 0 {
+        config.max_in_flight = opts.parallel;
+    }
+    let pool = runtime.block_on(WorkerPool::connect(&sources, opts.env_id.clone(), config))?;
+    Ok((pool.spec(), Backend::Pool { pool: Some(Box::new(pool)), runtime }))
 }
 
 /// One session on the server at `authority`, with as many instances as `opts.parallel` asks
@@ -225,7 +306,7 @@ fn connect_grpc(
         }
         Ok::<_, BridgeError>(client.open(&options).await?)
     })?;
-    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server, bridge: None }))
+    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server }))
 }
 
 /// Splits the batch into contiguous chunks, one per env, run on scoped threads.

@@ -116,7 +116,8 @@ impl OpenOptions {
         self
     }
 
-    fn to_pb(&self) -> pb::OpenRequest {
+    /// The wire request.
+    pub fn to_pb(&self) -> pb::OpenRequest {
         pb::OpenRequest {
             env_id: self.env_id.clone(),
             num_envs: self.num_envs,

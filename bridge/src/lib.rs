@@ -10,6 +10,8 @@
 //! - [`grpc_server`]: `EnvService` over tonic, health, limits, graceful shutdown.
 //! - [`grpc_client`]: [`Client`] and [`Session`], one typed API over the stream and the unary
 //!   calls.
+//! - [`pool`]: [`WorkerPool`], rollouts spread over many workers (zenoh and gRPC), re-dispatched
+//!   when a worker fails, each result kept once.
 //! - [`remote_env`]: [`RemoteEnv`] (a remote env behind the synchronous `Env` trait) and
 //!   [`make_env`] for any address.
 //! - [`zenoh_transport`]: the protocol over zenoh queries (workers, their liveliness tokens,
@@ -22,6 +24,7 @@ pub mod config;
 pub mod error;
 pub mod grpc_client;
 pub mod grpc_server;
+pub mod pool;
 pub mod remote_env;
 pub mod session;
 pub mod spawn;
@@ -33,5 +36,6 @@ pub use config::{ClientConfig, ServerConfig};
 pub use error::BridgeError;
 pub use grpc_client::{BatchStep, Client, Handshake, OpenOptions, Session};
 pub use grpc_server::{EnvServer, RunningServer, serve_listener, serve_listener_with, spawn};
+pub use pool::{PoolConfig, WorkerPool, WorkerSource};
 pub use remote_env::{RemoteEnv, make_env};
 pub use spawn::{SpawnOptions, SpawnedServer};

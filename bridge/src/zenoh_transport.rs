@@ -14,7 +14,8 @@
 //! | `close` | `CloseSessionRequest` | `CloseSessionResponse` |
 //!
 //! Payloads are the protobuf encodings of `gymwire.v1`; a failed call replies with an error
-//! whose payload is a `gymwire.v1.Status`. Sessions are the unary sessions of the gRPC server
+//! whose payload is a `gymwire.v1.Status`, encoding `application/protobuf` (zenoh's own
+//! errors, such as a query timeout, are `zenoh/string`: the client reads them as UNAVAILABLE). Sessions are the unary sessions of the gRPC server
 //! (idle expiry included), so rollouts, per-step calls and batches behave exactly as over gRPC.
 //!
 //! # Pieces
@@ -249,7 +250,12 @@ pub async fn serve_zenoh(
             let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
             let sent = match answer(backend.as_ref(), &op, env_id, &payload).await {
                 Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
-                Err(status) => query.reply_err(status_to_pb(&status).encode_to_vec()).await,
+                Err(status) => {
+                    query
+                        .reply_err(status_to_pb(&status).encode_to_vec())
+                        .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF)
+                        .await
+                }
             };
             if let Err(e) = sent {
                 tracing::warn!("zenoh reply to {key} failed: {e}");
@@ -316,6 +322,12 @@ impl ZenohClient {
         }
     }
 
+    /// A client of worker `key` on an open session (the pool shares one session among its
+    /// workers); calls time out after `timeout`.
+    pub fn attach(session: zenoh::Session, key: &str, timeout: Duration) -> ZenohClient {
+        ZenohClient { session, prefix: key.to_string(), timeout }
+    }
+
     /// The worker's key, `gymwire/<namespace>/<env>/<worker>`.
     pub fn worker(&self) -> &str {
         &self.prefix
@@ -343,7 +355,19 @@ impl ZenohClient {
         })?;
         match reply.into_result() {
             Ok(sample) => decode(&sample.payload().to_bytes(), "reply"),
-            Err(e) => Err(decode::<pb::Status>(&e.payload().to_bytes(), "error reply").map(status_from_pb)?),
+            // A worker's errors are a protobuf `Status`; zenoh's own (a query timeout, no
+            // route) are text.
+            Err(e) if *e.encoding() == zenoh::bytes::Encoding::APPLICATION_PROTOBUF => {
+                Err(decode::<pb::Status>(&e.payload().to_bytes(), "error reply").map(status_from_pb)?)
+            }
+            Err(e) => {
+                let text = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();
+                Err(Status::unavailable(if text == "Timeout" {
+                    format!("no reply from worker {} (gone, or its link is cut)", self.prefix)
+                } else {
+                    format!("worker {}: {text}", self.prefix)
+                }))
+            }
         }
     }
 }

@@ -80,6 +80,49 @@ impl<E: Env> Env for TimeLimit<E> {
     }
 }
 
+/// Sleeps before every step: stands in for a slower simulator or hardware when testing and
+/// benchmarking distribution (`gymwire serve --step-delay-ms`). Rollouts step through it, so
+/// an env's native rollout is not used.
+pub struct StepDelay<E> {
+    env: E,
+    delay: std::time::Duration,
+}
+
+impl<E: Env> StepDelay<E> {
+    /// Wraps `env`.
+    pub fn new(env: E, delay: std::time::Duration) -> Self {
+        StepDelay { env, delay }
+    }
+}
+
+impl<E: Env> Env for StepDelay<E> {
+    fn spec(&self) -> &EnvSpec {
+        self.env.spec()
+    }
+    fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
+        self.env.reset(seed, options)
+    }
+    fn step(&mut self, action: &Value) -> Result<Step> {
+        std::thread::sleep(self.delay);
+        self.env.step(action)
+    }
+    fn render(&mut self) -> Result<Tensor> {
+        self.env.render()
+    }
+    fn get_state(&self) -> Result<Vec<u8>> {
+        self.env.get_state()
+    }
+    fn set_state(&mut self, state: &[u8]) -> Result<()> {
+        self.env.set_state(state)
+    }
+    fn supports_state(&self) -> bool {
+        self.env.supports_state()
+    }
+    fn close(&mut self) {
+        self.env.close()
+    }
+}
+
 /// `gymnasium.wrappers.OrderEnforcing`, slightly stricter: `step` and `render` before the first
 /// `reset` are [`Error::ResetNeeded`], and so is `step` after the episode ended (Gymnasium
 /// leaves that undefined; a remote env, let alone a robot, must not guess).

@@ -301,10 +301,11 @@ pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool) -> Result<Trai
     );
     let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(c.run.iterations as u64) };
     bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}")
+        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}  {prefix}")
             .expect("valid template"),
     );
     bar.set_position(gcl.iteration_count().min(c.run.iterations) as u64);
+    session.sampler.show_pool_progress(&bar);
     let history = {
         let Session { sampler, task, config, demos, true_cost, .. } = &mut session;
         let true_cost = true_cost.as_deref().map(|c| c as &(dyn Cost + Sync));

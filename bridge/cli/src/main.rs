@@ -51,6 +51,10 @@ enum Command {
         /// Largest message accepted, in bytes.
         #[arg(long, default_value_t = 64 << 20)]
         max_message_bytes: usize,
+        /// Sleep this many milliseconds in every step: a stand-in for a slower simulator when
+        /// testing or benchmarking distribution.
+        #[arg(long, default_value_t = 0.0)]
+        step_delay_ms: f64,
         /// Async worker threads. One gives the lowest per-step latency; long env calls (rollouts,
         /// batches, renders) leave the worker while they run, so other sessions go on meanwhile.
         #[arg(long, default_value_t = 1)]
@@ -68,6 +72,8 @@ enum Command {
     },
     /// Put a gRPC-only server on the zenoh network, or offer zenoh workers to gRPC-only clients.
     Bridge(zenoh_cmd::BridgeArgs),
+    /// A zenoh router: the rendezvous that workers and agents on several hosts connect to.
+    Router(zenoh_cmd::RouterArgs),
     /// Serve a robot (the simulated arm of a robot config) and control its e-stop.
     #[command(subcommand)]
     Robot(robot::RobotCommand),
@@ -121,7 +127,9 @@ fn main() -> ExitCode {
             tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
         }
         // zenoh's session blocks in place while it opens, which needs a multi-threaded runtime.
-        Command::Bridge(_) => tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build(),
+        Command::Bridge(_) | Command::Router(_) => {
+            tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
+        }
         Command::Bench(a) if a.wants_zenoh() => {
             tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()
         }
@@ -155,13 +163,17 @@ async fn run(cmd: Command) -> Result<ExitCode> {
             max_num_envs,
             action_bounds,
             max_message_bytes,
+            step_delay_ms,
             threads: _,
             auth,
             zenoh,
             worker,
             zenoh_args,
         } => {
-            let registry = gymwire_envs::registry().only(&env_id)?;
+            let mut registry = gymwire_envs::registry().only(&env_id)?;
+            if step_delay_ms != 0.0 {
+                registry = delayed(&registry, step_delay_ms)?;
+            }
             let mut config = auth
                 .apply(ServerConfig::default())?
                 .with_action_bounds(match action_bounds {
@@ -211,6 +223,10 @@ async fn run(cmd: Command) -> Result<ExitCode> {
         }
         Command::Bridge(args) => {
             zenoh_cmd::bridge(args).await?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Router(args) => {
+            zenoh_cmd::router(args).await?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Robot(cmd) => {
@@ -273,6 +289,23 @@ pub(crate) fn server_runtime() -> Result<tokio::runtime::Runtime> {
         .thread_name("gymwire-local-server")
         .enable_all()
         .build()?)
+}
+
+/// `registry` with every env's steps delayed by `ms` milliseconds.
+fn delayed(registry: &gymwire_proto::Registry, ms: f64) -> Result<gymwire_proto::Registry> {
+    if !(ms.is_finite() && (0.0..=60_000.0).contains(&ms)) {
+        anyhow::bail!("--step-delay-ms {ms}: expected a number of milliseconds in 0..=60000");
+    }
+    let delay = std::time::Duration::from_secs_f64(ms / 1000.0);
+    let mut out = gymwire_proto::Registry::new();
+    for id in registry.ids() {
+        let factory = registry.get(&id)?.clone();
+        out.register(std::sync::Arc::new((factory.spec(), move |mode: Option<&str>| {
+            Ok(Box::new(gymwire_proto::wrappers::StepDelay::new(factory.make(mode)?, delay))
+                as Box<dyn gymwire_proto::Env>)
+        })));
+    }
+    Ok(out)
 }
 
 pub(crate) async fn shutdown_signal() {

@@ -165,3 +165,51 @@ pub(crate) async fn with_zenoh<T>(
     rt.shutdown_background();
     Ok((out?, format!("zenoh:{worker} (through an in-process bridge on grpc://{addr})")))
 }
+
+/// `gymwire router`.
+#[derive(Args)]
+pub(crate) struct RouterArgs {
+    /// An endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long = "listen", default_value = "tcp/127.0.0.1:7447")]
+    listen: Vec<String>,
+    /// Other routers to connect to (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// A zenoh config file (JSON5): TLS links and access control go here; the flags apply on
+    /// top of it.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
+}
+
+/// Runs a zenoh router until Ctrl-C or SIGTERM. Workers (`gymwire serve --zenoh --connect`)
+/// and agents (`GYMWIRE_ZENOH_CONNECT`) on any host reach each other through it; peers then
+/// also link directly where they can.
+pub(crate) async fn router(args: RouterArgs) -> Result<()> {
+    let opts = ZenohOptions {
+        config_file: args.zenoh_config.clone(),
+        connect: args.connect.clone(),
+        listen: args.listen.clone(),
+        mode: Some("router".into()),
+    };
+    let session = opts.open().await?;
+    if args.zenoh_config.is_none() && args.listen.iter().any(|l| !is_loopback_endpoint(l)) {
+        eprintln!(
+            "gymwire: warning: this router accepts anyone who reaches {}; secure it with TLS links and \
+             access control in --zenoh-config (docs/zenoh.md)",
+            args.listen.join(", ")
+        );
+    }
+    // Tests and scripts read this line to know the router is up.
+    println!("gymwire: zenoh router on {}", args.listen.join(", "));
+    crate::shutdown_signal().await;
+    session.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+    eprintln!("gymwire: stopped");
+    Ok(())
+}
+
+/// Whether a zenoh endpoint (`tcp/HOST:PORT`) names a loopback host.
+fn is_loopback_endpoint(endpoint: &str) -> bool {
+    let addr = endpoint.split_once('/').map_or(endpoint, |(_, a)| a);
+    let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h).trim_matches(['[', ']']);
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
