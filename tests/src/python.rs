@@ -47,8 +47,31 @@ impl PythonServer {
     /// # Panics
     /// When it cannot start or does not print its address in time (this is for tests).
     pub fn start(env_id: &str) -> PythonServer {
+        let (child, line) = Self::spawn(&[env_id, "--listen", "127.0.0.1:0"]);
+        let mut server = PythonServer { child, authority: String::new() };
+        server.authority = line.trim().rsplit("grpc://").next().unwrap_or_default().to_string();
+        assert!(server.authority.starts_with("127.0.0.1:"), "unexpected first line {line:?}");
+        server
+    }
+
+    /// `gymwire-serve ENV_ID --transport zenoh --namespace NS --listen ENDPOINT`, once it has
+    /// printed its key; [`PythonServer::authority`] is then the worker's key.
+    ///
+    /// # Panics
+    /// As [`PythonServer::start`].
+    pub fn start_zenoh(env_id: &str, namespace: &str, endpoint: &str) -> PythonServer {
+        let (child, line) =
+            Self::spawn(&[env_id, "--transport", "zenoh", "--namespace", namespace, "--listen", endpoint]);
+        let mut server = PythonServer { child, authority: String::new() };
+        server.authority = line.trim().rsplit("zenoh:").next().unwrap_or_default().to_string();
+        assert!(server.authority.starts_with(&format!("gymwire/{namespace}/")), "unexpected first line {line:?}");
+        server
+    }
+
+    /// Starts `gymwire-serve ARGS` and waits for its first line.
+    fn spawn(args: &[&str]) -> (Child, String) {
         let mut child = Command::new(venv_bin("gymwire-serve"))
-            .args([env_id, "--listen", "127.0.0.1:0"])
+            .args(args)
             .env("MUJOCO_GL", "egl")
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -61,11 +84,13 @@ impl PythonServer {
             let _ = BufReader::new(stdout).read_line(&mut line);
             let _ = tx.send(line);
         });
-        let mut server = PythonServer { child, authority: String::new() };
-        let line = rx.recv_timeout(Duration::from_secs(120)).expect("gymwire-serve printed its address in time");
-        server.authority = line.trim().rsplit("grpc://").next().unwrap_or_default().to_string();
-        assert!(server.authority.starts_with("127.0.0.1:"), "unexpected first line {line:?}");
-        server
+        match rx.recv_timeout(Duration::from_secs(120)) {
+            Ok(line) => (child, line),
+            Err(_) => {
+                let _ = child.kill();
+                panic!("gymwire-serve {} printed no first line within 120 s", args.join(" "));
+            }
+        }
     }
 
     /// `grpc://HOST:PORT`.

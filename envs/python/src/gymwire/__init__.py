@@ -2,7 +2,9 @@
 
 - :class:`RemoteEnv` / :class:`RemoteVectorEnv`: clients that are a ``gymnasium.Env`` and a
   ``gymnasium.vector.VectorEnv``.
-- :func:`gymwire.server.serve` and the ``gymwire-serve`` command: serve any Gymnasium env.
+- :func:`gymwire.server.serve` and the ``gymwire-serve`` command: serve any Gymnasium env over
+  gRPC, or (``--transport zenoh``, :func:`gymwire.zenoh_worker.serve_zenoh`) as a zenoh worker;
+  both answer through :class:`gymwire.service.EnvHandler`.
 - ``gymwire/Reacher3Link-v0`` and ``gymwire/PegInsertion-v0``: the paper's MuJoCo tasks,
   registered on import.
 """

@@ -1,4 +1,4 @@
-"""Serve any Gymnasium env over the gymwire protocol with grpcio.
+"""Serve any Gymnasium env over the gymwire protocol, with grpcio or as a zenoh worker.
 
 ``gymwire-serve ENV [--kwargs JSON] [--num-envs N] [--listen 127.0.0.1:PORT]`` where ENV is a
 registered Gymnasium id (``Reacher-v5``, ``gymwire/Reacher3Link-v0``), ``module:EnvId`` (the
@@ -8,204 +8,50 @@ or ``module:Class`` (a ``gymnasium.Env`` subclass, made with the kwargs).
 ``--tls-cert``/``--tls-key`` serve TLS, ``--tls-client-ca`` requires client certificates,
 ``--token-file`` requires a bearer token (see :mod:`gymwire.auth`); a plaintext server on a
 non-loopback address is refused unless ``--insecure``.
+
+``--transport zenoh [--namespace NS] [--worker-id ID] [--connect EP]... [--listen EP]...`` serves
+the env as a zenoh worker instead (see :mod:`gymwire.zenoh_worker`). Both transports answer with
+the same :class:`gymwire.service.EnvHandler`.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import itertools
 import json
 import signal
 import sys
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent import futures
-from typing import Any
 
 import grpc
-import gymnasium as gym
-import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-import gymwire
-from gymwire import auth, codec
-from gymwire.errors import EnvFailure, FailedPrecondition, GymwireError, InvalidArgument, NotFound, ResourceExhausted
-from gymwire.session import PROTOCOL_VERSION, ServerOptions, Session, supports_state
+from gymwire import auth, zenoh_worker
+from gymwire.errors import GymwireError, InvalidArgument
+from gymwire.service import EnvHandler, EnvSource, env_spec_pb
+from gymwire.session import ServerOptions
 from gymwire.v1 import env_pb2, service_pb2, service_pb2_grpc
+from gymwire.zenoh_worker import ZENOH_REFUSES_GRPC_SECURITY
+
+__all__ = ["SERVICE_NAME", "EnvServicer", "EnvSource", "env_spec_pb", "main", "serve"]
 
 SERVICE_NAME = "gymwire.v1.EnvService"
 
 
-class EnvSource:
-    """Resolves the ENV argument once and makes instances of it.
-
-    Args:
-        env: a registered id, ``module:EnvId`` or ``module:Class``.
-        kwargs: passed to every ``gymnasium.make``.
-
-    Raises:
-        NotFound: the id or class does not exist; the message names close matches.
-    """
-
-    def __init__(self, env: str, kwargs: dict[str, Any] | None = None) -> None:
-        self.kwargs = dict(kwargs or {})
-        target: str | gym.envs.registration.EnvSpec = env
-        if ":" in env:
-            module_name, name = env.rsplit(":", 1)
-            try:
-                module = importlib.import_module(module_name)
-            except ImportError as e:
-                raise NotFound(f"cannot import module {module_name!r} for {env!r}: {e}") from None
-            cls = getattr(module, name, None)
-            if isinstance(cls, type) and issubclass(cls, gym.Env):
-                # An unregistered class gets a spec of its own so gymnasium.make applies the
-                # usual wrappers (order enforcing, passive checker; no time limit unless given).
-                target = gym.envs.registration.EnvSpec(id=f"{module_name}:{name}", entry_point=cls)
-            elif name in gym.registry:
-                target = name
-            else:
-                raise NotFound(
-                    f"{module_name!r} has no gymnasium.Env subclass {name!r} and registered no env id {name!r}"
-                )
-        elif env not in gym.registry:
-            import difflib
-
-            close = difflib.get_close_matches(env, list(gym.registry), n=5)
-            raise NotFound(f"unknown env id {env!r}; close matches: {', '.join(close) or 'none'}")
-        self.target = target
-        probe = self.make(None)
-        self.id: str = probe.spec.id if probe.spec is not None else env
-        self.handshake_spec = env_spec_pb(probe, self.id)
-        self.supports_state = supports_state(probe)
-        self.render_modes = list(probe.metadata.get("render_modes", []))
-        probe.close()
-
-    def make(self, render_mode: str | None) -> gym.Env:
-        """A new instance, made as ``gymnasium.make`` makes it."""
-        if render_mode is not None and hasattr(self, "render_modes") and render_mode not in self.render_modes:
-            raise InvalidArgument(f"render_mode {render_mode!r} is not offered; available: {self.render_modes}")
-        # Only an explicit mode is passed: gymnasium.make forwards even None to the
-        # constructor, and envs without rendering often take no render_mode argument.
-        extra = {} if render_mode is None else {"render_mode": render_mode}
-        try:
-            return gym.make(self.target, **extra, **self.kwargs)
-        except GymwireError:
-            raise
-        except Exception as e:  # noqa: BLE001 - a failing constructor becomes a status naming it
-            name = self.target if isinstance(self.target, str) else self.target.id
-            raise EnvFailure(f"making {name} with {self.kwargs or 'no kwargs'} failed: {type(e).__name__}: {e}") from None
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, (str, int, float, bool)) or x is None:
-        return x
-    return repr(x)
-
-
-def env_spec_pb(env: gym.Env, env_id: str) -> env_pb2.EnvSpec:
-    """The wire spec of a made env: spaces, dt, time limit, render modes, metadata (with the
-    task description of gymwire's tasks, from which a Rust agent rebuilds the true cost)."""
-    u = env.unwrapped
-    meta = {k: v for k, v in env.metadata.items() if k not in ("render_modes", "render_fps")}
-    task = getattr(u, "task_description", None)
-    if task is not None:
-        meta["task"] = task() if callable(task) else task
-    spec = env.spec
-    out = env_pb2.EnvSpec(
-        id=env_id,
-        observation_space=codec.space_to_pb(env.observation_space),
-        action_space=codec.space_to_pb(env.action_space),
-        dt=float(getattr(u, "dt", 0.0) or 0.0),
-        render_modes=list(env.metadata.get("render_modes", [])),
-        render_fps=float(env.metadata.get("render_fps", 0) or 0),
-        metadata_json=json.dumps(_jsonable(meta)),
-        nondeterministic=bool(spec.nondeterministic) if spec is not None else False,
-    )
-    if spec is not None and spec.max_episode_steps is not None:
-        out.max_episode_steps = int(spec.max_episode_steps)
-    if spec is not None and spec.reward_threshold is not None:
-        out.reward_threshold = float(spec.reward_threshold)
-    return out
-
-
 class EnvServicer(service_pb2_grpc.EnvServiceServicer):
-    """``gymwire.v1.EnvService`` over :class:`gymwire.session.Session`."""
+    """``gymwire.v1.EnvService`` over gRPC: each RPC is :class:`gymwire.service.EnvHandler`'s call
+    of the same name, its errors aborted as statuses."""
 
     def __init__(self, source: EnvSource, options: ServerOptions) -> None:
+        self.handler = EnvHandler(source, options)
         self.source = source
         self.options = options
-        self._lock = threading.Lock()
-        self._open = 0
-        self._unary: dict[str, tuple[Session, threading.Lock, list[float]]] = {}
-        self._ids = itertools.count(1)
-        self.closing = threading.Event()
-
-    # -- shared -----------------------------------------------------------------------------
-
-    def handshake_pb(self, env_id: str, protocol_version: int = 0) -> env_pb2.HandshakeResponse:
-        if protocol_version not in (0, PROTOCOL_VERSION):
-            raise FailedPrecondition(
-                f"client speaks protocol version {protocol_version}, this server speaks version {PROTOCOL_VERSION}"
-            )
-        if env_id and env_id != self.source.id:
-            raise NotFound(f"unknown env id {env_id!r}; available: {self.source.id}")
-        caps = ["session", "unary", "batch", "rollout", "autoreset:next_step", "autoreset:same_step",
-                "autoreset:disabled"]
-        if "rgb_array" in self.source.render_modes:
-            caps.append("render")
-        if self.source.supports_state:
-            caps.append("state")
-        return env_pb2.HandshakeResponse(
-            protocol_version=PROTOCOL_VERSION,
-            capabilities=caps,
-            spec=self.source.handshake_spec,
-            num_envs=self.options.num_envs,
-            max_num_envs=self.options.max_num_envs,
-            action_bounds=(env_pb2.ACTION_BOUNDS_CLIP if self.options.action_bounds == "clip"
-                           else env_pb2.ACTION_BOUNDS_REJECT),
-            env_ids=[self.source.id],
-            server=f"gymwire-python/{gymwire.__version__}",
-            max_message_bytes=self.options.max_message_bytes,
-        )
-
-    def _admit(self) -> None:
-        with self._lock:
-            if self._open >= self.options.max_sessions:
-                raise ResourceExhausted(
-                    f"this server already holds {self._open} sessions, its limit; close one or retry later"
-                )
-            self._open += 1
-
-    def _release(self) -> None:
-        with self._lock:
-            self._open -= 1
-
-    def _open_session(self, r: env_pb2.OpenRequest) -> tuple[Session, env_pb2.OpenResponse]:
-        hs = self.handshake_pb(r.env_id)
-        n = r.num_envs or self.options.num_envs
-        if n > self.options.max_num_envs:
-            raise ResourceExhausted(
-                f"asked for {n} env instances; this server allows at most {self.options.max_num_envs} per session"
-            )
-        session = Session(self.source.make, n, r.autoreset_mode, r.render_mode or None, self.options.action_bounds)
-        hs.num_envs = n
-        return session, env_pb2.OpenResponse(session_id=f"p{next(self._ids)}", handshake=hs)
-
-    # -- rpcs -------------------------------------------------------------------------------
+        self.closing = self.handler.closing
 
     def Handshake(self, request: env_pb2.HandshakeRequest, context: grpc.ServicerContext) -> env_pb2.HandshakeResponse:
         try:
-            return self.handshake_pb(request.env_id, request.protocol_version)
+            return self.handler.handshake(request)
         except GymwireError as e:
             context.abort(e.code, str(e))
 
@@ -213,89 +59,27 @@ class EnvServicer(service_pb2_grpc.EnvServiceServicer):
         self, request_iterator: Iterator[service_pb2.SessionRequest], context: grpc.ServicerContext
     ) -> Iterator[service_pb2.SessionResponse]:
         try:
-            self._admit()
+            yield from self.handler.session(request_iterator)
         except GymwireError as e:
             context.abort(e.code, str(e))
-        session: Session | None = None
-        try:
-            for req in request_iterator:
-                if self.closing.is_set():
-                    context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
-                kind = req.WhichOneof("kind")
-                try:
-                    if kind == "open" and session is None:
-                        session, resp = self._open_session(req.open)
-                        yield service_pb2.SessionResponse(id=req.id, open=resp)
-                        continue
-                    if session is None:
-                        raise FailedPrecondition("the session is not open; send open first")
-                    yield session.handle(req)
-                    if kind == "close":
-                        return
-                except GymwireError as e:
-                    yield service_pb2.SessionResponse(id=req.id, error=service_pb2.Status(code=e.code.value[0], message=str(e)))
-        finally:
-            if session is not None:
-                session.close()
-            self._release()
 
     def OpenSession(self, request: env_pb2.OpenRequest, context: grpc.ServicerContext) -> env_pb2.OpenResponse:
-        self._expire_idle()
         try:
-            self._admit()
-            try:
-                session, resp = self._open_session(request)
-            except BaseException:
-                self._release()
-                raise
+            return self.handler.open_session(request)
         except GymwireError as e:
             context.abort(e.code, str(e))
-        with self._lock:
-            self._unary[resp.session_id] = (session, threading.Lock(), [time.monotonic()])
-        return resp
 
     def Call(self, request: service_pb2.CallRequest, context: grpc.ServicerContext) -> service_pb2.SessionResponse:
-        with self._lock:
-            entry = self._unary.get(request.session_id)
-        if entry is None:
-            context.abort(
-                grpc.StatusCode.NOT_FOUND,
-                f"session {request.session_id!r} is not open (closed, expired after idling, or never opened)",
-            )
-        session, lock, last_used = entry
-        kind = request.request.WhichOneof("kind")
-        if kind == "open":
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "open is not allowed in Call; use OpenSession")
         try:
-            with lock:
-                last_used[0] = time.monotonic()
-                resp = session.handle(request.request)
+            return self.handler.call(request)
         except GymwireError as e:
             context.abort(e.code, str(e))
-        if kind == "close":
-            self._remove(request.session_id)
-        return resp
 
     def CloseSession(self, request: service_pb2.CloseSessionRequest, context: grpc.ServicerContext) -> service_pb2.CloseSessionResponse:
-        if not self._remove(request.session_id):
-            context.abort(grpc.StatusCode.NOT_FOUND, f"session {request.session_id!r} is not open")
-        return service_pb2.CloseSessionResponse()
-
-    def _remove(self, sid: str) -> bool:
-        with self._lock:
-            entry = self._unary.pop(sid, None)
-            if entry is not None:
-                self._open -= 1
-        if entry is not None:
-            entry[0].close()
-        return entry is not None
-
-    def _expire_idle(self) -> None:
-        now = time.monotonic()
-        with self._lock:
-            stale = [sid for sid, (_, _, t) in self._unary.items() if now - t[0] > self.options.session_idle_timeout]
-        for sid in stale:
-            self._remove(sid)
+        try:
+            return self.handler.close_session(request)
+        except GymwireError as e:
+            context.abort(e.code, str(e))
 
 
 def serve(
@@ -368,10 +152,14 @@ def serve(
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="gymwire-serve", description=__doc__.split("\n\n")[0])
     p.add_argument("env", help="a Gymnasium id, module:EnvId or module:Class")
+    p.add_argument("--transport", choices=("grpc", "zenoh"), default="grpc",
+                   help="serve gRPC (default), or be a zenoh worker (needs the 'zenoh' extra)")
     p.add_argument("--kwargs", default="{}", help="JSON object of keyword arguments for gymnasium.make")
     p.add_argument("--num-envs", type=int, default=1, help="env instances per session by default")
     p.add_argument("--max-num-envs", type=int, default=256, help="most instances one session may ask for")
-    p.add_argument("--listen", default="127.0.0.1:50051", help="HOST:PORT; port 0 picks a free one")
+    p.add_argument("--listen", action="append", metavar="ADDRESS",
+                   help="gRPC: HOST:PORT (default 127.0.0.1:50051; port 0 picks a free one); zenoh: an endpoint to "
+                        "listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--action-bounds", choices=("reject", "clip"), default="reject",
                    help="what per-step calls do with out-of-bounds actions")
     p.add_argument("--max-message-bytes", type=int, default=64 << 20, help="largest message accepted")
@@ -379,7 +167,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--stop-on-stdin-eof", action="store_true",
                    help="stop when standard input closes: a parent that starts the server for itself (gcl's "
                         "spawn: addresses) keeps the pipe open, so the server ends with it, even after a SIGKILL")
-    sec = p.add_argument_group("authentication and TLS")
+    sec = p.add_argument_group("authentication and TLS (gRPC only)")
     sec.add_argument("--tls-cert", metavar="FILE", help="PEM certificate chain; with --tls-key, serve TLS (grpcs://)")
     sec.add_argument("--tls-key", metavar="FILE", help="PEM private key of --tls-cert")
     sec.add_argument("--tls-client-ca", metavar="FILE",
@@ -390,7 +178,38 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     sec.add_argument("--insecure", action="store_true",
                      help="allow plaintext on a non-loopback address (refused by default: anyone on the network "
                           "could drive the env)")
+    zen = p.add_argument_group("zenoh (with --transport zenoh; flags as `gymwire serve --zenoh` takes them)")
+    zen.add_argument("--namespace", help="the key space's namespace: gymwire/<namespace>/<env>/<worker> "
+                                         "(default: default)")
+    zen.add_argument("--worker-id", help="this worker's id (default: host name and process id)")
+    zen.add_argument("--connect", action="append", metavar="ENDPOINT",
+                     help="a zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; default "
+                          "GYMWIRE_ZENOH_CONNECT). With endpoints and no config file, multicast scouting is off")
+    zen.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", help="the same as --listen (repeatable)")
+    zen.add_argument("--zenoh-config", metavar="FILE",
+                     help="a zenoh config file (JSON5; default GYMWIRE_ZENOH_CONFIG); the flags apply on top of it")
+    zen.add_argument("--zenoh-mode", choices=("peer", "client", "router"),
+                     help="the zenoh session's mode (default GYMWIRE_ZENOH_MODE, else peer)")
     args = p.parse_args(argv)
+    if args.transport == "zenoh":
+        # As `gymwire serve --zenoh`: these secure or open a gRPC port, which a worker does not have.
+        grpc_only = [f for f, v in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key),
+                                    ("--tls-client-ca", args.tls_client_ca), ("--token-file", args.token_file),
+                                    ("--insecure", args.insecure or None)) if v is not None]
+        if grpc_only:
+            p.error(f"{', '.join(grpc_only)} with --transport zenoh: {ZENOH_REFUSES_GRPC_SECURITY}")
+        args.listen = [*(args.listen or []), *(args.zenoh_listen or [])]
+        args.namespace = "default" if args.namespace is None else args.namespace
+        return args
+    zenoh_only = [f for f, v in (("--namespace", args.namespace), ("--worker-id", args.worker_id),
+                                 ("--connect", args.connect), ("--zenoh-listen", args.zenoh_listen),
+                                 ("--zenoh-config", args.zenoh_config), ("--zenoh-mode", args.zenoh_mode))
+                  if v is not None]
+    if zenoh_only:
+        p.error(f"{', '.join(zenoh_only)} only apply with --transport zenoh")
+    if args.listen is not None and len(args.listen) > 1:
+        p.error("--listen takes one HOST:PORT with the gRPC transport")
+    args.listen = "127.0.0.1:50051" if args.listen is None else args.listen[0]
     # Incomplete TLS settings are usage errors (exit 2, with the usage line), not silent plaintext.
     if args.tls_cert is not None and args.tls_key is None:
         p.error("--tls-cert needs --tls-key (the private key of the certificate)")
@@ -400,6 +219,45 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--tls-client-ca needs --tls-cert and --tls-key: mutual TLS is TLS with the server's own "
                 "certificate, plus client certificates")
     return args
+
+
+def _wait_for_stop(stop_on_stdin_eof: bool) -> None:
+    """Blocks until SIGINT or SIGTERM (or, with ``stop_on_stdin_eof``, the end of stdin)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if stop_on_stdin_eof:
+        def watch_stdin() -> None:
+            # read() returns at EOF: the parent closed the pipe or died.
+            while sys.stdin.buffer.read(4096):
+                pass
+            stop.set()
+        threading.Thread(target=watch_stdin, name="gymwire-stdin-watch", daemon=True).start()
+    stop.wait()
+
+
+def _main_zenoh(args: argparse.Namespace, opts: ServerOptions) -> int:
+    """``gymwire-serve ENV --transport zenoh``: a worker until SIGINT/SIGTERM."""
+    # Where a flag is not given, GYMWIRE_ZENOH_* as the Rust tools read them.
+    env = zenoh_worker.ZenohOptions.from_env()
+    zopts = zenoh_worker.ZenohOptions(config_file=args.zenoh_config or env.config_file,
+                                      connect=args.connect or env.connect, listen=args.listen,
+                                      mode=args.zenoh_mode or env.mode)
+    try:
+        worker = zenoh_worker.serve_zenoh(args.env, args.namespace, args.worker_id, zopts, opts)
+    except InvalidArgument as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except (GymwireError, OSError, RuntimeError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    # Scripts and tests read these lines to learn the keys; the form is `gymwire serve --zenoh`'s.
+    for k in worker.keys:
+        print(f"gymwire: serving on zenoh:{k}", flush=True)
+    _wait_for_stop(args.stop_on_stdin_eof)
+    worker.stop(grace=5)
+    print("gymwire-serve: stopped", file=sys.stderr)
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -412,6 +270,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: --kwargs must be a JSON object, e.g. '{{\"frame_skip\": 5}}': {e}", file=sys.stderr)
         return 2
+    if args.transport == "zenoh":
+        return _main_zenoh(args, ServerOptions(
+            num_envs=max(1, args.num_envs), max_num_envs=max(args.max_num_envs, args.num_envs),
+            action_bounds=args.action_bounds, max_message_bytes=args.max_message_bytes,
+            max_sessions=args.max_sessions, env_kwargs=kwargs))
     # Files, token and the listen rule are checked here, by file name, with the usage-error code;
     # serve() checks the same again for in-process callers.
     try:
@@ -438,17 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     # Scripts and tests read this line to learn the port (and, from the scheme, whether to use TLS).
     scheme = "grpc" if tls is None else "grpcs"
     print(f"gymwire-serve: serving {servicer.source.id} on {scheme}://{host}:{port}", flush=True)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    if args.stop_on_stdin_eof:
-        def watch_stdin() -> None:
-            # read() returns at EOF: the parent closed the pipe or died.
-            while sys.stdin.buffer.read(4096):
-                pass
-            stop.set()
-        threading.Thread(target=watch_stdin, name="gymwire-stdin-watch", daemon=True).start()
-    stop.wait()
+    _wait_for_stop(args.stop_on_stdin_eof)
     servicer.closing.set()
     server.stop(grace=5).wait()
     print("gymwire-serve: stopped", file=sys.stderr)
