@@ -2,6 +2,7 @@
 # The transport benchmark behind docs/bench.md: an in-process server (local:) and a server in a
 # separate process, each beside in-process stepping and a raw TCP ping-pong, in one run.
 # Usage: scripts/bench.sh [ENV_ID] [STEPS]
+#        scripts/bench.sh pool             the worker pool: 1 vs 2 worker processes, 64 simulated workers
 #        scripts/bench.sh gcl [REPEATS]   the policy step (gcl) side by side with NumPy, one thread each
 #        scripts/bench.sh gcl-ioc          one IOC step (burn) beside NumPy, and GCL's time per iteration
 set -euo pipefail
@@ -28,6 +29,11 @@ if [ "${1:-}" = gcl-ioc ]; then
     "$py" scripts/bench_ioc_numpy.py "$dir/$size"
   done
   exit
+fi
+if [ "${1:-}" = pool ]; then
+  [ -x .venv/bin/gymwire-serve ] || { echo "run ./scripts/test.sh once first: it creates .venv" >&2; exit 1; }
+  cargo build --release --locked --bin gymwire >&2
+  exec target/release/gymwire bench-pool --rollouts 150
 fi
 if [ "${1:-}" = gcl ]; then
   repeats=${2:-20}

@@ -259,18 +259,22 @@ impl Drop for Sampler {
     }
 }
 
+/// The runtime that drives a sampler's calls to `address`: `threads` workers keep its
+/// connections serviced between batches.
+fn client_runtime(
+    threads: usize,
+    name: &str,
+    address: &str,
+) -> std::result::Result<tokio::runtime::Runtime, BridgeError> {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(threads).thread_name(name).enable_all().build().map_err(
+        |e| BridgeError::Connect { addr: address.to_string(), reason: format!("cannot start the client runtime: {e}") },
+    )
+}
+
 /// A worker pool over `address` (a `zenoh:` key expression and/or comma-separated addresses).
 fn connect_pool(address: &str, opts: &SamplerOptions) -> std::result::Result<(EnvSpec, Backend), BridgeError> {
     let sources = sources_from_addresses(address, &ZenohOptions::from_env())?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .thread_name("gcl-pool")
-        .enable_all()
-        .build()
-        .map_err(|e| BridgeError::Connect {
-            addr: address.to_string(),
-            reason: format!("cannot start the pool runtime: {e}"),
-        })?;
+    let runtime = client_runtime(2, "gcl-pool", address)?;
     let mut config = opts.pool.clone();
     config.client = opts.client.clone().with_env_auth()?;
     if opts.parallel > 0 {
@@ -287,15 +291,7 @@ fn connect_grpc(
     opts: &SamplerOptions,
     server: Option<SpawnedServer>,
 ) -> std::result::Result<(EnvSpec, Backend), BridgeError> {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .thread_name("gcl-sampler")
-        .enable_all()
-        .build()
-        .map_err(|e| BridgeError::Connect {
-            addr: authority.to_string(),
-            reason: format!("cannot start the client runtime: {e}"),
-        })?;
+    let runtime = client_runtime(1, "gcl-sampler", authority)?;
     let mut options = OpenOptions::env(opts.env_id.clone().unwrap_or_default());
     options.num_envs = u32::try_from(opts.parallel).unwrap_or(u32::MAX);
     let session = runtime.block_on(async {

@@ -43,7 +43,7 @@ use crate::grpc_client::{Client, Handshake, OpenOptions, rollout_request};
 use crate::zenoh_transport::{Backend, KEY_ROOT, ZenohClient, ZenohOptions, env_from_chunk};
 
 /// Where workers come from.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub enum WorkerSource {
     /// Every zenoh worker whose liveliness token matches `keyexpr`, as tokens come and go.
     Zenoh {
@@ -57,6 +57,25 @@ pub enum WorkerSource {
         /// The address.
         address: String,
     },
+    /// Any [`Backend`] in this process (an [`crate::EnvServer`], a test double), under `name`.
+    Backend {
+        /// How events and stats name it.
+        name: String,
+        /// What answers its calls.
+        backend: Arc<dyn Backend>,
+    },
+}
+
+impl std::fmt::Debug for WorkerSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WorkerSource::Zenoh { keyexpr, options } => {
+                f.debug_struct("Zenoh").field("keyexpr", keyexpr).field("options", options).finish()
+            }
+            WorkerSource::Grpc { address } => f.debug_struct("Grpc").field("address", address).finish(),
+            WorkerSource::Backend { name, .. } => f.debug_struct("Backend").field("name", name).finish(),
+        }
+    }
 }
 
 /// How the pool dispatches.
@@ -447,6 +466,7 @@ impl WorkerPool {
             .map(|s| match s {
                 WorkerSource::Zenoh { keyexpr, .. } => format!("zenoh:{keyexpr}"),
                 WorkerSource::Grpc { address } => address.clone(),
+                WorkerSource::Backend { name, .. } => name.clone(),
             })
             .collect::<Vec<_>>()
             .join(",");
@@ -477,6 +497,14 @@ impl WorkerPool {
                     tokio::spawn(discover_zenoh(shared.clone(), session, sub))
                 }
                 WorkerSource::Grpc { address } => tokio::spawn(keep_grpc(shared.clone(), address.clone())),
+                WorkerSource::Backend { name, backend } => {
+                    let (shared, name, backend) = (shared.clone(), name.clone(), backend.clone());
+                    tokio::spawn(async move {
+                        let env_id =
+                            shared.env_id.lock().unwrap_or_else(|e| e.into_inner()).clone().unwrap_or_default();
+                        shared.admit(name, backend, env_id).await;
+                    })
+                }
             });
         }
         let pool = WorkerPool { shared, next_job: AtomicU64::new(1), tasks, sources: described };

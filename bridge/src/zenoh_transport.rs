@@ -344,13 +344,21 @@ impl ZenohClient {
             .session
             .get(key.as_str())
             .payload(req.encode_to_vec())
+            // One worker answers once: deliver its reply as it arrives rather than hold it for
+            // consolidation until the query's final message.
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .target(zenoh::query::QueryTarget::BestMatching)
             .timeout(self.timeout)
             .await
             .map_err(|e| Status::unavailable(format!("zenoh query {key}: {e}")))?;
+        let sent = std::time::Instant::now();
         let reply = replies.recv_async().await.map_err(|_| {
+            // The query ended without a reply: at its timeout (the worker is gone or its link
+            // cut), or at once (nothing routed it: no such worker, or access control denied it).
             Status::unavailable(format!(
-                "no reply from worker {} within {:?} (gone, or its link is cut)",
-                self.prefix, self.timeout
+                "no reply from worker {} after {:.1?} (gone, its link cut, or the query not routed to it)",
+                self.prefix,
+                sent.elapsed()
             ))
         })?;
         match reply.into_result() {

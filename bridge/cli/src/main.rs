@@ -1,6 +1,7 @@
 //! `gymwire`: serve envs over gRPC, check servers against the protocol, benchmark transports.
 
 mod bench;
+mod bench_pool;
 mod robot;
 mod zenoh_cmd;
 
@@ -105,6 +106,9 @@ enum Command {
     /// Benchmark per-step round trips, batched steps and rollouts against in-process stepping
     /// and a raw TCP ping-pong of the same payload sizes.
     Bench(bench::BenchArgs),
+    /// Time the worker pool: rollout throughput with 1 and 2 worker processes, and the dispatch
+    /// overhead with many simulated (sleeping) workers, side by side.
+    BenchPool(bench_pool::BenchPoolArgs),
     /// List the native env ids.
     Envs,
 }
@@ -127,7 +131,7 @@ fn main() -> ExitCode {
             tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
         }
         // zenoh's session blocks in place while it opens, which needs a multi-threaded runtime.
-        Command::Bridge(_) | Command::Router(_) => {
+        Command::Bridge(_) | Command::Router(_) | Command::BenchPool(_) => {
             tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
         }
         Command::Bench(a) if a.wants_zenoh() => {
@@ -219,6 +223,10 @@ async fn run(cmd: Command) -> Result<ExitCode> {
         }
         Command::Bench(args) => {
             bench::run(args).await?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::BenchPool(args) => {
+            bench_pool::run(args).await?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Bridge(args) => {

@@ -169,8 +169,9 @@ pub(crate) async fn with_zenoh<T>(
 /// `gymwire router`.
 #[derive(Args)]
 pub(crate) struct RouterArgs {
-    /// An endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
-    #[arg(long = "listen", default_value = "tcp/127.0.0.1:7447")]
+    /// An endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447 or tls/0.0.0.0:7447;
+    /// replaces the config file's. Default: the config file's, else tcp/127.0.0.1:7447.
+    #[arg(long = "listen")]
     listen: Vec<String>,
     /// Other routers to connect to (repeatable).
     #[arg(long)]
@@ -184,7 +185,10 @@ pub(crate) struct RouterArgs {
 /// Runs a zenoh router until Ctrl-C or SIGTERM. Workers (`gymwire serve --zenoh --connect`)
 /// and agents (`GYMWIRE_ZENOH_CONNECT`) on any host reach each other through it; peers then
 /// also link directly where they can.
-pub(crate) async fn router(args: RouterArgs) -> Result<()> {
+pub(crate) async fn router(mut args: RouterArgs) -> Result<()> {
+    if args.listen.is_empty() && args.zenoh_config.is_none() {
+        args.listen.push("tcp/127.0.0.1:7447".into());
+    }
     let opts = ZenohOptions {
         config_file: args.zenoh_config.clone(),
         connect: args.connect.clone(),
@@ -200,7 +204,9 @@ pub(crate) async fn router(args: RouterArgs) -> Result<()> {
         );
     }
     // Tests and scripts read this line to know the router is up.
-    println!("gymwire: zenoh router on {}", args.listen.join(", "));
+    let on =
+        if args.listen.is_empty() { "the endpoints of its config file".to_string() } else { args.listen.join(", ") };
+    println!("gymwire: zenoh router on {on}");
     crate::shutdown_signal().await;
     session.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
     eprintln!("gymwire: stopped");
