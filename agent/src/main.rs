@@ -36,6 +36,17 @@ use gcl::sampler::{Sampler, SamplerOptions};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// For zenoh: addresses: a zenoh endpoint to connect to, e.g. tcp/10.0.0.1:7447
+    /// (repeatable; default GYMWIRE_ZENOH_CONNECT).
+    #[arg(long, global = true)]
+    connect: Vec<String>,
+    /// For zenoh: addresses: a zenoh config file (JSON5: TLS links, ...; default
+    /// GYMWIRE_ZENOH_CONFIG).
+    #[arg(long, global = true)]
+    zenoh_config: Option<PathBuf>,
+    /// For zenoh: addresses: peer, client or router (default GYMWIRE_ZENOH_MODE, else peer).
+    #[arg(long, global = true)]
+    zenoh_mode: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -324,6 +335,13 @@ impl RunArgs {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // One zenoh network per process: every sampler of this run joins it.
+    gcl::sampler::set_zenoh_options(gymwire_bridge::zenoh_transport::ZenohOptions {
+        config_file: cli.zenoh_config.clone(),
+        connect: cli.connect.clone(),
+        listen: Vec::new(),
+        mode: cli.zenoh_mode.clone(),
+    });
     let r = match cli.command {
         Command::Optimize { run, json } => run_optimize(&run, json).map(|_| ()),
         Command::Demos { run, out, demos_per_condition } => run_demos(&run, &out, demos_per_condition),

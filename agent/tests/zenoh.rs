@@ -33,11 +33,11 @@ fn gcl_optimize_spreads_its_rollouts_over_the_zenoh_workers() {
         assert_eq!(keys, [format!("gymwire/agent/PointMass-v0/w{}", i + 1)]);
         stops.push(stop_tx);
     }
-    let endpoint = endpoints.join(",");
+    let endpoint = endpoints.join(","); // GYMWIRE_ZENOH_CONNECT's form, for the second run
 
     let out = Command::new(env!("CARGO_BIN_EXE_gcl"))
         .args(["optimize", "--env", "zenoh:gymwire/agent/**", "--iterations", "2", "--samples", "3", "--json"])
-        .env("GYMWIRE_ZENOH_CONNECT", &endpoint)
+        .args(endpoints.iter().flat_map(|e| ["--connect", e.as_str()]))
         .output()
         .unwrap();
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
