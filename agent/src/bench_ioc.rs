@@ -61,6 +61,7 @@ pub fn run(repeats: usize, write_inputs: Option<&Path>) -> Result<Vec<IocStepTim
                 states: (0..t * dx).map(|_| 0.5 * normal()).collect(),
                 action_cost: 1.0 + normal().abs(),
                 log_q: -50.0 + 5.0 * normal(),
+                condition: Some(0),
             })
             .collect();
         let (demos, samples): (Vec<&IocTrajectory>, Vec<&IocTrajectory>) =

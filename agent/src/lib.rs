@@ -21,6 +21,7 @@
 //! - [`train`]: the GCL loop (Algorithm 1), its TOML config and checkpoint.
 //! - [`consistency`]: the paper's Appendix B evaluation.
 //! - [`experiment`]: the `gcl experiment` file (the paper's simulated experiments).
+//! - [`stats`]: mean, sd and 95% intervals over seeds, paired comparisons (the experiments' claims).
 //!
 //! Around them:
 //! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`), the only networking.
@@ -54,6 +55,7 @@ pub mod plot_png;
 pub mod policy;
 pub mod sample;
 pub mod sampler;
+pub mod stats;
 pub mod tensor_file;
 pub mod train;
 pub mod traj_opt;

@@ -57,7 +57,7 @@ fn check_outputs(name: &str, dir: &Path, markdown: &Path, summary: &serde_json::
     let md = std::fs::read_to_string(markdown).unwrap();
     let (begin, end) = (format!("<!-- experiment:{name}:begin -->"), format!("<!-- experiment:{name}:end -->"));
     assert!(md.contains(&begin) && md.contains(&end), "{md}");
-    for part in ["Main comparison", "RelEnt IRL", "demos (reference)", "Generalization"] {
+    for part in ["Main comparison", "RelEnt IRL", "demos (reference)", "Generalization", "Claims at 95% confidence"] {
         assert!(md.contains(part), "{part} missing from\n{md}");
     }
     assert_eq!(md.contains("Regularization ablation"), ablation);

@@ -85,6 +85,12 @@ fn gcl_demo_runs_the_main_job_and_writes_its_plots() {
         assert!(line["seconds"][k].as_f64().is_some(), "seconds.{k}: {line}");
     }
     assert!(line["ioc"]["last"]["total"].as_f64().is_some() && line["true_cost"].as_f64().is_some());
+    // The partition estimate's effective sample size: between 1 and the background set's size.
+    let p = &line["partition"];
+    let (ess, m) = (p["ess"].as_f64().unwrap(), p["trajectories"].as_f64().unwrap());
+    assert!((1.0 - 1e-9..=m + 1e-9).contains(&ess), "ess {ess} of {m}: {line}");
+    assert_eq!(p["ess_per_condition"].as_array().map(Vec::len), Some(4), "{line}");
+    assert!(stdout.contains("demo density") || String::from_utf8_lossy(&out.stderr).contains("demo density"));
 }
 
 #[test]

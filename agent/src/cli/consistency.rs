@@ -5,9 +5,12 @@
 //!
 //! Variants, as in the paper's Figure 4:
 //! - `true`: importance weights with the true demo density (the controllers that made them);
-//! - `estimated`: importance weights with a demo density fitted to the demos, each demo's own
-//!   density fitted without it (leave one out);
-//! - `estimated_in_sample`: the same with every demo under the density fitted to it too;
+//! - `estimated`: importance weights with one demo density fitted to all demos
+//!   (`demo_density = "pooled"`), each demo's own density fitted without it (leave one out);
+//! - `estimated_in_sample`: the same with every demo under the density fitted to it too (GPS's
+//!   choice and `gcl train`'s default);
+//! - `estimated_per_condition`: one fitted density per corner, leave one out (the first
+//!   round's default);
 //! - `no_iw`: every importance weight 1;
 //! - `no_maxent`: estimated weights, and the policy step without its entropy term (ν = 0).
 
@@ -26,10 +29,11 @@ use gcl::sampler::{Sampler, SamplerOptions};
 use gcl::train::{DemoData, DemoDensity, Gcl, GclConfig, PolicyInit, default_algorithm};
 
 /// The variants, their names and the paper's numbers (KL summed over 100 steps).
-pub(crate) const VARIANTS: [(&str, &str); 5] = [
+pub(crate) const VARIANTS: [(&str, &str); 6] = [
     ("true", "230.66"),
     ("estimated", "272.71"),
     ("estimated_in_sample", "—"),
+    ("estimated_per_condition", "—"),
     ("no_iw", "variance overestimated"),
     ("no_maxent", "variance → 0"),
 ];
@@ -83,8 +87,9 @@ pub(crate) fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &Consi
         ioc: IocConfig { steps: a.ioc_steps, importance_weights: variant != "no_iw", ..IocConfig::default() },
         demo_density: match variant {
             "true" => DemoDensity::True,
-            "estimated_in_sample" => DemoDensity::FittedInSample,
-            _ => DemoDensity::Fitted,
+            "estimated_in_sample" => DemoDensity::PooledInSample,
+            "estimated_per_condition" => DemoDensity::PerCondition,
+            _ => DemoDensity::Pooled,
         },
         ..GclConfig::default()
     };

@@ -32,6 +32,7 @@ use gcl::optimize::{self, Init, OptimizeConfig, TaskInfo};
 use gcl::plot_png::{self, PALETTE, Series};
 use gcl::sample::SampleSet;
 use gcl::sampler::{Sampler, SamplerOptions};
+use gcl::stats::{Summary, paired_difference, paired_ratio};
 use gcl::train::config::TrainConfig;
 use gcl::train::{Gcl, PolicyInit};
 use gymwire_bridge::{Address, SpawnOptions, SpawnedServer};
@@ -680,14 +681,12 @@ fn method_name(i: PolicyInit) -> &'static str {
 }
 
 fn mean(v: &[f64]) -> f64 {
-    let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if f.is_empty() { f64::NAN } else { f.iter().sum::<f64>() / f.len() as f64 }
+    Summary::of(v).mean
 }
 
 fn sd(v: &[f64]) -> f64 {
-    let m = mean(v);
-    let f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if f.len() < 2 { 0.0 } else { (f.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (f.len() - 1) as f64).sqrt() }
+    let s = Summary::of(v);
+    if s.n < 2 { 0.0 } else { s.sd }
 }
 
 fn pm(v: &[f64]) -> String {
@@ -837,6 +836,7 @@ impl Experiment {
             }
             s += "\n";
         }
+        s += &self.claims(t);
         let plots = ["distance_vs_samples.png", "cost_along_trajectories.png", "trajectories.png", "frames.png"];
         s += &format!(
             "Plots in the run folder ({}): {}.\n",
@@ -844,6 +844,115 @@ impl Experiment {
             plots.iter().map(|p| format!("`{p}`")).collect::<Vec<_>>().join(", ")
         );
         s
+    }
+
+    /// The paper's claims as paired comparisons over seeds, each with its 95% interval: a claim
+    /// holds only where the interval lies on its side.
+    fn claims(&self, t: &Tables) -> String {
+        let c = &self.cfg;
+        let m = &c.metric;
+        let seeds = |runs: &[UnitResult]| -> String {
+            let s: Vec<String> = runs.iter().filter_map(|u| u.label.rsplit("-s").next().map(str::to_string)).collect();
+            s.join(", ")
+        };
+        let samples = |runs: &[UnitResult]| -> Vec<f64> { runs.iter().map(|u| u.score.samples).collect() };
+        let held = |runs: &[UnitResult]| -> Vec<f64> {
+            runs.iter().map(|u| u.held_out.as_ref().map_or(f64::NAN, |h| h.samples)).collect()
+        };
+        let success = |runs: &[UnitResult]| -> Vec<f64> {
+            runs.iter().map(|u| u.score.success_samples.unwrap_or(f64::NAN)).collect()
+        };
+        let ci = |x: &Summary| format!("{:.4} [{:.4}, {:.4}]", x.mean, x.ci95[0], x.ci95[1]);
+        let verdict = |holds: bool, x: &Summary| {
+            if x.n < 2 {
+                "— (one seed)"
+            } else if holds {
+                "**holds**"
+            } else {
+                "not at 95%"
+            }
+        };
+        let mut rows = Vec::new();
+        // (claim, seeds, statistic, verdict)
+        let diff = |claim: String, a: &[UnitResult], av: Vec<f64>, bv: Vec<f64>| {
+            let d = paired_difference(&av, &bv);
+            (claim, seeds(a), format!("A − B = {}", ci(&d)), verdict(d.below(0.0), &d))
+        };
+        let relent = &t.main.relent;
+        for (init, runs) in &t.main.gcl {
+            if !relent.is_empty() {
+                rows.push(diff(
+                    format!("{} ends nearer than RelEnt IRL (A: GCL, B: RelEnt, final `{m}`)", method_name(*init)),
+                    runs,
+                    samples(runs),
+                    samples(relent),
+                ));
+            }
+        }
+        let find = |v: Variant, i: PolicyInit| t.ablation.iter().find(|(vv, ii, _)| *vv == v && *ii == i).map(|x| &x.2);
+        for init in &c.ablation.inits {
+            let Some(full) = find(Variant::Full, *init) else { continue };
+            for v in [Variant::NoLcr, Variant::NoMono] {
+                let Some(other) = find(v, *init) else { continue };
+                let n = full.len().min(other.len());
+                rows.push(diff(
+                    format!("{} init: full ends nearer than {} (final `{m}`)", init_name(*init), v.name()),
+                    &full[..n],
+                    samples(&full[..n]),
+                    samples(&other[..n]),
+                ));
+                if !c.success.is_empty() {
+                    let d = paired_difference(&success(&other[..n]), &success(&full[..n]));
+                    rows.push((
+                        format!("{} init: full inserts more often than {} (A: {}, B: full)", init_name(*init), v.name(), v.name()),
+                        seeds(&full[..n]),
+                        format!("A − B = {}", ci(&d)),
+                        verdict(d.below(0.0), &d),
+                    ));
+                }
+            }
+        }
+        if !c.generalization.held_out.is_empty() {
+            for (init, runs) in &t.main.gcl {
+                let r = paired_ratio(&held(runs), &samples(runs));
+                rows.push((
+                    format!("{}: cost re-optimized from held-out starts within 1.5× of the IOC controllers", method_name(*init)),
+                    seeds(runs),
+                    format!("held-out / training = {}", ci(&r)),
+                    verdict(r.below(1.5), &r),
+                ));
+                if !relent.is_empty() {
+                    let d = paired_difference(&held(runs), &held(relent));
+                    rows.push((
+                        format!("{}: re-optimized cost beats RelEnt IRL's from held-out starts", method_name(*init)),
+                        seeds(runs),
+                        format!("A − B = {}", ci(&d)),
+                        verdict(d.below(0.0), &d),
+                    ));
+                }
+            }
+        }
+        let demo = t.demo.samples;
+        for (init, runs) in &t.main.gcl {
+            let r = Summary::of(&samples(runs).iter().map(|v| v / demo).collect::<Vec<_>>());
+            rows.push((
+                format!("{}: final `{m}` relative to the demos' ({demo:.4})", method_name(*init)),
+                seeds(runs),
+                format!("GCL / demos = {}", ci(&r)),
+                if r.n < 2 { "— (one seed)" } else { "(a ratio, no claim)" },
+            ));
+        }
+        if rows.is_empty() {
+            return String::new();
+        }
+        let mut s = "**Claims at 95% confidence**: each a statistic over seeds, paired by seed, as mean [95% interval] \
+                     (Student's t); a claim holds only where the whole interval is on its side.\n\n\
+                     | claim | seeds | statistic | verdict |\n|---|---|---|---|\n"
+            .to_string();
+        for (claim, seeds, stat, v) in rows {
+            s += &format!("| {claim} | {seeds} | {stat} | {v} |\n");
+        }
+        s + "\n"
     }
 
     fn plots(&self, t: &Tables) -> Result<()> {

@@ -60,6 +60,12 @@ impl Session {
         }
         let task = TaskInfo::new(sampler.spec(), dx, du, &config.run)?;
         let demos = DemoData::new(&raw, &task, &config)?;
+        for n in &demos.notes {
+            eprintln!("gcl: demo density: {n}");
+        }
+        for w in &demos.warnings {
+            eprintln!("gcl: warning: demo density: {w}");
+        }
         let mut resolved = train.clone();
         resolved.demos = std::path::absolute(&train.demos).unwrap_or_else(|_| train.demos.clone());
         resolved.conditions = config.run.conditions.clone();
@@ -141,6 +147,10 @@ impl RunFolder {
         };
         let mut series: Vec<(String, Vec<f64>)> = vec![
             ("IOC loss (last minibatch)".into(), col(&|h| h["ioc"]["last"]["total"].as_f64())),
+            (
+                "effective sample size of the partition estimate (demos + samples)".into(),
+                col(&|h| h["partition"]["ess"].as_f64()),
+            ),
             ("true cost of the samples".into(), col(&|h| h["true_cost"].as_f64())),
             ("learned cost of the samples".into(), col(&|h| h["learned_cost"].as_f64())),
         ];
@@ -195,6 +205,7 @@ fn summary_json(s: &GclSummary) -> Json {
     json!({
         "iteration": s.iteration,
         "ioc": {"first": terms_json(&s.ioc_first), "last": terms_json(&s.ioc_last), "steps_per_second": s.ioc_steps_per_second},
+        "partition": serde_json::to_value(&s.partition).unwrap_or(Json::Null),
         "learned_cost": s.learned_cost, "true_cost": s.true_cost, "kl": s.kl, "kl_target": s.kl_target,
         "step_mult": s.step_mult, "clipped": s.clipped, "metrics": metrics_json(&s.metrics),
         "seconds": s.seconds,
@@ -204,10 +215,12 @@ fn summary_json(s: &GclSummary) -> Json {
 fn format_summary(s: &GclSummary) -> String {
     let metrics: String = s.metrics.iter().map(|(k, v)| format!("  {k} {v:.4}")).collect();
     format!(
-        "itr {:3}  ioc {:9.3} → {:9.3}  learned {:9.3}  true {}  kl {:7.3}/{:7.3}  step {:5.3}{metrics}  [{:.1} s: sample {:.1}, ioc {:.1}, dyn {:.1}, policy {:.1}]",
+        "itr {:3}  ioc {:9.3} → {:9.3}  ess {:6.2}/{}  learned {:9.3}  true {}  kl {:7.3}/{:7.3}  step {:5.3}{metrics}  [{:.1} s: sample {:.1}, ioc {:.1}, dyn {:.1}, policy {:.1}]",
         s.iteration,
         s.ioc_first.total,
         s.ioc_last.total,
+        s.partition.ess,
+        s.partition.trajectories,
         s.learned_cost,
         s.true_cost.map_or("—".into(), |c| format!("{c:9.3}")),
         s.kl,

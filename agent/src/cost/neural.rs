@@ -191,6 +191,31 @@ impl NeuralCostParams {
         Ok(p)
     }
 
+    /// Makes the cost read `(x − shift) ⊙ scale` instead of `x`: `c'(x) = c((x − shift) ⊙ scale)`,
+    /// folded into the first layer (`W₁ ← W₁ diag(scale)`, `b₁ ← b₁ − W₁ diag(scale) shift`), so
+    /// the layout, the Jacobians and the checkpoints stay as they are. Used at initialization,
+    /// to start the identity cost on standardized states (see `gcl::train::CostInput`).
+    pub fn fold_input_affine(&mut self, shift: &[f64], scale: &[f64]) -> Result<()> {
+        let dx = self.dx;
+        if shift.len() != dx || scale.len() != dx {
+            return Err(Error::dim("input shift and scale entries (dX each)", shift.len().min(scale.len()), dx));
+        }
+        crate::error::check_finite("input shift and scale", shift)?;
+        crate::error::check_finite("input shift and scale", scale)?;
+        let (out, inp) = self.layers[0];
+        let (w, b) = self.layer_ranges(0);
+        for r in 0..out {
+            let mut moved = 0.0;
+            for c in 0..inp {
+                let v = &mut self.theta[w.start + r * inp + c];
+                *v *= scale[c];
+                moved += *v * shift[c];
+            }
+            self.theta[b.start + r] -= moved;
+        }
+        Ok(())
+    }
+
     fn zeros(config: &NeuralCostConfig, dx: usize) -> Result<Self> {
         config.validate_sizes(dx)?;
         let layers = config.layer_sizes(dx);
@@ -527,6 +552,24 @@ mod tests {
             *v += 0.3 * z;
         }
         p
+    }
+
+    #[test]
+    fn a_folded_input_affine_is_the_cost_of_the_transformed_state() {
+        let c = NeuralCostConfig { hidden: vec![7, 6], features: 5, action_weight: 0.3, init: CostInit::Identity };
+        let p = NeuralCostParams::init(&c, 3, 2).unwrap();
+        let (shift, scale) = ([0.5, -1.0, 2.0], [10.0, 0.5, 3.0]);
+        let mut q = p.clone();
+        q.fold_input_affine(&shift, &scale).unwrap();
+        for x in [[0.1, 0.2, 0.3], [-1.0, 4.0, 2.5], [0.5, -1.0, 2.0]] {
+            let moved: Vec<f64> = (0..3).map(|i| (x[i] - shift[i]) * scale[i]).collect();
+            let (a, b) = (q.cost().state_cost(&x), p.cost().state_cost(&moved));
+            assert!((a - b).abs() < 1e-10 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+        // The identity cost on standardized states: zero at the shift.
+        assert!(q.cost().state_cost(&shift).abs() < 1e-12);
+        assert!(q.fold_input_affine(&[0.0; 2], &scale).is_err());
+        assert!(q.fold_input_affine(&shift, &[f64::NAN, 1.0, 1.0]).is_err());
     }
 
     #[test]

@@ -18,7 +18,7 @@ pub mod weights;
 use std::time::Instant;
 
 use burn::tensor::{DType, Device};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -46,6 +46,22 @@ pub struct IocConfig {
     /// Float type of the loss and its gradient (θ and Adam stay `f64`); default `f32`, three
     /// times faster here (docs/bench.md).
     pub precision: Precision,
+    /// One partition function for all conditions, or one per condition.
+    pub partition: Partition,
+}
+
+/// Which trajectories share a partition function.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Partition {
+    /// One `Z` over every condition's demos and samples: one MaxEnt model of all demos.
+    Pooled,
+    /// One `Z_m` per run condition, from its own demos and samples, as the paper's "four runs of
+    /// IOC on four different initial conditions" sharing one cost: a level the cost cannot
+    /// reach from one condition to another (the experts' sharpness differs by start) goes into
+    /// `Z_m` instead of into the cost. Each minibatch is one condition's, drawn in proportion to
+    /// its demos; demos of conditions without samples take no part.
+    PerCondition,
 }
 
 /// Float type of the IOC tensors.
@@ -78,6 +94,7 @@ impl Default for IocConfig {
             regularization: Regularization::default(),
             importance_weights: true,
             precision: Precision::F32,
+            partition: Partition::Pooled,
         }
     }
 }
@@ -151,13 +168,26 @@ impl Ioc {
         let device = device();
         let mut next = self.clone();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (nd, ns) = (demos.len().min(config.demo_batch), samples.len().min(config.sample_batch));
+        let groups = minibatch_groups(config.partition, demos, samples)?;
+        let total_demos: usize = groups.iter().map(|g| g.0.len()).sum();
         let (mut first, mut last) = (None, None);
         for step in 0..config.steps {
+            // One group (every trajectory when pooled: no draw, the stream as it always was).
+            let (gd, gs) = if groups.len() == 1 {
+                &groups[0]
+            } else {
+                let (mut r, mut k) = (rng.random_range(0..total_demos), 0);
+                while r >= groups[k].0.len() {
+                    r -= groups[k].0.len();
+                    k += 1;
+                }
+                &groups[k]
+            };
+            let (nd, ns) = (gd.len().min(config.demo_batch), gs.len().min(config.sample_batch));
             let d: Vec<&IocTrajectory> =
-                rand::seq::index::sample(&mut rng, demos.len(), nd).into_iter().map(|i| &demos[i]).collect();
+                rand::seq::index::sample(&mut rng, gd.len(), nd).into_iter().map(|i| &demos[gd[i]]).collect();
             let s: Vec<&IocTrajectory> =
-                rand::seq::index::sample(&mut rng, samples.len(), ns).into_iter().map(|i| &samples[i]).collect();
+                rand::seq::index::sample(&mut rng, gs.len(), ns).into_iter().map(|i| &samples[gs[i]]).collect();
             let tensors = next.params.to_tensors(&device, config.precision.dtype());
             let (loss, terms) = loss_tensor(
                 &tensors,
@@ -196,6 +226,38 @@ impl Ioc {
     }
 }
 
+/// The index sets minibatches are drawn from: `(demos, samples)` per partition function.
+fn minibatch_groups(
+    partition: Partition,
+    demos: &[IocTrajectory],
+    samples: &[IocTrajectory],
+) -> Result<Vec<(Vec<usize>, Vec<usize>)>> {
+    match partition {
+        Partition::Pooled => Ok(vec![((0..demos.len()).collect(), (0..samples.len()).collect())]),
+        Partition::PerCondition => {
+            let mut conditions: Vec<usize> = samples.iter().filter_map(|t| t.condition).collect();
+            conditions.sort_unstable();
+            conditions.dedup();
+            let of = |v: &[IocTrajectory], m: usize| -> Vec<usize> {
+                v.iter().enumerate().filter(|(_, t)| t.condition == Some(m)).map(|(i, _)| i).collect()
+            };
+            let groups: Vec<(Vec<usize>, Vec<usize>)> =
+                conditions.iter().map(|&m| (of(demos, m), of(samples, m))).filter(|g| !g.0.is_empty()).collect();
+            if groups.is_empty() {
+                return Err(Error::TooFewSamples {
+                    what: format!(
+                        "per-condition partition functions: a condition with both demos and samples (samples on \
+                         conditions {conditions:?})"
+                    ),
+                    got: 0,
+                    need: 1,
+                });
+            }
+            Ok(groups)
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -205,6 +267,7 @@ mod tests {
         let c = NeuralCostConfig { hidden: vec![6], features: 3, action_weight: 0.1, init: CostInit::Identity };
         let ioc = Ioc::new(NeuralCostParams::init(&c, 2, 1).unwrap());
         let traj = |k: usize, log_q: f64| IocTrajectory {
+            condition: Some(k % 2),
             states: (0..10).map(|i| ((i + k) % 5) as f64 * 0.2 - 0.4).collect(),
             action_cost: 0.3,
             log_q,
@@ -228,6 +291,31 @@ mod tests {
         // Same seed, same θ: bit for bit.
         again.update(&config, &d, &s, 5, 7, 0).unwrap();
         assert_eq!(again, ioc);
+    }
+
+    #[test]
+    fn per_condition_minibatches_keep_to_one_condition() {
+        let (_, d, s) = setup();
+        let with = |v: &[IocTrajectory], c: &[Option<usize>]| -> Vec<IocTrajectory> {
+            v.iter().zip(c).map(|(t, &c)| IocTrajectory { condition: c, ..t.clone() }).collect()
+        };
+        let demos = with(&[d[0].clone(), d[1].clone(), d[0].clone()], &[Some(0), Some(1), None]);
+        let samples = with(&s, &[Some(1), Some(0), Some(2)]);
+        let g = minibatch_groups(Partition::PerCondition, &demos, &samples).unwrap();
+        // Condition 2 has no demos and the third demo no condition: neither takes part.
+        assert_eq!(g, vec![(vec![0], vec![1]), (vec![1], vec![0])]);
+        assert_eq!(minibatch_groups(Partition::Pooled, &demos, &samples).unwrap(), vec![(vec![0, 1, 2], vec![0, 1, 2])]);
+        let orphans = with(&d, &[None, Some(7)]);
+        let e = minibatch_groups(Partition::PerCondition, &orphans, &samples).unwrap_err().to_string();
+        assert!(e.contains("per-condition partition functions"), "{e}");
+        // An update on per-condition minibatches runs and is reproducible.
+        let config = IocConfig { steps: 20, partition: Partition::PerCondition, ..IocConfig::default() };
+        let (mut a, _, _) = setup();
+        let mut b = a.clone();
+        a.update(&config, &demos, &samples, 5, 3, 0).unwrap();
+        b.update(&config, &demos, &samples, 5, 3, 0).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a.params, setup().0.params);
     }
 
     #[test]

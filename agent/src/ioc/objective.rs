@@ -32,6 +32,9 @@ pub struct IocTrajectory {
     pub action_cost: f64,
     /// `log q(τ)` under the fused density; 0 without importance weights (`z = 1`).
     pub log_q: f64,
+    /// The run condition τ belongs to, which groups it under per-condition partition
+    /// functions; `None` for a demo of a condition that is not trained.
+    pub condition: Option<usize>,
 }
 
 /// The regularizers' weights (paper Sec. 5). `mono_margin` −1 is the paper's formula
@@ -151,6 +154,89 @@ pub fn loss_reference(
     Ok(LossTerms::from_parts(demo_cost / nd, log_sum_exp(&z) - m.ln(), lcr_sum / m, mono_sum / nd, reg))
 }
 
+/// How well the importance-weighted background set estimates the partition function at one θ:
+/// with `w_τ = z_τ exp(−c_θ(τ))` over demos and samples, the effective sample size
+/// `(Σ w)² / Σ w²` is 1 when one trajectory carries the estimate, and the number of
+/// trajectories when all weigh alike. An ESS near 1 means the cost learns from that one
+/// trajectory alone: nothing pushes the samples' cost up or gives it a slope towards the demos.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PartitionStats {
+    /// Trajectories in the background set (demos and samples).
+    pub trajectories: usize,
+    /// Effective sample size over the whole background set.
+    pub ess: f64,
+    /// Effective sample size over the samples alone.
+    pub ess_samples: f64,
+    /// Share of `Σ w` that the demos carry.
+    pub demo_weight: f64,
+    /// Largest single share of `Σ w`.
+    pub max_weight: f64,
+    /// Smallest and largest `log q` of a demo under its fused density.
+    pub demo_log_q: [f64; 2],
+    /// Largest `c_θ(τ)` of a demo and of a sample.
+    pub max_cost: [f64; 2],
+    /// Per run condition with samples (in order), the effective sample size of its own demos
+    /// and samples: what each partition function rests on when there is one per condition.
+    pub ess_per_condition: Vec<f64>,
+}
+
+/// [`PartitionStats`] of `params` on `demos` and `samples` (whole sets, not a minibatch).
+pub fn partition_stats(
+    params: &NeuralCostParams,
+    demos: &[IocTrajectory],
+    samples: &[IocTrajectory],
+    horizon: usize,
+) -> Result<PartitionStats> {
+    let dx = params.dx();
+    let dr: Vec<&IocTrajectory> = demos.iter().collect();
+    let sr: Vec<&IocTrajectory> = samples.iter().collect();
+    check_batch(&dr, &sr, horizon, dx)?;
+    let cost = params.cost();
+    let total = |t: &IocTrajectory| -> f64 {
+        (0..horizon).map(|s| cost.state_cost(&t.states[s * dx..(s + 1) * dx])).sum::<f64>() + t.action_cost
+    };
+    let (cd, cs): (Vec<f64>, Vec<f64>) = (demos.iter().map(total).collect(), samples.iter().map(total).collect());
+    let log_w = |c: &[f64], t: &[IocTrajectory]| -> Vec<f64> { c.iter().zip(t).map(|(c, t)| -c - t.log_q).collect() };
+    let (wd, ws) = (log_w(&cd, demos), log_w(&cs, samples));
+    let all: Vec<f64> = wd.iter().chain(&ws).copied().collect();
+    let ess = |lw: &[f64]| -> f64 {
+        if lw.is_empty() {
+            return 0.0;
+        }
+        let sq: Vec<f64> = lw.iter().map(|v| 2.0 * v).collect();
+        (2.0 * log_sum_exp(lw) - log_sum_exp(&sq)).exp()
+    };
+    let lse = log_sum_exp(&all);
+    let max = |v: &[f64]| v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let log_q: Vec<f64> = demos.iter().map(|t| t.log_q).collect();
+    let mut conditions: Vec<usize> = samples.iter().filter_map(|t| t.condition).collect();
+    conditions.sort_unstable();
+    conditions.dedup();
+    let ess_per_condition = conditions
+        .iter()
+        .map(|&m| {
+            let of = |w: &[f64], t: &[IocTrajectory]| -> Vec<f64> {
+                w.iter().zip(t).filter(|(_, t)| t.condition == Some(m)).map(|(w, _)| *w).collect()
+            };
+            let mut lw = of(&wd, demos);
+            lw.extend(of(&ws, samples));
+            ess(&lw)
+        })
+        .collect();
+    let stats = PartitionStats {
+        trajectories: all.len(),
+        ess: ess(&all),
+        ess_samples: ess(&ws),
+        demo_weight: (log_sum_exp(&wd) - lse).exp(),
+        max_weight: (max(&all) - lse).exp(),
+        demo_log_q: [min(&log_q), max(&log_q)],
+        max_cost: [max(&cd), max(&cs)],
+        ess_per_condition,
+    };
+    Ok(stats)
+}
+
 /// The objective as a burn graph on `device`, differentiable in `tensors` (from
 /// [`NeuralCostParams::to_tensors`] on the same device, of `dtype`). Returns `L(θ)` `[1]` and its
 /// terms.
@@ -242,7 +328,7 @@ mod tests {
 
     fn traj(seed: usize, log_q: f64) -> IocTrajectory {
         let states = (0..T * DX).map(|i| (((i + 3 * seed) * 7919 % 23) as f64 - 11.0) * 0.09).collect();
-        IocTrajectory { states, action_cost: 0.05 * seed as f64, log_q }
+        IocTrajectory { states, action_cost: 0.05 * seed as f64, log_q, condition: Some(seed % 2) }
     }
 
     fn batch() -> (Vec<IocTrajectory>, Vec<IocTrajectory>) {
@@ -346,11 +432,40 @@ mod tests {
     }
 
     #[test]
+    fn effective_sample_size_is_one_for_a_dominant_weight_and_m_for_equal_ones() {
+        let p = params();
+        let (d, s) = batch();
+        let cost = |t: &IocTrajectory| {
+            let c = p.cost();
+            (0..T).map(|k| c.state_cost(&t.states[k * DX..(k + 1) * DX])).sum::<f64>() + t.action_cost
+        };
+        // log q = −c makes every w = 1: ESS = M.
+        let flat = |v: &[IocTrajectory]| -> Vec<IocTrajectory> {
+            v.iter().map(|t| IocTrajectory { log_q: -cost(t), ..t.clone() }).collect()
+        };
+        let st = partition_stats(&p, &flat(&d), &flat(&s), T).unwrap();
+        assert!((st.ess - 5.0).abs() < 1e-9 && (st.ess_samples - 3.0).abs() < 1e-9, "{st:?}");
+        assert!((st.demo_weight - 0.4).abs() < 1e-12 && (st.max_weight - 0.2).abs() < 1e-12);
+        // One demo 1000 nats likelier under z than the rest: it carries the estimate alone.
+        let mut skew = flat(&d);
+        skew[0].log_q -= 1000.0;
+        let st = partition_stats(&p, &skew, &flat(&s), T).unwrap();
+        assert!((st.ess - 1.0).abs() < 1e-9 && (st.demo_weight - 1.0).abs() < 1e-12, "{st:?}");
+        assert_eq!(st.demo_log_q[0], skew[0].log_q);
+        // The formula on hand-picked weights 1, 2, 3 (samples only): 36 / 14.
+        let w = [1.0f64, 2.0, 3.0];
+        let s3: Vec<IocTrajectory> =
+            s.iter().zip(w).map(|(t, w)| IocTrajectory { log_q: -cost(t) - w.ln(), ..t.clone() }).collect();
+        let st = partition_stats(&p, &flat(&d), &s3, T).unwrap();
+        assert!((st.ess_samples - 36.0 / 14.0).abs() < 1e-9, "{st:?}");
+    }
+
+    #[test]
     fn empty_demo_batch_and_wrong_shapes_are_errors() {
         let p = params();
         let (d, s) = batch();
         assert!(loss_reference(&p, &[], &refs(&s), T, &reg()).is_err());
-        let short = IocTrajectory { states: vec![0.0; 3], action_cost: 0.0, log_q: 0.0 };
+        let short = IocTrajectory { states: vec![0.0; 3], action_cost: 0.0, log_q: 0.0, condition: None };
         let e = loss_reference(&p, &refs(&d), &[&short], T, &reg()).unwrap_err().to_string();
         assert!(e.contains("state entries"), "{e}");
     }

@@ -10,7 +10,8 @@
 //! seed = 0
 //! init = "zero"                   # zero | lqr | demos
 //! action_model = "applied"        # applied | commanded
-//! demo_density = "fitted"         # fitted | fitted_in_sample | true
+//! demo_density = "pooled_in_sample" # pooled | pooled_in_sample | per_condition | per_condition_in_sample | true
+//! demo_model = "regression"       # regression | state_independent | auto
 //!
 //! [policy]                        # the KL-constrained MaxEnt policy step
 //! kl_step = 1.0
@@ -44,7 +45,7 @@ use crate::cost::neural::{CostInit, NeuralCostConfig};
 use crate::error::{Error, Result};
 use crate::ioc::IocConfig;
 use crate::optimize::{ActionModel, OptimizeConfig};
-use crate::train::{DemoDensity, GclConfig, PolicyInit, default_algorithm};
+use crate::train::{CostInput, DemoDensity, DensityModel, GclConfig, PolicyInit, default_algorithm};
 
 /// The file's top level.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -74,6 +75,8 @@ pub struct TrainConfig {
     pub action_model: ActionModel,
     /// The demo density of the importance weights.
     pub demo_density: DemoDensity,
+    /// The fitted demo density's model.
+    pub demo_model: DensityModel,
     /// Environments stepped in parallel for `local:` addresses (0: one per core).
     pub parallel: usize,
     /// The policy step.
@@ -98,7 +101,8 @@ impl Default for TrainConfig {
             init: PolicyInit::Zero,
             init_var: None,
             action_model: ActionModel::Applied,
-            demo_density: DemoDensity::Fitted,
+            demo_density: DemoDensity::PooledInSample,
+            demo_model: DensityModel::Regression,
             parallel: 0,
             policy: PolicyToml::default(),
             cost: CostToml::default(),
@@ -154,6 +158,8 @@ pub struct CostToml {
     pub action_weight: Option<f64>,
     /// identity | random.
     pub init: Option<CostInit>,
+    /// raw | scaled | standardized: what the cost reads (unset: raw).
+    pub input: Option<CostInput>,
 }
 
 impl TrainConfig {
@@ -229,6 +235,8 @@ impl TrainConfig {
             cost,
             ioc: self.ioc,
             demo_density: self.demo_density,
+            demo_model: self.demo_model,
+            cost_input: self.cost.input.unwrap_or(CostInput::Raw),
             ..GclConfig::default()
         })
     }

@@ -28,7 +28,7 @@ use crate::cost::neural::{NeuralCostConfig, NeuralCostParams};
 use crate::cost::{BoxedCost, Cost};
 use crate::demos::Demos;
 use crate::error::{Error, Result};
-use crate::ioc::objective::{IocTrajectory, LossTerms};
+use crate::ioc::objective::{IocTrajectory, LossTerms, PartitionStats, partition_stats};
 use crate::ioc::weights::log_fused_density;
 use crate::ioc::{Ioc, IocConfig};
 use crate::optimize::{self, ActionModel, Init, OptimizeConfig, TaskInfo, derive_seed};
@@ -50,19 +50,64 @@ pub enum PolicyInit {
 }
 
 /// The demo density `q_demo` in the importance weights.
+///
+/// A fitted density is a linear-Gaussian controller regressed on the demos step by step where
+/// there are at least dX + 2 of them (the regression's residual covariance then has degrees of
+/// freedom left); with fewer it is refused in favour of a state-independent Gaussian per step
+/// (full covariance from dU + 2 demos, diagonal from 2), and [`DemoData::warnings`] says so. A
+/// regression on one or two demos in 10–26 dimensions is not a density: it puts the demos it saw
+/// at +1,000 nats and the others at −10⁵ to −10⁶, and one demo then owns the partition function.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DemoDensity {
-    /// A linear-Gaussian controller fitted to the demos by per-step regression: per condition
-    /// where it has ≥ 2 demos, else one fitted to all demos; a demo's own density is fitted
-    /// without it (leave one out), where that leaves ≥ 2.
-    Fitted,
-    /// As `Fitted`, but every demo evaluated under the density fitted to it as well (the plain
-    /// estimate; it overstates the demos' likelihood, see `docs/train.md`).
-    FittedInSample,
+    /// One density fitted to every demo of every condition, shared by all demos and samples (as
+    /// GPS's experimental branch does); each demo itself is evaluated under the same fit made
+    /// without it (leave one out), which removes the in-sample bias of about half a nat per
+    /// parameter and step (the reacher's and the peg's configs).
+    Pooled,
+    /// As `Pooled`, every demo evaluated under the fit that saw it too: the GPS code's choice
+    /// and the default. The in-sample bias keeps the demos' weights at the samples' level, so
+    /// the samples keep a say in the partition function (docs/RESULTS.md, Nav2D).
+    PooledInSample,
+    /// One density per condition, fitted to that condition's demos where they are enough for a
+    /// regression (dX + 2 after leaving one out), else the pooled one; leave one out.
+    #[serde(alias = "fitted")]
+    PerCondition,
+    /// As `PerCondition`, every demo evaluated under the fit that saw it too.
+    #[serde(alias = "fitted_in_sample")]
+    PerConditionInSample,
     /// The controllers that generated the demos (stored in the demos file): the paper's "true
     /// demo weights", known only for synthetic demos.
     True,
+}
+
+impl DemoDensity {
+    /// Each demo under a fit made without it.
+    fn leave_one_out(self) -> bool {
+        matches!(self, DemoDensity::Pooled | DemoDensity::PerCondition)
+    }
+
+    fn per_condition(self) -> bool {
+        matches!(self, DemoDensity::PerCondition | DemoDensity::PerConditionInSample)
+    }
+}
+
+/// What the neural cost reads: the state as it comes, or rescaled by the demos' statistics
+/// (folded into θ's first layer at initialization, see
+/// [`NeuralCostParams::fold_input_affine`]). Raw states mix units: the reacher's fingertip
+/// offset is centimetres where its joint angles are radians, so the identity cost `‖x‖²`
+/// starts almost blind to the offset the task is about, and Adam's fixed step size needs
+/// thousands of steps to grow the weights that would see it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CostInput {
+    /// `x` (the paper's and the first round's).
+    Raw,
+    /// `x / σ`, σ the demos' standard deviation per state entry (over demos and steps): units
+    /// made comparable, the origin kept (the identity cost still starts at `x = 0`).
+    Scaled,
+    /// `(x − μ) / σ`: as `Scaled`, centred on the demos' mean state.
+    Standardized,
 }
 
 /// Everything a GCL run is set by.
@@ -83,6 +128,10 @@ pub struct GclConfig {
     pub demo_fit_regularization: f64,
     /// Variance added to the fitted demo density's Σ_t.
     pub demo_fit_min_var: f64,
+    /// The model of a fitted demo density.
+    pub demo_model: DensityModel,
+    /// What the cost reads.
+    pub cost_input: CostInput,
 }
 
 impl Default for GclConfig {
@@ -92,9 +141,11 @@ impl Default for GclConfig {
             init: PolicyInit::Zero,
             cost: NeuralCostConfig::default(),
             ioc: IocConfig::default(),
-            demo_density: DemoDensity::Fitted,
+            demo_density: DemoDensity::PooledInSample,
             demo_fit_regularization: 1e-6,
             demo_fit_min_var: 1e-4,
+            demo_model: DensityModel::Regression,
+            cost_input: CostInput::Raw,
         }
     }
 }
@@ -112,12 +163,18 @@ pub struct DemoData {
     density_of_demo: Vec<usize>,
     /// Per run condition: its demo density in `densities`.
     density_of_condition: Vec<usize>,
-    /// The demo densities: one per demos-file condition, then (fitted) one per demo, left out.
+    /// The demo densities: the fits (or true controllers) the samples use, then, with leave one
+    /// out, one per demo fitted without it.
     pub densities: Vec<LinearGaussianPolicy>,
     /// Per run condition, the controller fitted to its demos (only for [`PolicyInit::Demos`]).
     fitted: Vec<LinearGaussianPolicy>,
     /// All demos as one sample set (plots, evaluation).
     pub samples: SampleSet,
+    /// What the density fits had to give up (too few demos for a regression, for leaving one
+    /// out); empty when every fit is the one `config.demo_density` names. Printed by `gcl`.
+    pub warnings: Vec<String>,
+    /// Per fitted density: its model and the held-out log-likelihoods it was chosen by.
+    pub notes: Vec<String>,
 }
 
 impl DemoData {
@@ -145,6 +202,7 @@ impl DemoData {
                 states: demos.states[i * (t + 1) * dx..i * (t + 1) * dx + t * dx].to_vec(),
                 action_cost: wu * acts(i).iter().map(|v| v * v).sum::<f64>(),
                 log_q: 0.0,
+                condition: None,
             })
             .collect();
         let commanded = (0..demos.len()).map(|i| demos.commanded[i * t * du..(i + 1) * t * du].to_vec()).collect();
@@ -152,67 +210,85 @@ impl DemoData {
         let run_condition = env_condition.iter().map(|e| task.conditions.iter().position(|c| c == e)).collect();
 
         let all: Vec<usize> = (0..demos.len()).collect();
-        let fit = |idx: &[usize]| -> Result<LinearGaussianPolicy> {
-            let s: Vec<&[f64]> = idx.iter().map(|&i| &demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx]).collect();
-            let a: Vec<&[f64]> = idx.iter().map(|&i| &demos.commanded[i * t * du..(i + 1) * t * du]).collect();
-            let p =
-                LinearGaussianPolicy::fit(&s, &a, t, dx, du, config.demo_fit_regularization, config.demo_fit_min_var)?;
-            // The regression's residual covariance is the maximum-likelihood one, short by
-            // (N − dX − 1)/N: with 10 demos in 4 dimensions the fitted density would be half
-            // as wide as the demos' and weight them as far likelier than they are. Where there
-            // are enough demos, the unbiased estimate.
-            let n = idx.len();
-            if n > dx + 1 { scale_covariance(&p, n as f64 / (n - dx - 1) as f64) } else { Ok(p) }
+        let of_condition = |c: usize| -> Vec<usize> { all.iter().copied().filter(|&i| demos.condition[i] == c).collect() };
+        let mut warnings = Vec::new();
+        let mut warn = |w: Option<String>| {
+            if let Some(w) = w
+                && !warnings.contains(&w)
+            {
+                warnings.push(w);
+            }
         };
-        // Fitted densities, one per demos-file condition (index c into `demos.conditions`):
-        // from its own demos where it has ≥ 2, else from all demos.
-        let fit_all = || -> Result<Vec<LinearGaussianPolicy>> {
-            let pooled = if all.len() >= 2 { Some(fit(&all)?) } else { None };
-            (0..demos.conditions.len())
-                .map(|c| {
-                    let idx: Vec<usize> = all.iter().copied().filter(|&i| demos.condition[i] == c).collect();
-                    if idx.len() >= 2 {
-                        fit(&idx)
-                    } else {
-                        pooled.clone().ok_or_else(|| Error::TooFewSamples {
-                            what: "a fitted demo density (demos in all)".into(),
-                            got: all.len(),
-                            need: 2,
-                        })
+        let density = config.demo_density;
+        let loo = density.leave_one_out();
+        // Per demos-file condition (index c into `demos.conditions`), the demos its density is
+        // fitted to: its own where they are enough for a regression, else all of them.
+        let fit_set: Vec<Vec<usize>> = (0..demos.conditions.len())
+            .map(|c| {
+                let own = of_condition(c);
+                let enough = own.len() >= dx + 2 + usize::from(loo);
+                if density.per_condition() && enough { own } else { all.clone() }
+            })
+            .collect();
+        let mut densities: Vec<LinearGaussianPolicy>;
+        let density_of_file_condition: Vec<usize>;
+        let mut density_of_demo: Vec<usize>;
+        let mut notes = Vec::new();
+        if density == DemoDensity::True {
+            densities = demos.controllers.clone();
+            density_of_file_condition = (0..demos.conditions.len()).collect();
+            density_of_demo = demos.condition.clone();
+        } else {
+            // One fit per distinct set of demos (a single one when pooled).
+            let mut sets: Vec<&Vec<usize>> = Vec::new();
+            let mut of = Vec::with_capacity(fit_set.len());
+            for set in &fit_set {
+                let k = sets.iter().position(|s| *s == set).unwrap_or_else(|| {
+                    sets.push(set);
+                    sets.len() - 1
+                });
+                of.push(k);
+            }
+            densities = Vec::with_capacity(sets.len());
+            let mut held_out = Vec::with_capacity(sets.len());
+            for set in &sets {
+                let f = fit_demo_density(demos, set, config)?;
+                warn(f.warning.clone());
+                notes.push(f.note.clone());
+                densities.push(f.full);
+                held_out.push(f.held_out);
+            }
+            density_of_demo = demos.condition.iter().map(|&c| of[c]).collect();
+            if loo {
+                // Each demo is evaluated under its set's fit made without it. Evaluated on the
+                // demos it was fitted to, a regression overstates their likelihood by about half
+                // a nat per parameter and step (hundreds of nats over T = 100), which would make
+                // the demos' importance weights vanish from the partition function.
+                for (k, set) in sets.iter().enumerate() {
+                    match held_out[k].take() {
+                        Some(fits) => {
+                            for (&i, p) in set.iter().zip(fits) {
+                                if of[demos.condition[i]] == k {
+                                    density_of_demo[i] = densities.len();
+                                    densities.push(p);
+                                }
+                            }
+                        }
+                        None => warn(Some(format!(
+                            "{} demos are too few to evaluate each under a density fitted without it; \
+                             they are evaluated in sample",
+                            set.len()
+                        ))),
                     }
-                })
-                .collect()
-        };
-        let needs_fit = config.demo_density != DemoDensity::True || config.init == PolicyInit::Demos;
-        let fits = if needs_fit { fit_all()? } else { Vec::new() };
-        let densities = match config.demo_density {
-            DemoDensity::True => demos.controllers.clone(),
-            DemoDensity::Fitted | DemoDensity::FittedInSample => fits.clone(),
-        };
-        let of_file_condition: Vec<usize> = (0..demos.conditions.len()).collect();
-        let mut densities = densities;
-        let mut density_of_demo: Vec<usize> = demos.condition.iter().map(|&c| of_file_condition[c]).collect();
-        if config.demo_density == DemoDensity::Fitted {
-            // Each demo's own density is fitted without it (leave one out). Evaluated on the
-            // demos it was fitted to, a regression overstates their likelihood by about half a
-            // nat per parameter and step (hundreds of nats over T = 100), which would make the
-            // demos' importance weights vanish from the partition function.
-            for i in 0..demos.len() {
-                let own: Vec<usize> =
-                    all.iter().copied().filter(|&j| demos.condition[j] == demos.condition[i]).collect();
-                let set = if own.len() >= 2 { own } else { all.clone() };
-                if set.len() >= 3 {
-                    let rest: Vec<usize> = set.into_iter().filter(|&j| j != i).collect();
-                    density_of_demo[i] = densities.len();
-                    densities.push(fit(&rest)?);
                 }
             }
+            density_of_file_condition = of;
         }
         let density_of_condition = task
             .conditions
             .iter()
             .map(|e| {
-                demos.conditions.iter().position(|c| c == e).map(|c| of_file_condition[c]).ok_or_else(|| {
+                demos.conditions.iter().position(|c| c == e).map(|c| density_of_file_condition[c]).ok_or_else(|| {
                     Error::InvalidArgument(format!(
                         "run condition {e} has no demos; the demos cover conditions {:?}",
                         demos.conditions
@@ -220,8 +296,17 @@ impl DemoData {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        // The initial controllers are not densities: a regression on a condition's own demos
+        // (all demos where it has fewer than two) follows them most closely.
         let fitted = if config.init == PolicyInit::Demos {
-            density_of_condition.iter().map(|&c| fits[c].clone()).collect()
+            task.conditions
+                .iter()
+                .map(|e| {
+                    let c = demos.conditions.iter().position(|c| c == e).unwrap_or(0);
+                    let own = of_condition(c);
+                    fit_controller(demos, if own.len() >= 2 { &own } else { &all }, config)
+                })
+                .collect::<Result<Vec<_>>>()?
         } else {
             Vec::new()
         };
@@ -243,7 +328,40 @@ impl DemoData {
             densities,
             fitted,
             samples,
+            warnings,
+            notes,
         })
+    }
+}
+
+impl DemoData {
+    /// `(shift, scale)` for `input`: the demos' mean (zero for [`CostInput::Scaled`]) and
+    /// 1/σ per state entry over every demo and step `t < T`, σ floored at 10⁻³ of the largest
+    /// (an entry the demos never move would otherwise be scaled without bound).
+    pub fn state_statistics(&self, input: CostInput) -> (Vec<f64>, Vec<f64>) {
+        let s = &self.samples;
+        let (t, dx) = (s.horizon(), s.dx());
+        let n = (s.len() * t).max(1) as f64;
+        let (mut mean, mut sq) = (vec![0.0; dx], vec![0.0; dx]);
+        for i in 0..s.len() {
+            for x in s.states(i)[..t * dx].chunks(dx) {
+                for j in 0..dx {
+                    mean[j] += x[j] / n;
+                }
+            }
+        }
+        for i in 0..s.len() {
+            for x in s.states(i)[..t * dx].chunks(dx) {
+                for j in 0..dx {
+                    sq[j] += (x[j] - mean[j]).powi(2) / n;
+                }
+            }
+        }
+        let sd: Vec<f64> = sq.iter().map(|v| v.sqrt()).collect();
+        let floor = sd.iter().copied().fold(0.0, f64::max).max(1e-12) * 1e-3;
+        let scale = sd.iter().map(|&v| 1.0 / v.max(floor)).collect();
+        let shift = if input == CostInput::Standardized { mean } else { vec![0.0; dx] };
+        (shift, scale)
     }
 }
 
@@ -286,6 +404,9 @@ pub struct GclSummary {
     pub ioc_last: LossTerms,
     /// IOC steps per second.
     pub ioc_steps_per_second: f64,
+    /// The importance-weighted partition estimate over the whole background set under the
+    /// updated cost: its effective sample size first.
+    pub partition: PartitionStats,
     /// Mean learned cost of this iteration's samples (under the updated cost).
     pub learned_cost: f64,
     /// Mean true cost of this iteration's samples, where the task's cost is known.
@@ -312,7 +433,11 @@ impl Gcl {
     /// `config.init` says.
     pub fn new(sampler: &mut Sampler, task: &TaskInfo, config: &GclConfig, demos: &DemoData) -> Result<Gcl> {
         config.ioc.validate()?;
-        let params = NeuralCostParams::init(&config.cost, task.dx, derive_seed(config.run.seed, &[4]))?;
+        let mut params = NeuralCostParams::init(&config.cost, task.dx, derive_seed(config.run.seed, &[4]))?;
+        if config.cost_input != CostInput::Raw {
+            let (shift, scale) = demos.state_statistics(config.cost_input);
+            params.fold_input_affine(&shift, &scale)?;
+        }
         let policies = match config.init {
             PolicyInit::Zero | PolicyInit::Lqr => {
                 let init = if config.init == PolicyInit::Zero { Init::Zero } else { Init::Lqr };
@@ -352,6 +477,9 @@ impl Gcl {
             d
         };
         let mut demo_trajs = demos.trajectories.clone();
+        for (tr, &m) in demo_trajs.iter_mut().zip(&demos.run_condition) {
+            tr.condition = m;
+        }
         if weighted {
             for (i, tr) in demo_trajs.iter_mut().enumerate() {
                 let d = densities_of(demos.run_condition[i], demos.density_of_demo[i]);
@@ -368,7 +496,7 @@ impl Gcl {
                     let states = s.states(n)[..t * dx].to_vec();
                     let log_q = if weighted { log_fused_density(&d, &states, s.commanded(n))? } else { 0.0 };
                     let action_cost = wu * s.actions(n).iter().map(|v| v * v).sum::<f64>();
-                    samples.push(IocTrajectory { states, action_cost, log_q });
+                    samples.push(IocTrajectory { states, action_cost, log_q, condition: Some(m) });
                 }
             }
         }
@@ -451,6 +579,7 @@ impl Gcl {
             derive_seed(run.seed, &[3, itr as u64]),
             itr,
         )?;
+        let partition = partition_stats(&next.ioc.params, &demo_trajs, &sample_trajs, task.horizon)?;
         let ioc_seconds = ioc_started.elapsed().as_secs_f64();
         let cost = next.ioc.params.cost();
         let policy_started = Instant::now();
@@ -479,6 +608,7 @@ impl Gcl {
             ioc_first: report.first,
             ioc_last: report.last,
             ioc_steps_per_second: if report.seconds > 0.0 { report.steps as f64 / report.seconds } else { 0.0 },
+            partition,
             learned_cost,
             true_cost,
             kl: mean(&|r| r.kl),
@@ -518,6 +648,178 @@ impl Gcl {
         }
         Ok(out)
     }
+}
+
+/// A linear-Gaussian controller regressed on the demos `idx` step by step, with the unbiased
+/// residual covariance where there are enough of them.
+fn fit_controller(demos: &Demos, idx: &[usize], config: &GclConfig) -> Result<LinearGaussianPolicy> {
+    let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
+    let s: Vec<&[f64]> = idx.iter().map(|&i| &demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx]).collect();
+    let a: Vec<&[f64]> = idx.iter().map(|&i| &demos.commanded[i * t * du..(i + 1) * t * du]).collect();
+    let p = LinearGaussianPolicy::fit(&s, &a, t, dx, du, config.demo_fit_regularization, config.demo_fit_min_var)?;
+    // The regression's residual covariance is the maximum-likelihood one, short by
+    // (N − dX − 1)/N: with 10 demos in 4 dimensions the fitted density would be half as wide as
+    // the demos' and weight them as far likelier than they are.
+    let n = idx.len();
+    if n > dx + 1 { scale_covariance(&p, n as f64 / (n - dx - 1) as f64) } else { Ok(p) }
+}
+
+/// The model of a fitted demo density.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DensityModel {
+    /// Whichever of the two below predicts each demo left out of its fit best.
+    Auto,
+    /// `u_t ~ N(K_t x_t + k_t, Σ_t)`, regressed step by step; needs ≥ dX + 2 demos, else the
+    /// state-independent model with a warning (GPS's choice, and the default).
+    Regression,
+    /// `u_t ~ N(k_t, Σ_t)`: the demos' mean and unbiased covariance of `u_t` (diagonal below
+    /// dU + 2 demos); needs ≥ 2, and dU + 2 to be judged on held-out demos.
+    StateIndependent,
+}
+
+impl DensityModel {
+    fn name(self) -> &'static str {
+        match self {
+            DensityModel::Auto => "the better of the two on held-out demos",
+            DensityModel::Regression => "linear-Gaussian regression on the state",
+            DensityModel::StateIndependent => "state-independent Gaussian per step",
+        }
+    }
+
+    /// Demos each fit needs for its held-out likelihoods to mean something: a regression's
+    /// residual covariance, or the full action covariance, with degrees of freedom left.
+    fn min_demos(self, dx: usize, du: usize) -> usize {
+        match self {
+            DensityModel::Regression | DensityModel::Auto => dx + 2,
+            DensityModel::StateIndependent => du + 2,
+        }
+    }
+
+    fn fit(self, demos: &Demos, idx: &[usize], config: &GclConfig) -> Result<LinearGaussianPolicy> {
+        match self {
+            DensityModel::Regression | DensityModel::Auto => fit_controller(demos, idx, config),
+            DensityModel::StateIndependent => fit_state_independent(demos, idx, config),
+        }
+    }
+}
+
+/// A demo density fitted to one set of demos.
+struct DensityFit {
+    /// Fitted to the whole set.
+    full: LinearGaussianPolicy,
+    /// Per demo of the set, in its order, the same model fitted without it (None: too few).
+    held_out: Option<Vec<LinearGaussianPolicy>>,
+    /// The model and the held-out log-likelihoods it was chosen by.
+    note: String,
+    /// What had to be given up.
+    warning: Option<String>,
+}
+
+/// The demo density of the demos `idx` (see [`DemoDensity`]). Of the two models, the one whose
+/// fits predict each demo left out of them best (the sum of the held-out log-likelihoods) is
+/// chosen: a regression on 19 demos from 12 starts in 10-d follows the demos it saw and puts a
+/// demo from a start of its own at −10³ nats, where the state-independent Gaussian keeps every
+/// demo within a few nats of the others; with 40 demos of one feedback controller in 4-d the
+/// regression wins by far.
+fn fit_demo_density(demos: &Demos, idx: &[usize], config: &GclConfig) -> Result<DensityFit> {
+    let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
+    let n = idx.len();
+    if n < 2 {
+        return Err(Error::TooFewSamples { what: "a demo density (demos to fit it to)".into(), got: n, need: 2 });
+    }
+    let ll = |p: &LinearGaussianPolicy, i: usize| {
+        p.log_likelihood(&demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx], &demos.commanded[i * t * du..(i + 1) * t * du])
+    };
+    let candidates = match config.demo_model {
+        DensityModel::Auto => vec![DensityModel::Regression, DensityModel::StateIndependent],
+        DensityModel::Regression if n >= dx + 2 => vec![DensityModel::Regression],
+        // Too few for a regression: the state-independent model, with the warning below.
+        _ => vec![DensityModel::StateIndependent],
+    };
+    let mut scored = Vec::new();
+    for model in candidates {
+        if n - 1 < model.min_demos(dx, du) {
+            continue;
+        }
+        let mut fits = Vec::with_capacity(n);
+        let mut total = 0.0;
+        for &i in idx {
+            let rest: Vec<usize> = idx.iter().copied().filter(|&j| j != i).collect();
+            let p = model.fit(demos, &rest, config)?;
+            total += ll(&p, i)?;
+            fits.push(p);
+        }
+        scored.push((model, fits, total));
+    }
+    let few = |model: DensityModel| {
+        (model == DensityModel::StateIndependent && n < dx + 3).then(|| {
+            format!(
+                "{n} demos are too few for a demo density regressed on the state in dX = {dx} (each fit without \
+                 one demo needs ≥ {}); a state-independent Gaussian per step with {} covariance instead{}",
+                dx + 2,
+                if n >= du + 2 { "full" } else { "diagonal" },
+                if n < du + 3 { ", evaluated in sample (too few to leave one out)" } else { "" }
+            )
+        })
+    };
+    let best = scored.iter().enumerate().max_by(|a, b| a.1.2.total_cmp(&b.1.2)).map(|(k, _)| k);
+    let Some(best) = best else {
+        // Too few to leave one out: the forced regression, or the state-independent fit, in
+        // sample.
+        let model = if config.demo_model == DensityModel::Regression && n >= dx + 2 {
+            DensityModel::Regression
+        } else {
+            DensityModel::StateIndependent
+        };
+        return Ok(DensityFit {
+            full: model.fit(demos, idx, config)?,
+            held_out: None,
+            note: format!("{n} demos: {} (in sample)", model.name()),
+            warning: few(model),
+        });
+    };
+    let (model, fits, chosen_total) = scored.swap_remove(best);
+    let others: String = scored.iter().map(|s| format!(" against {:.0} for the {}", s.2, s.0.name())).collect();
+    let note = format!("{n} demos: {}; held-out log-likelihood {chosen_total:.0}{others}", model.name());
+    Ok(DensityFit { full: model.fit(demos, idx, config)?, held_out: Some(fits), note, warning: few(model) })
+}
+
+/// A state-independent Gaussian per step (`K_t = 0`): the demos' mean and unbiased covariance
+/// of `u_t`, diagonal below dU + 2 demos.
+fn fit_state_independent(demos: &Demos, idx: &[usize], config: &GclConfig) -> Result<LinearGaussianPolicy> {
+    let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
+    let n = idx.len();
+    if n < 2 {
+        return Err(Error::TooFewSamples { what: "a state-independent demo density".into(), got: n, need: 2 });
+    }
+    let full = n >= du + 2;
+    let (mut gain, mut bias, mut covar) = (Vec::with_capacity(t), Vec::with_capacity(t), Vec::with_capacity(t));
+    let u = |i: usize, s: usize| nalgebra::DVector::from_column_slice(&demos.commanded[(i * t + s) * du..(i * t + s + 1) * du]);
+    for s in 0..t {
+        let mut mean = nalgebra::DVector::<f64>::zeros(du);
+        for &i in idx {
+            mean += u(i, s);
+        }
+        mean /= n as f64;
+        let mut cov = nalgebra::DMatrix::<f64>::zeros(du, du);
+        for &i in idx {
+            let d = u(i, s) - &mean;
+            cov += &d * d.transpose();
+        }
+        cov /= (n - 1) as f64;
+        if !full {
+            cov = nalgebra::DMatrix::from_diagonal(&cov.diagonal());
+        }
+        for j in 0..du {
+            cov[(j, j)] += config.demo_fit_min_var;
+        }
+        crate::error::check_finite(&format!("demo density at t = {s}"), cov.as_slice())?;
+        gain.push(nalgebra::DMatrix::zeros(du, dx));
+        bias.push(mean);
+        covar.push(cov);
+    }
+    LinearGaussianPolicy::new(gain, bias, covar)
 }
 
 /// Says in which GCL iteration the policy step failed (a NaN in the learned cost's
@@ -648,7 +950,8 @@ mod tests {
             let config = GclConfig { demo_density: density, ..GclConfig::default() };
             DemoData::new(&demos, &task, &config).unwrap()
         };
-        let (loo, in_sample) = (data(DemoDensity::Fitted), data(DemoDensity::FittedInSample));
+        let (loo, in_sample) = (data(DemoDensity::Pooled), data(DemoDensity::PooledInSample));
+        assert!(loo.warnings.is_empty(), "{:?}", loo.warnings);
         // Samples of the condition use the full fit either way.
         assert_eq!(loo.densities[loo.density_of_condition[0]], in_sample.densities[0]);
         for i in 0..demos.len() {
@@ -658,5 +961,125 @@ mod tests {
             // The fit flatters the demos it saw.
             assert!(ll(&loo) < ll(&in_sample), "demo {i}: left out {} vs in sample {}", ll(&loo), ll(&in_sample));
         }
+    }
+
+    /// `per_condition` demos on each of `per_condition.len()` conditions, T = 20, dX = 10,
+    /// dU = 3, all drawn from one linear-Gaussian controller on stable linear dynamics (so every
+    /// demo is as likely as any other under a sound density).
+    fn reacher_like(per_condition: &[usize], seed: u64) -> (Demos, TaskInfo) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let (t, dx, du) = (20, 10, 3);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut g = || -> f64 { StandardNormal.sample(&mut rng) };
+        let (mut states, mut actions, mut condition) = (Vec::new(), Vec::new(), Vec::new());
+        for (c, &n) in per_condition.iter().enumerate() {
+            let x0: Vec<f64> = (0..dx).map(|j| ((c * 7 + j * 3) % 11) as f64 * 0.1 - 0.5).collect();
+            for _ in 0..n {
+                let mut x = x0.clone();
+                for s in 0..t {
+                    states.extend_from_slice(&x);
+                    let u: Vec<f64> = (0..du)
+                        .map(|k| -0.5 * x[k] - 0.2 * x[k + du] + 0.05 * s as f64 + 0.1 * g())
+                        .collect();
+                    for j in 0..dx {
+                        x[j] = 0.9 * x[j] + 0.1 * u[j % du] + 0.01 * g();
+                    }
+                    actions.extend_from_slice(&u);
+                }
+                states.extend_from_slice(&x);
+                condition.push(c);
+            }
+        }
+        let n = condition.len();
+        let k = per_condition.len();
+        let demos = Demos {
+            env_id: "PointMass-v0".into(),
+            horizon: t,
+            dx,
+            du,
+            conditions: (0..k).collect(),
+            task: serde_json::Map::new(),
+            states,
+            commanded: actions.clone(),
+            actions,
+            rewards: vec![0.0; n * t],
+            noise: vec![0.0; n * t * du],
+            condition,
+            controllers: vec![LinearGaussianPolicy::constant(t, dx, &[0.0; 3], 1.0).unwrap(); k],
+            created_by: "test".into(),
+        };
+        let task = TaskInfo {
+            env_id: "PointMass-v0".into(),
+            dx,
+            du,
+            horizon: t,
+            conditions: (0..k).collect(),
+            reset_options: vec![gymwire_proto::Dict::new(); k],
+            metrics: Vec::new(),
+            dt: 0.05,
+        };
+        (demos, task)
+    }
+
+    /// Each demo's log-likelihood under the density its importance weight uses.
+    fn demo_log_q(data: &DemoData) -> Vec<f64> {
+        (0..data.trajectories.len())
+            .map(|i| {
+                data.densities[data.density_of_demo[i]].log_likelihood(&data.trajectories[i].states, &data.commanded[i])
+            })
+            .collect::<Result<Vec<f64>>>()
+            .unwrap()
+    }
+
+    fn spread(v: &[f64]) -> f64 {
+        v.iter().copied().fold(f64::NEG_INFINITY, f64::max) - v.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+
+    /// The first round's failure: per-condition fits on conditions of two and one demos in 10-d
+    /// put the demos between +1,090 and −138,286 nats. Every density here must give each demo,
+    /// alike in distribution, a finite log-likelihood within a few nats per action entry of the
+    /// others'; the old fits miss that by orders of magnitude.
+    #[test]
+    fn demo_densities_of_two_and_one_demo_conditions_stay_finite_and_comparable() {
+        let bound = |d: &Demos| 2.0 * (d.horizon * d.du) as f64;
+        // The reacher's layout: 20 demos, 2 on each of 8 conditions and 1 on 4 others.
+        let (demos, task) = reacher_like(&[2, 2, 2, 2, 2, 2, 2, 2, 1, 1, 1, 1], 1);
+        for density in [DemoDensity::Pooled, DemoDensity::PerCondition] {
+            let config = GclConfig { demo_density: density, demo_model: DensityModel::Auto, ..GclConfig::default() };
+            let data = DemoData::new(&demos, &task, &config).unwrap();
+            let ll = demo_log_q(&data);
+            assert!(ll.iter().all(|v| v.is_finite()), "{density:?}: {ll:?}");
+            assert!(spread(&ll) < bound(&demos), "{density:?}: log q spans {}: {ll:?}", spread(&ll));
+            // No condition has enough demos of its own: one density for every sample.
+            assert!(data.density_of_condition.iter().all(|&k| k == data.density_of_condition[0]));
+            assert!(data.warnings.is_empty(), "20 demos suffice for a regression in dX = 10: {:?}", data.warnings);
+            // Starts of their own put single demos outside what a regression on the others
+            // saw: the held-out likelihoods choose the state-independent model.
+            assert!(data.notes.iter().all(|n| n.contains("state-independent") && n.contains("against")), "{:?}", data.notes);
+        }
+        // Just a 2-demo and a 1-demo condition: too few for any regression in 10-d.
+        let (demos, task) = reacher_like(&[2, 1], 2);
+        let config = GclConfig { demo_density: DemoDensity::Pooled, demo_model: DensityModel::Auto, ..GclConfig::default() };
+        let data = DemoData::new(&demos, &task, &config).unwrap();
+        let ll = demo_log_q(&data);
+        assert!(ll.iter().all(|v| v.is_finite()) && spread(&ll) < bound(&demos), "{ll:?}");
+        assert!(data.warnings.iter().any(|w| w.contains("state-independent")), "{:?}", data.warnings);
+        assert!((0..demos.horizon).all(|t| data.densities[0].gain(t).iter().all(|&k| k == 0.0)));
+
+        // What the first round did, for contrast: a regression on each condition's own two
+        // demos, the single demo under a fit to the other two. Its spread is what the bound
+        // above rules out.
+        let (demos, _) = reacher_like(&[2, 2, 2, 2, 2, 2, 2, 2, 1, 1, 1, 1], 1);
+        let per = |idx: &[usize]| fit_controller(&demos, idx, &config).unwrap();
+        let own = per(&[0, 1]);
+        let single_under_rest = per(&(0..19).collect::<Vec<_>>());
+        let d = |i: usize, p: &LinearGaussianPolicy| {
+            let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
+            p.log_likelihood(&demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx], &demos.commanded[i * t * du..(i + 1) * t * du])
+                .unwrap()
+        };
+        let old = [d(0, &own), d(19, &single_under_rest)];
+        assert!(spread(&old) > bound(&demos), "the old fits were degenerate: {old:?}");
     }
 }
