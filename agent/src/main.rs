@@ -160,7 +160,11 @@ enum Command {
         #[arg(long, default_value_t = 10)]
         demos_per_condition: usize,
         /// Variants to run.
-        #[arg(long, value_delimiter = ',', default_value = "true,estimated,estimated_in_sample,estimated_per_condition,no_iw,no_maxent")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "true,estimated,estimated_in_sample,estimated_per_condition,no_iw,no_maxent"
+        )]
         variants: Vec<String>,
         /// Write the table into this Markdown file (between consistency markers).
         #[arg(long)]

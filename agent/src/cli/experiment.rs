@@ -904,7 +904,12 @@ impl Experiment {
                 if !c.success.is_empty() {
                     let d = paired_difference(&success(&other[..n]), &success(&full[..n]));
                     rows.push((
-                        format!("{} init: full inserts more often than {} (A: {}, B: full)", init_name(*init), v.name(), v.name()),
+                        format!(
+                            "{} init: full inserts more often than {} (A: {}, B: full)",
+                            init_name(*init),
+                            v.name(),
+                            v.name()
+                        ),
                         seeds(&full[..n]),
                         format!("A − B = {}", ci(&d)),
                         verdict(d.below(0.0), &d),
@@ -916,7 +921,10 @@ impl Experiment {
             for (init, runs) in &t.main.gcl {
                 let r = paired_ratio(&held(runs), &samples(runs));
                 rows.push((
-                    format!("{}: cost re-optimized from held-out starts within 1.5× of the IOC controllers", method_name(*init)),
+                    format!(
+                        "{}: cost re-optimized from held-out starts within 1.5× of the IOC controllers",
+                        method_name(*init)
+                    ),
                     seeds(runs),
                     format!("held-out / training = {}", ci(&r)),
                     verdict(r.below(1.5), &r),
@@ -945,10 +953,11 @@ impl Experiment {
         if rows.is_empty() {
             return String::new();
         }
-        let mut s = "**Claims at 95% confidence**: each a statistic over seeds, paired by seed, as mean [95% interval] \
+        let mut s =
+            "**Claims at 95% confidence**: each a statistic over seeds, paired by seed, as mean [95% interval] \
                      (Student's t); a claim holds only where the whole interval is on its side.\n\n\
                      | claim | seeds | statistic | verdict |\n|---|---|---|---|\n"
-            .to_string();
+                .to_string();
         for (claim, seeds, stat, v) in rows {
             s += &format!("| {claim} | {seeds} | {stat} | {v} |\n");
         }

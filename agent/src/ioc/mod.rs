@@ -304,7 +304,10 @@ mod tests {
         let g = minibatch_groups(Partition::PerCondition, &demos, &samples).unwrap();
         // Condition 2 has no demos and the third demo no condition: neither takes part.
         assert_eq!(g, vec![(vec![0], vec![1]), (vec![1], vec![0])]);
-        assert_eq!(minibatch_groups(Partition::Pooled, &demos, &samples).unwrap(), vec![(vec![0, 1, 2], vec![0, 1, 2])]);
+        assert_eq!(
+            minibatch_groups(Partition::Pooled, &demos, &samples).unwrap(),
+            vec![(vec![0, 1, 2], vec![0, 1, 2])]
+        );
         let orphans = with(&d, &[None, Some(7)]);
         let e = minibatch_groups(Partition::PerCondition, &orphans, &samples).unwrap_err().to_string();
         assert!(e.contains("per-condition partition functions"), "{e}");

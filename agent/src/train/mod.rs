@@ -210,7 +210,8 @@ impl DemoData {
         let run_condition = env_condition.iter().map(|e| task.conditions.iter().position(|c| c == e)).collect();
 
         let all: Vec<usize> = (0..demos.len()).collect();
-        let of_condition = |c: usize| -> Vec<usize> { all.iter().copied().filter(|&i| demos.condition[i] == c).collect() };
+        let of_condition =
+            |c: usize| -> Vec<usize> { all.iter().copied().filter(|&i| demos.condition[i] == c).collect() };
         let mut warnings = Vec::new();
         let mut warn = |w: Option<String>| {
             if let Some(w) = w
@@ -729,7 +730,10 @@ fn fit_demo_density(demos: &Demos, idx: &[usize], config: &GclConfig) -> Result<
         return Err(Error::TooFewSamples { what: "a demo density (demos to fit it to)".into(), got: n, need: 2 });
     }
     let ll = |p: &LinearGaussianPolicy, i: usize| {
-        p.log_likelihood(&demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx], &demos.commanded[i * t * du..(i + 1) * t * du])
+        p.log_likelihood(
+            &demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx],
+            &demos.commanded[i * t * du..(i + 1) * t * du],
+        )
     };
     let candidates = match config.demo_model {
         DensityModel::Auto => vec![DensityModel::Regression, DensityModel::StateIndependent],
@@ -795,7 +799,9 @@ fn fit_state_independent(demos: &Demos, idx: &[usize], config: &GclConfig) -> Re
     }
     let full = n >= du + 2;
     let (mut gain, mut bias, mut covar) = (Vec::with_capacity(t), Vec::with_capacity(t), Vec::with_capacity(t));
-    let u = |i: usize, s: usize| nalgebra::DVector::from_column_slice(&demos.commanded[(i * t + s) * du..(i * t + s + 1) * du]);
+    let u = |i: usize, s: usize| {
+        nalgebra::DVector::from_column_slice(&demos.commanded[(i * t + s) * du..(i * t + s + 1) * du])
+    };
     for s in 0..t {
         let mut mean = nalgebra::DVector::<f64>::zeros(du);
         for &i in idx {
@@ -963,6 +969,29 @@ mod tests {
         }
     }
 
+    #[test]
+    fn state_statistics_scale_by_the_demos_spread_and_floor_a_constant_entry() {
+        // dX = 1, states 0.3 i − 0.5 + 0.1 s over 5 demos and T = 4 steps.
+        let (demos, task) = demos_and_task();
+        let data = DemoData::new(&demos, &task, &GclConfig::default()).unwrap();
+        let xs: Vec<f64> = (0..5).flat_map(|i| (0..4).map(move |s| 0.3 * i as f64 - 0.5 + 0.1 * s as f64)).collect();
+        let mean = xs.iter().sum::<f64>() / 20.0;
+        let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 20.0).sqrt();
+        let (shift, scale) = data.state_statistics(CostInput::Standardized);
+        assert!((shift[0] - mean).abs() < 1e-12 && (scale[0] - 1.0 / sd).abs() < 1e-9, "{shift:?} {scale:?}");
+        assert_eq!(data.state_statistics(CostInput::Scaled).0, vec![0.0]);
+        // A second, constant entry is floored at 1e-3 of the largest spread, not divided by 0.
+        let (demos, task) = reacher_like(&[3, 3, 3, 3], 4);
+        let mut demos = demos;
+        for x in demos.states.chunks_mut(10) {
+            x[9] = 2.0;
+        }
+        let data = DemoData::new(&demos, &task, &GclConfig::default()).unwrap();
+        let (_, scale) = data.state_statistics(CostInput::Scaled);
+        let widest = scale.iter().copied().fold(f64::INFINITY, f64::min); // 1/σ of the largest spread
+        assert!(scale[9].is_finite() && (scale[9] * 1e-3 - widest).abs() < 1e-9 * widest, "{scale:?}");
+    }
+
     /// `per_condition` demos on each of `per_condition.len()` conditions, T = 20, dX = 10,
     /// dU = 3, all drawn from one linear-Gaussian controller on stable linear dynamics (so every
     /// demo is as likely as any other under a sound density).
@@ -979,9 +1008,8 @@ mod tests {
                 let mut x = x0.clone();
                 for s in 0..t {
                     states.extend_from_slice(&x);
-                    let u: Vec<f64> = (0..du)
-                        .map(|k| -0.5 * x[k] - 0.2 * x[k + du] + 0.05 * s as f64 + 0.1 * g())
-                        .collect();
+                    let u: Vec<f64> =
+                        (0..du).map(|k| -0.5 * x[k] - 0.2 * x[k + du] + 0.05 * s as f64 + 0.1 * g()).collect();
                     for j in 0..dx {
                         x[j] = 0.9 * x[j] + 0.1 * u[j % du] + 0.01 * g();
                     }
@@ -1056,11 +1084,16 @@ mod tests {
             assert!(data.warnings.is_empty(), "20 demos suffice for a regression in dX = 10: {:?}", data.warnings);
             // Starts of their own put single demos outside what a regression on the others
             // saw: the held-out likelihoods choose the state-independent model.
-            assert!(data.notes.iter().all(|n| n.contains("state-independent") && n.contains("against")), "{:?}", data.notes);
+            assert!(
+                data.notes.iter().all(|n| n.contains("state-independent") && n.contains("against")),
+                "{:?}",
+                data.notes
+            );
         }
         // Just a 2-demo and a 1-demo condition: too few for any regression in 10-d.
         let (demos, task) = reacher_like(&[2, 1], 2);
-        let config = GclConfig { demo_density: DemoDensity::Pooled, demo_model: DensityModel::Auto, ..GclConfig::default() };
+        let config =
+            GclConfig { demo_density: DemoDensity::Pooled, demo_model: DensityModel::Auto, ..GclConfig::default() };
         let data = DemoData::new(&demos, &task, &config).unwrap();
         let ll = demo_log_q(&data);
         assert!(ll.iter().all(|v| v.is_finite()) && spread(&ll) < bound(&demos), "{ll:?}");
@@ -1076,8 +1109,11 @@ mod tests {
         let single_under_rest = per(&(0..19).collect::<Vec<_>>());
         let d = |i: usize, p: &LinearGaussianPolicy| {
             let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
-            p.log_likelihood(&demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx], &demos.commanded[i * t * du..(i + 1) * t * du])
-                .unwrap()
+            p.log_likelihood(
+                &demos.states[i * (t + 1) * dx..(i + 1) * (t + 1) * dx],
+                &demos.commanded[i * t * du..(i + 1) * t * du],
+            )
+            .unwrap()
         };
         let old = [d(0, &own), d(19, &single_under_rest)];
         assert!(spread(&old) > bound(&demos), "the old fits were degenerate: {old:?}");
