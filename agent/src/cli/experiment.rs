@@ -863,11 +863,14 @@ impl Experiment {
             runs.iter().map(|u| u.score.success_samples.unwrap_or(f64::NAN)).collect()
         };
         let ci = |x: &Summary| format!("{:.4} [{:.4}, {:.4}]", x.mean, x.ci95[0], x.ci95[1]);
-        let verdict = |holds: bool, x: &Summary| {
+        // `holds`: the interval is wholly on the claim's side; `opposite`: wholly on the other.
+        let verdict = |holds: bool, opposite: bool, x: &Summary| {
             if x.n < 2 {
                 "— (one seed)"
             } else if holds {
                 "**holds**"
+            } else if opposite {
+                "**the opposite holds**"
             } else {
                 "not at 95%"
             }
@@ -876,7 +879,7 @@ impl Experiment {
         // (claim, seeds, statistic, verdict)
         let diff = |claim: String, a: &[UnitResult], av: Vec<f64>, bv: Vec<f64>| {
             let d = paired_difference(&av, &bv);
-            (claim, seeds(a), format!("A − B = {}", ci(&d)), verdict(d.below(0.0), &d))
+            (claim, seeds(a), format!("A − B = {}", ci(&d)), verdict(d.below(0.0), d.above(0.0), &d))
         };
         let relent = &t.main.relent;
         for (init, runs) in &t.main.gcl {
@@ -912,7 +915,7 @@ impl Experiment {
                         ),
                         seeds(&full[..n]),
                         format!("A − B = {}", ci(&d)),
-                        verdict(d.below(0.0), &d),
+                        verdict(d.below(0.0), d.above(0.0), &d),
                     ));
                 }
             }
@@ -927,7 +930,7 @@ impl Experiment {
                     ),
                     seeds(runs),
                     format!("held-out / training = {}", ci(&r)),
-                    verdict(r.below(1.5), &r),
+                    verdict(r.below(1.5), r.above(1.5), &r),
                 ));
                 if !relent.is_empty() {
                     let d = paired_difference(&held(runs), &held(relent));
@@ -935,7 +938,7 @@ impl Experiment {
                         format!("{}: re-optimized cost beats RelEnt IRL's from held-out starts", method_name(*init)),
                         seeds(runs),
                         format!("A − B = {}", ci(&d)),
-                        verdict(d.below(0.0), &d),
+                        verdict(d.below(0.0), d.above(0.0), &d),
                     ));
                 }
             }
