@@ -867,6 +867,10 @@ impl Experiment {
         let verdict = |holds: bool, opposite: bool, x: &Summary| {
             if x.n < 2 {
                 "— (one seed)"
+            } else if x.sd == 0.0 {
+                // Identical differences on a handful of seeds (a success rate in 5% steps): a
+                // zero-width interval is no estimate of anything.
+                "— (no spread over seeds)"
             } else if holds {
                 "**holds**"
             } else if opposite {
