@@ -7,11 +7,17 @@
 //! iteration and the one before (the step size is judged with the cost the last step
 //! optimized); `gcl optimize` calls it with the task's true cost for both.
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
 use crate::cost::{Cost, TrajCost};
+use crate::dynamics::synthetic::VAR_LIMIT as SYNTHETIC_VAR_LIMIT;
 use crate::dynamics::{
     DynamicsFitConfig, DynamicsPriorGmm, DynamicsPriorGmmConfig, LinearGaussianDynamics, fit_dynamics,
+    synthetic_samples,
 };
 use crate::error::{Error, Result};
+use crate::optimize::derive_seed;
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
 use crate::traj_opt::{StepSizeConfig, TrajOptConfig, TrajOptLqr, estimate_cost, step_adjust};
@@ -36,6 +42,14 @@ pub struct AlgorithmConfig {
     /// conditions share their physics (the peg's hole positions), the pooled mixture sees M
     /// times the data.
     pub shared_prior: bool,
+    /// Trajectories drawn from each condition's fitted dynamics under its current controller
+    /// and added to the real samples when the cost is quadratized for the LQR and for the step
+    /// size (GPS experimental branch `synthetic_cost_samples`: 0 by default, 100 in its IOC
+    /// experiments). A learned cost is a different function away from the five real samples;
+    /// see [`crate::dynamics::synthetic`].
+    pub synthetic_cost_samples: usize,
+    /// Seed of the synthetic samples' noise (mixed with the iteration and condition).
+    pub synthetic_seed: u64,
 }
 
 impl Default for AlgorithmConfig {
@@ -48,6 +62,8 @@ impl Default for AlgorithmConfig {
             initial_eta: 1.0,
             initial_step_mult: 1.0,
             shared_prior: false,
+            synthetic_cost_samples: 0,
+            synthetic_seed: 0,
         }
     }
 }
@@ -234,6 +250,7 @@ impl TrajOptAlgorithm {
             None => None,
         };
         let shared_ref = shared.as_ref();
+        let iteration = self.iteration as u64;
         let results: Vec<Result<(ConditionState, ConditionReport)>> = std::thread::scope(|scope| {
             let handles: Vec<_> = self
                 .conditions
@@ -242,7 +259,8 @@ impl TrajOptAlgorithm {
                 .enumerate()
                 .map(|(m, (state, s))| {
                     scope.spawn(move || {
-                        condition_iteration(&config, state, s, cost, previous_cost, shared_ref)
+                        let seed = derive_seed(config.synthetic_seed, &[iteration, m as u64]);
+                        condition_iteration(&config, state, s, cost, previous_cost, shared_ref, seed)
                             .map_err(|e| in_condition(m, e))
                     })
                 })
@@ -305,6 +323,7 @@ fn condition_iteration(
     cost: &(dyn Cost + Sync),
     previous_cost: Option<&(dyn Cost + Sync)>,
     shared: Option<&DynamicsPriorGmm>,
+    synthetic_seed: u64,
 ) -> Result<(ConditionState, ConditionReport)> {
     let mut next = state.clone();
     let started = std::time::Instant::now();
@@ -320,14 +339,27 @@ fn condition_iteration(
     let started = std::time::Instant::now();
     let derivs = cost.eval_samples(samples)?;
     let sample_cost = derivs.iter().map(|d| d.total()).sum::<f64>() / samples.len() as f64;
-    let traj_cost = TrajCost::from_derivs(&derivs, samples)?;
+    // The points the cost is quadratized on: the real samples, and where configured draws from
+    // the fitted dynamics under the controller that produced them (GPS `_eval_cost`).
+    let quadratized_on = match config.synthetic_cost_samples {
+        0 => None,
+        n => {
+            let mut rng = ChaCha8Rng::seed_from_u64(synthetic_seed);
+            let syn = synthetic_samples(&state.policy, &dynamics, samples, n, SYNTHETIC_VAR_LIMIT, &mut rng)?;
+            Some(concat(&[syn, samples.clone()])?)
+        }
+    };
+    let traj_cost = match &quadratized_on {
+        None => TrajCost::from_derivs(&derivs, samples)?,
+        Some(all) => TrajCost::from_samples(cost, all)?,
+    };
 
     // Step size (GPS `_stepadjust`): all three expectations under the cost the last step
     // optimized, quadratized around the samples each set of dynamics came from.
     let (mut predicted, mut actual) = (None, None);
     if let Some((last_policy, last_dynamics, last_cost)) = &state.last {
         let judged = match previous_cost {
-            Some(p) => TrajCost::from_samples(p, samples)?,
+            Some(p) => TrajCost::from_samples(p, quadratized_on.as_ref().unwrap_or(samples))?,
             None => traj_cost.clone(),
         };
         let previous: f64 = estimate_cost(last_policy, last_dynamics, last_cost)?.iter().sum();

@@ -48,6 +48,12 @@ fn check_outputs(name: &str, dir: &Path, markdown: &Path, summary: &serde_json::
         assert!(run["held_out"]["samples"].as_f64().unwrap().is_finite(), "{run}");
         assert_eq!(run["curve"].as_array().unwrap().len(), 3, "initial, after 1 and after 2 iterations: {run}");
     }
+    // The demonstrator's own controllers, scored over many rollouts beside the demos.
+    let d = &summary["demonstrator"];
+    assert!(
+        d["samples"].as_f64().is_some_and(f64::is_finite) && d["means"].as_f64().is_some_and(f64::is_finite),
+        "{d}"
+    );
     let relent = &summary["main"]["relent"][0];
     assert_eq!(relent["budgets"].as_array().unwrap().len(), 2, "{relent}");
     assert_eq!(summary["ablation"].as_array().unwrap().len(), if ablation { 6 } else { 0 });
@@ -57,7 +63,15 @@ fn check_outputs(name: &str, dir: &Path, markdown: &Path, summary: &serde_json::
     let md = std::fs::read_to_string(markdown).unwrap();
     let (begin, end) = (format!("<!-- experiment:{name}:begin -->"), format!("<!-- experiment:{name}:end -->"));
     assert!(md.contains(&begin) && md.contains(&end), "{md}");
-    for part in ["Main comparison", "RelEnt IRL", "demos (reference)", "Generalization", "Claims at 95% confidence"] {
+    for part in [
+        "Main comparison",
+        "RelEnt IRL",
+        "demos (reference)",
+        "demonstrator: the demos' controllers",
+        "relative to the demonstrator's expectation",
+        "Generalization",
+        "Claims at 95% confidence",
+    ] {
         assert!(md.contains(part), "{part} missing from\n{md}");
     }
     assert_eq!(md.contains("Regularization ablation"), ablation);

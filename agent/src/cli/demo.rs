@@ -48,6 +48,8 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
         iterations: a.iterations,
         conditions,
         ioc: gcl::ioc::IocConfig { steps: a.ioc_steps, ..Default::default() },
+        // Nav2D's demos: 1–2 per start from 32 starts (docs/RESULTS.md, "Cost learning").
+        demo_density: gcl::train::DemoDensity::PerConditionPrior,
         ..TrainConfig::default()
     };
     let t = train(&train_config, &a.run_dir.join("run"), false)?;

@@ -106,6 +106,12 @@ struct DemoUnit {
     seconds: f64,
 }
 
+/// Noisy rollouts per training condition of the demonstrator's reference score.
+const DEMONSTRATOR_SAMPLES: usize = 20;
+
+/// Seed of those rollouts (apart from every unit's 0, 1, …).
+const DEMONSTRATOR_SEED: u64 = 0xDE30;
+
 /// Time and memory over every invocation of one experiment (`usage.json`): a resumed or
 /// rerun experiment reports what the whole took, not what its last invocation did.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
@@ -143,8 +149,14 @@ pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let resolved = toml::to_string(&cfg).context("writing the resolved config")?;
+    // Compared as settings, not as text: a run folder written before a setting existed holds
+    // the same experiment when the new setting is at its default.
+    let same = |saved: &str| {
+        let parse = |t: &str| ExperimentConfig::parse(t, "experiment.toml").ok();
+        saved == resolved || parse(saved).is_some_and(|a| Some(a) == parse(&resolved))
+    };
     if let Ok(saved) = std::fs::read_to_string(dir.join("experiment.toml"))
-        && saved != resolved
+        && !same(&saved)
     {
         bail!(
             "{} holds an experiment with other settings (its experiment.toml differs); use another --run-dir, \
@@ -177,9 +189,10 @@ pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
     };
 
     let demo_score = x.demos()?;
+    let demonstrator = x.demonstrator()?;
     let main = x.main()?;
     let ablation = x.ablation(&main)?;
-    let tables = Tables { demo: demo_score, main, ablation };
+    let tables = Tables { demo: demo_score, demonstrator, main, ablation };
     let seconds = started.elapsed().as_secs_f64();
     let saved: Usage = std::fs::read_to_string(x.dir.join("usage.json"))
         .ok()
@@ -313,6 +326,46 @@ impl Experiment {
             score.samples
         );
         Ok(score)
+    }
+
+    /// The demonstrator's own controllers (saved with the demos) on the training conditions,
+    /// scored like a GCL unit but over [`DEMONSTRATOR_SAMPLES`] noisy rollouts per condition
+    /// (`demonstrator_score.json`). The demos are a handful of draws from it: on Nav2D's
+    /// training conditions five demos end 0.267 from the goal where their controllers expect
+    /// 0.42, so a target stated against the demos alone is partly a statement about luck.
+    /// `None` where the demos file lacks a training condition's controller.
+    fn demonstrator(&mut self) -> Result<Option<Score>> {
+        let path = self.dir.join("demonstrator_score.json");
+        if let Ok(text) = std::fs::read_to_string(&path) {
+            let d: DemoUnit = serde_json::from_str(&text).with_context(|| format!("reading {}", path.display()))?;
+            self.compute_seconds += d.seconds;
+            return Ok(Some(d.score));
+        }
+        let demos =
+            gcl::demos::Demos::load(&self.demos).with_context(|| format!("reading {}", self.demos.display()))?;
+        let started = Instant::now();
+        let mut sampler = self.sampler()?;
+        let (dx, du) = sampler.dims();
+        let oc = OptimizeConfig {
+            conditions: self.cfg.train.conditions.clone(),
+            horizon: self.cfg.train.horizon,
+            ..OptimizeConfig::default()
+        };
+        let task = TaskInfo::new(sampler.spec(), dx, du, &oc)?;
+        let Some(policies) = task
+            .conditions
+            .iter()
+            .map(|m| demos.conditions.iter().position(|c| c == m).map(|i| &demos.controllers[i]))
+            .collect::<Option<Vec<_>>>()
+        else {
+            return Ok(None);
+        };
+        self.progress("the demonstrator's controllers on the training conditions");
+        let (score, _) = self.score_n(&mut sampler, &task, &policies, DEMONSTRATOR_SEED, DEMONSTRATOR_SAMPLES)?;
+        let unit = DemoUnit { score, seconds: started.elapsed().as_secs_f64() };
+        self.compute_seconds += unit.seconds;
+        super::write_atomic(&self.dir, "demonstrator_score.json", serde_json::to_string(&unit)?.as_bytes())?;
+        Ok(Some(score))
     }
 
     fn train_config(&self, init: PolicyInit, seed: u64, variant: Variant) -> TrainConfig {
@@ -475,7 +528,19 @@ impl Experiment {
         policies: &[&gcl::policy::LinearGaussianPolicy],
         seed: u64,
     ) -> Result<(Score, Vec<Vec<Trajectory>>)> {
-        let noisy = optimize::sample_conditions(sampler, task, policies, 5, seed, Some(u64::MAX - 1))?;
+        self.score_n(sampler, task, policies, seed, 5)
+    }
+
+    /// [`score`](Self::score) with `n` noisy samples per condition.
+    fn score_n(
+        &self,
+        sampler: &mut Sampler,
+        task: &TaskInfo,
+        policies: &[&gcl::policy::LinearGaussianPolicy],
+        seed: u64,
+        n: usize,
+    ) -> Result<(Score, Vec<Vec<Trajectory>>)> {
+        let noisy = optimize::sample_conditions(sampler, task, policies, n, seed, Some(u64::MAX - 1))?;
         let means = optimize::sample_conditions(sampler, task, policies, 1, seed, None)?;
         let metric = |trajs: &[Vec<Trajectory>], name: &str| -> Option<f64> {
             optimize::metric_means(&TaskInfo { metrics: vec![name.to_string()], ..task.clone() }, trajs)
@@ -617,6 +682,8 @@ struct MainResults {
 
 struct Tables {
     demo: Score,
+    /// The demos' controllers over many rollouts (see `Experiment::demonstrator`).
+    demonstrator: Option<Score>,
     main: MainResults,
     ablation: Vec<(Variant, PolicyInit, Vec<UnitResult>)>,
 }
@@ -766,10 +833,23 @@ impl Experiment {
         }
         let demo_success = t.demo.success_samples.map(|v| format!(" {:.0}% |", 100.0 * v)).unwrap_or_default();
         s += &format!(
-            "| demos (reference) |{} — |{}\n\n",
+            "| demos (reference) |{} — |{}\n",
             format!(" {:.4} |", t.demo.samples).repeat(budgets.len()),
             if c.success.is_empty() { String::new() } else { demo_success }
         );
+        if let Some(d) = &t.demonstrator {
+            let success = match (d.success_samples, d.success_means) {
+                (Some(a), Some(b)) => format!(" {:.0}% / {:.0}% |", 100.0 * a, 100.0 * b),
+                _ => String::new(),
+            };
+            s += &format!(
+                "| demonstrator: the demos' controllers, {DEMONSTRATOR_SAMPLES} rollouts per condition |{} {} |{}\n",
+                format!(" {:.4} |", d.samples).repeat(budgets.len()),
+                d.means.map_or("—".into(), |v| format!("{v:.4}")),
+                if c.success.is_empty() { String::new() } else { success }
+            );
+        }
+        s += "\n";
         // Ablation.
         if !t.ablation.is_empty() {
             s += "**Regularization ablation** (Appendix E): final noisy samples";
@@ -956,6 +1036,19 @@ impl Experiment {
                 format!("GCL / demos = {}", ci(&r)),
                 if r.n < 2 { "— (one seed)" } else { "(a ratio, no claim)" },
             ));
+            if let Some(d) = &t.demonstrator {
+                let r = Summary::of(&samples(runs).iter().map(|v| v / d.samples).collect::<Vec<_>>());
+                rows.push((
+                    format!(
+                        "{}: final `{m}` relative to the demonstrator's expectation ({:.4})",
+                        method_name(*init),
+                        d.samples
+                    ),
+                    seeds(runs),
+                    format!("GCL / demonstrator = {}", ci(&r)),
+                    if r.n < 2 { "— (one seed)" } else { "(a ratio, no claim)" },
+                ));
+            }
         }
         if rows.is_empty() {
             return String::new();
@@ -1114,6 +1207,7 @@ impl Experiment {
             "compute_seconds": usage.compute_seconds,
             "peak_rss_bytes": {"agent": usage.peak_agent, "server": usage.peak_server},
             "demos": t.demo,
+            "demonstrator": t.demonstrator,
             "main": {
                 "gcl": t.main.gcl.iter().map(|(i, r)| json!({"init": init_name(*i), "runs": r})).collect::<Vec<_>>(),
                 "relent": t.main.relent,

@@ -1,6 +1,7 @@
 //! Local linear-Gaussian dynamics: the per-timestep fit with a normal-inverse-Wishart prior
 //! ([`lr_prior`], GPS's `DynamicsLRPrior`), the GMM the prior comes from ([`gmm`]) and the prior
-//! itself ([`prior_gmm`], GPS's `DynamicsPriorGMM`).
+//! itself ([`prior_gmm`], GPS's `DynamicsPriorGMM`), and samples drawn from a fit
+//! ([`synthetic`], to quadratize a learned cost on).
 //!
 //! Storage is nalgebra. The EM over thousands of `(x, u, x')` points is written so that its work
 //! is a few large products (the E-step as one `[N, D(D+1)/2] × [D(D+1)/2, K]` product on lifted
@@ -12,6 +13,7 @@
 pub mod gmm;
 pub mod lr_prior;
 pub mod prior_gmm;
+pub mod synthetic;
 
 use nalgebra::{DMatrix, DVector};
 
@@ -20,6 +22,7 @@ use crate::error::{Error, Result, check_finite};
 pub use gmm::Gmm;
 pub use lr_prior::{DynamicsFitConfig, fit_dynamics, gauss_fit_joint_prior, initial_state};
 pub use prior_gmm::{DynamicsPriorGmm, DynamicsPriorGmmConfig};
+pub use synthetic::synthetic_samples;
 
 /// A normal-inverse-Wishart prior on the joint Gaussian of `(x_t, u_t, x_{t+1})`: mean `mu0`,
 /// scatter `phi` (already multiplied by `m`, as GPS stores it), mean strength `m` and degrees of

@@ -10,12 +10,14 @@
 //! seed = 0
 //! init = "zero"                   # zero | lqr | demos
 //! action_model = "applied"        # applied | commanded
-//! demo_density = "pooled_in_sample" # pooled | pooled_in_sample | per_condition | per_condition_in_sample | true
+//! demo_density = "pooled_in_sample" # pooled | pooled_in_sample | per_condition | per_condition_in_sample | per_condition_prior | true
 //! demo_model = "regression"       # regression | state_independent | auto
+//! init_fit = "own_demos"          # init = "demos": own_demos | pooled_prior
 //!
 //! [policy]                        # the KL-constrained MaxEnt policy step
 //! kl_step = 1.0
 //! nu = 1.0                        # 0: no MaxEnt term
+//! synthetic_cost_samples = 0      # draws from the fitted dynamics to quadratize the cost on (GPS: 100)
 //!
 //! [cost]                          # c = ‖A f(x) + b‖² + w_u‖u‖²
 //! hidden = [40, 40]
@@ -45,7 +47,7 @@ use crate::cost::neural::{CostInit, NeuralCostConfig};
 use crate::error::{Error, Result};
 use crate::ioc::IocConfig;
 use crate::optimize::{ActionModel, OptimizeConfig};
-use crate::train::{CostInput, DemoDensity, DensityModel, GclConfig, PolicyInit, default_algorithm};
+use crate::train::{CostInput, DemoDensity, DensityModel, GclConfig, InitFit, PolicyInit, default_algorithm};
 
 /// The file's top level.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -77,6 +79,8 @@ pub struct TrainConfig {
     pub demo_density: DemoDensity,
     /// The fitted demo density's model.
     pub demo_model: DensityModel,
+    /// How `init = "demos"` fits each condition's first controller.
+    pub init_fit: InitFit,
     /// Environments stepped in parallel for `local:` addresses (0: one per core).
     pub parallel: usize,
     /// The policy step.
@@ -103,6 +107,7 @@ impl Default for TrainConfig {
             action_model: ActionModel::Applied,
             demo_density: DemoDensity::PooledInSample,
             demo_model: DensityModel::Regression,
+            init_fit: InitFit::OwnDemos,
             parallel: 0,
             policy: PolicyToml::default(),
             cost: CostToml::default(),
@@ -129,6 +134,9 @@ pub struct PolicyToml {
     pub prior_max_clusters: usize,
     /// Regularization of the dynamics fit.
     pub dynamics_regularization: f64,
+    /// Trajectories drawn from the fitted dynamics to quadratize the learned cost on, beside
+    /// the real samples (GPS's IOC experiments: 100; 0: the real samples only).
+    pub synthetic_cost_samples: usize,
 }
 
 impl Default for PolicyToml {
@@ -142,6 +150,7 @@ impl Default for PolicyToml {
             shared_prior: a.shared_prior,
             prior_max_clusters: a.prior.max_clusters,
             dynamics_regularization: a.dynamics.regularization,
+            synthetic_cost_samples: a.synthetic_cost_samples,
         }
     }
 }
@@ -191,6 +200,8 @@ impl TrainConfig {
         algorithm.shared_prior = p.shared_prior;
         algorithm.prior.max_clusters = p.prior_max_clusters;
         algorithm.dynamics.regularization = p.dynamics_regularization;
+        algorithm.synthetic_cost_samples = p.synthetic_cost_samples;
+        algorithm.synthetic_seed = self.seed;
         if !(p.kl_step > 0.0 && p.kl_step.is_finite() && p.nu >= 0.0 && p.nu.is_finite()) {
             return Err(Error::InvalidArgument(format!(
                 "policy.kl_step must be > 0 and policy.nu ≥ 0, got {} and {}",
@@ -236,6 +247,7 @@ impl TrainConfig {
             ioc: self.ioc,
             demo_density: self.demo_density,
             demo_model: self.demo_model,
+            init_fit: self.init_fit,
             cost_input: self.cost.input.unwrap_or(CostInput::Raw),
             ..GclConfig::default()
         })

@@ -76,6 +76,12 @@ pub enum DemoDensity {
     /// As `PerCondition`, every demo evaluated under the fit that saw it too.
     #[serde(alias = "fitted_in_sample")]
     PerConditionInSample,
+    /// One regression per condition on its own demos, however few, shrunk towards the pooled
+    /// demos by a normal-inverse-Wishart prior per step (mean and covariance of all demos'
+    /// `[x_t; u_t]`, strength [`DEMO_PRIOR_STRENGTH`]) — the way the dynamics fit borrows from
+    /// its GMM prior. The mean follows the condition's demos; the covariance cannot collapse
+    /// onto one or two of them. Each demo is evaluated in sample.
+    PerConditionPrior,
     /// The controllers that generated the demos (stored in the demos file): the paper's "true
     /// demo weights", known only for synthetic demos.
     True,
@@ -90,6 +96,20 @@ impl DemoDensity {
     fn per_condition(self) -> bool {
         matches!(self, DemoDensity::PerCondition | DemoDensity::PerConditionInSample)
     }
+}
+
+/// How [`PolicyInit::Demos`] fits a condition's first controller to the demos.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitFit {
+    /// A regression on the condition's own demos, all demos where it has fewer than two (the
+    /// first round's): with one or two demos in dX dimensions the gains off the line through
+    /// them are set by the regularization alone, and a single-demo condition gets a controller
+    /// fitted to every other start.
+    OwnDemos,
+    /// The regression of [`DemoDensity::PerConditionPrior`]: the mean follows the condition's
+    /// demos, the gains and noise are shrunk towards all demos'.
+    PooledPrior,
 }
 
 /// What the neural cost reads: the state as it comes, or rescaled by the demos' statistics
@@ -130,6 +150,8 @@ pub struct GclConfig {
     pub demo_fit_min_var: f64,
     /// The model of a fitted demo density.
     pub demo_model: DensityModel,
+    /// How [`PolicyInit::Demos`] fits the first controllers.
+    pub init_fit: InitFit,
     /// What the cost reads.
     pub cost_input: CostInput,
 }
@@ -145,6 +167,7 @@ impl Default for GclConfig {
             demo_fit_regularization: 1e-6,
             demo_fit_min_var: 1e-4,
             demo_model: DensityModel::Regression,
+            init_fit: InitFit::OwnDemos,
             cost_input: CostInput::Raw,
         }
     }
@@ -239,6 +262,16 @@ impl DemoData {
             densities = demos.controllers.clone();
             density_of_file_condition = (0..demos.conditions.len()).collect();
             density_of_demo = demos.condition.clone();
+        } else if density == DemoDensity::PerConditionPrior {
+            densities = (0..demos.conditions.len())
+                .map(|c| fit_with_pooled_prior(demos, &of_condition(c), &all, config))
+                .collect::<Result<Vec<_>>>()?;
+            notes.push(format!(
+                "{} demos: a regression per condition shrunk towards all of them (prior strength {DEMO_PRIOR_STRENGTH})",
+                demos.len()
+            ));
+            density_of_file_condition = (0..demos.conditions.len()).collect();
+            density_of_demo = demos.condition.clone();
         } else {
             // One fit per distinct set of demos (a single one when pooled).
             let mut sets: Vec<&Vec<usize>> = Vec::new();
@@ -297,15 +330,16 @@ impl DemoData {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        // The initial controllers are not densities: a regression on a condition's own demos
-        // (all demos where it has fewer than two) follows them most closely.
         let fitted = if config.init == PolicyInit::Demos {
             task.conditions
                 .iter()
                 .map(|e| {
                     let c = demos.conditions.iter().position(|c| c == e).unwrap_or(0);
                     let own = of_condition(c);
-                    fit_controller(demos, if own.len() >= 2 { &own } else { &all }, config)
+                    match config.init_fit {
+                        InitFit::OwnDemos => fit_controller(demos, if own.len() >= 2 { &own } else { &all }, config),
+                        InitFit::PooledPrior => fit_with_pooled_prior(demos, &own, &all, config),
+                    }
                 })
                 .collect::<Result<Vec<_>>>()?
         } else {
@@ -663,6 +697,66 @@ fn fit_controller(demos: &Demos, idx: &[usize], config: &GclConfig) -> Result<Li
     // the demos' and weight them as far likelier than they are.
     let n = idx.len();
     if n > dx + 1 { scale_covariance(&p, n as f64 / (n - dx - 1) as f64) } else { Ok(p) }
+}
+
+/// Pseudo-demos' worth of the pooled prior in [`DemoDensity::PerConditionPrior`] (its `m` and
+/// `n0`; GPS's dynamics prior uses strength 1 the same way).
+pub const DEMO_PRIOR_STRENGTH: f64 = 1.0;
+
+/// The regression of `u_t` on `x_t` over the demos `own` with, per step, a normal-inverse-
+/// Wishart prior from the demos `pool`: `μ0` their mean of `[x_t; u_t]`, `Φ = m Σ̂` their
+/// maximum-likelihood covariance, `m = n0 =` [`DEMO_PRIOR_STRENGTH`].
+fn fit_with_pooled_prior(
+    demos: &Demos,
+    own: &[usize],
+    pool: &[usize],
+    config: &GclConfig,
+) -> Result<LinearGaussianPolicy> {
+    use nalgebra::{DMatrix, DVector};
+    let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
+    if own.is_empty() || pool.len() < 2 {
+        return Err(Error::TooFewSamples {
+            what: "a demo density with a pooled prior".into(),
+            got: pool.len(),
+            need: 2,
+        });
+    }
+    let point = |i: usize, s: usize| {
+        let mut z = DVector::<f64>::zeros(dx + du);
+        z.rows_mut(0, dx).copy_from_slice(&demos.states[(i * (t + 1) + s) * dx..][..dx]);
+        z.rows_mut(dx, du).copy_from_slice(&demos.commanded[(i * t + s) * du..][..du]);
+        z
+    };
+    let m = DEMO_PRIOR_STRENGTH;
+    let (mut gain, mut bias, mut covar) = (Vec::with_capacity(t), Vec::with_capacity(t), Vec::with_capacity(t));
+    for s in 0..t {
+        let mut mu0 = DVector::<f64>::zeros(dx + du);
+        for &i in pool {
+            mu0 += point(i, s);
+        }
+        mu0 /= pool.len() as f64;
+        let mut phi = DMatrix::<f64>::zeros(dx + du, dx + du);
+        for &i in pool {
+            let d = point(i, s) - &mu0;
+            phi += &d * d.transpose();
+        }
+        phi *= m / pool.len() as f64;
+        let prior = crate::dynamics::NiwPrior { mu0, phi, m, n0: m };
+        let mut pts = DMatrix::<f64>::zeros(own.len(), dx + du);
+        for (r, &i) in own.iter().enumerate() {
+            pts.row_mut(r).copy_from(&point(i, s).transpose());
+        }
+        let (k, kb, mut sigma) =
+            crate::dynamics::lr_prior::gauss_fit_joint_prior(&pts, Some(&prior), dx, config.demo_fit_regularization)?;
+        sigma = (&sigma + sigma.transpose()) * 0.5;
+        for j in 0..du {
+            sigma[(j, j)] += config.demo_fit_min_var;
+        }
+        gain.push(k);
+        bias.push(kb);
+        covar.push(sigma);
+    }
+    LinearGaussianPolicy::new(gain, bias, covar)
 }
 
 /// The model of a fitted demo density.
@@ -1117,5 +1211,37 @@ mod tests {
         };
         let old = [d(0, &own), d(19, &single_under_rest)];
         assert!(spread(&old) > bound(&demos), "the old fits were degenerate: {old:?}");
+    }
+
+    #[test]
+    fn per_condition_densities_with_a_pooled_prior_follow_their_demos_without_collapsing() {
+        let (demos, task) = reacher_like(&[2, 2, 2, 2, 2, 2, 2, 2, 1, 1, 1, 1], 1);
+        let config = GclConfig { demo_density: DemoDensity::PerConditionPrior, ..GclConfig::default() };
+        let data = DemoData::new(&demos, &task, &config).unwrap();
+        assert_eq!(data.densities.len(), demos.conditions.len(), "one density per condition");
+        let ll = demo_log_q(&data);
+        let bound = 2.0 * (demos.horizon * demos.du) as f64;
+        assert!(ll.iter().all(|v| v.is_finite()) && spread(&ll) < bound, "log q spans {}: {ll:?}", spread(&ll));
+        // The covariance keeps the pooled scale: no step's noise collapses onto one demo.
+        let pooled = GclConfig { demo_density: DemoDensity::PooledInSample, ..GclConfig::default() };
+        let pooled = DemoData::new(&demos, &task, &pooled).unwrap();
+        let min_eig = |p: &LinearGaussianPolicy| {
+            (0..demos.horizon).map(|t| p.covar(t).symmetric_eigenvalues().min()).fold(f64::INFINITY, f64::min)
+        };
+        let floor = 0.1 * min_eig(&pooled.densities[0]);
+        for (c, p) in data.densities.iter().enumerate() {
+            assert!(min_eig(p) > floor, "condition {c}: smallest noise variance {} under {floor}", min_eig(p));
+        }
+        // The mean follows the condition's own demo: a single-demo condition's demo is likelier
+        // under its own density than under the pooled one.
+        let (t, dx, du) = (demos.horizon, demos.dx, demos.du);
+        let i = demos.len() - 1;
+        let own = data.densities[demos.condition[i]]
+            .log_likelihood(&demos.states[i * (t + 1) * dx..][..(t + 1) * dx], &demos.commanded[i * t * du..][..t * du])
+            .unwrap();
+        let all = pooled.densities[0]
+            .log_likelihood(&demos.states[i * (t + 1) * dx..][..(t + 1) * dx], &demos.commanded[i * t * du..][..t * du])
+            .unwrap();
+        assert!(own > all, "own {own} vs pooled {all}");
     }
 }
