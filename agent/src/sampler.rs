@@ -103,6 +103,7 @@ impl Sampler {
                 (envs[0].spec().clone(), Backend::Local { envs })
             }
             a @ Address::Grpc { .. } => connect_grpc(&a.to_string(), opts, None).map_err(bridge_err)?,
+            Address::Framed { endpoint } => connect_framed(&endpoint, opts).map_err(bridge_err)?,
             Address::Spawn { env_id } => {
                 let spawn = SpawnOptions {
                     max_num_envs: (opts.parallel > 0).then(|| u32::try_from(opts.parallel).unwrap_or(u32::MAX)),
@@ -324,6 +325,33 @@ fn connect_grpc(
         Ok::<_, BridgeError>(client.open(&options).await?)
     })?;
     Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server }))
+}
+
+/// The framed fast path: one session on one socket, `opts.parallel` instances in it (capped
+/// by the server's `max_num_envs`, asked on a handshake first).
+fn connect_framed(
+    endpoint: &gymwire_bridge::framed::Endpoint,
+    opts: &SamplerOptions,
+) -> std::result::Result<(EnvSpec, Backend), BridgeError> {
+    let runtime = client_runtime(1, "gcl-sampler", &endpoint.to_string())?;
+    let mut options = OpenOptions::env(opts.env_id.clone().unwrap_or_default());
+    options.num_envs = u32::try_from(opts.parallel).unwrap_or(u32::MAX);
+    let config = opts.client.clone().with_env_auth()?;
+    let session = runtime.block_on(async {
+        if opts.parallel > 0 {
+            let mut link = gymwire_bridge::framed::FramedLink::connect(
+                endpoint,
+                config.token.as_ref(),
+                config.connect_timeout,
+                config.max_message_bytes,
+            )
+            .await?;
+            let h = link.handshake(&options.env_id).await?;
+            options.num_envs = options.num_envs.min(h.max_num_envs.max(1));
+        }
+        Ok::<_, BridgeError>(gymwire_bridge::grpc_client::Session::open_framed(endpoint, &options, &config).await?)
+    })?;
+    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server: None }))
 }
 
 /// Splits the batch into contiguous chunks, one per env, run on scoped threads.

@@ -6,7 +6,7 @@ use std::process::Command;
 use std::sync::Arc;
 
 use gymwire_bridge::zenoh_transport::{ZenohOptions, serve_zenoh};
-use gymwire_bridge::{EnvServer, ServerConfig};
+use gymwire_bridge::{ServerConfig, Service};
 
 #[test]
 fn gcl_optimize_spreads_its_rollouts_over_the_zenoh_workers() {
@@ -18,7 +18,7 @@ fn gcl_optimize_spreads_its_rollouts_over_the_zenoh_workers() {
     for (i, endpoint) in endpoints.iter().enumerate() {
         let registry = gymwire_envs::registry().only("PointMass-v0").unwrap();
         let ids = registry.ids();
-        let backend = Arc::new(EnvServer::new(registry, ServerConfig::default()));
+        let backend = Arc::new(Service::new(registry, ServerConfig::default()));
         let opts = ZenohOptions { listen: vec![endpoint.clone()], ..ZenohOptions::default() };
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

@@ -1,4 +1,5 @@
 //! Env addresses: `grpc://HOST:PORT` or `grpcs://HOST:PORT` (a server, plaintext or TLS),
+//! `tcp://HOST:PORT` or `unix:PATH` (a server's framed fast path), `zenoh:KEYEXPR`,
 //! `local:ENV_ID` (in-process) and `spawn:ENV_ID` (a Python server started for the caller).
 
 use std::fmt;
@@ -14,6 +15,11 @@ pub enum Address {
         authority: String,
         /// `grpcs://`: TLS (see [`crate::auth`]).
         tls: bool,
+    },
+    /// A server's framed fast path, `tcp://HOST:PORT` or `unix:PATH` (see [`crate::framed`]).
+    Framed {
+        /// Where.
+        endpoint: crate::framed::Endpoint,
     },
     /// An env of the native registry in this process, `local:ENV_ID`.
     Local {
@@ -49,6 +55,9 @@ impl Address {
             }
             return Ok(Address::Grpc { authority: rest.to_string(), tls });
         }
+        if s.starts_with("tcp://") || s.starts_with("unix:") {
+            return Ok(Address::Framed { endpoint: crate::framed::Endpoint::parse(s)? });
+        }
         if let Some(id) = s.strip_prefix("local:") {
             if id.is_empty() {
                 return Err(bad("expected local:ENV_ID, e.g. local:Nav2D-v0"));
@@ -69,7 +78,10 @@ impl Address {
             }
             return Ok(Address::Spawn { env_id: id.to_string() });
         }
-        Err(bad("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), zenoh:KEYEXPR, local:ENV_ID or spawn:ENV_ID"))
+        Err(bad(
+            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT or unix:PATH (framed), zenoh:KEYEXPR, \
+             local:ENV_ID or spawn:ENV_ID",
+        ))
     }
 }
 
@@ -78,6 +90,7 @@ impl fmt::Display for Address {
         match self {
             Address::Grpc { authority, tls: false } => write!(f, "grpc://{authority}"),
             Address::Grpc { authority, tls: true } => write!(f, "grpcs://{authority}"),
+            Address::Framed { endpoint } => write!(f, "{endpoint}"),
             Address::Local { env_id } => write!(f, "local:{env_id}"),
             Address::Spawn { env_id } => write!(f, "spawn:{env_id}"),
             Address::Zenoh { keyexpr } => write!(f, "zenoh:{keyexpr}"),
@@ -103,6 +116,12 @@ mod tests {
         assert_eq!(Address::parse("zenoh:gymwire/**").unwrap(), Address::Zenoh { keyexpr: "gymwire/**".into() });
         assert!(Address::parse("zenoh:other/**").is_err());
         assert_eq!(Address::parse("local:Nav2D-v0").unwrap(), Address::Local { env_id: "Nav2D-v0".into() });
+        for a in ["tcp://127.0.0.1:5000", "unix:/tmp/g.sock"] {
+            assert_eq!(Address::parse(a).unwrap().to_string(), a);
+        }
+        for bad in ["tcp://nohost", "tcp://h:99999", "unix:"] {
+            assert!(Address::parse(bad).is_err(), "{bad}");
+        }
         assert_eq!(
             Address::parse("spawn:gymwire/PegInsertion-v0").unwrap(),
             Address::Spawn { env_id: "gymwire/PegInsertion-v0".into() }

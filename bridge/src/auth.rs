@@ -245,6 +245,11 @@ fn same_bytes(a: &[u8], b: &[u8]) -> bool {
     a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
+/// Whether `given` is `expected`, compared in equal time (the framed path's token check).
+pub(crate) fn token_matches(expected: &Token, given: &[u8]) -> bool {
+    same_bytes(given, expected.expose().as_bytes())
+}
+
 impl Interceptor for TokenCheck {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
         let Some(expected) = &self.0 else { return Ok(request) };

@@ -21,6 +21,7 @@ use gymwire_proto::{Code, Dict, EnvSpec, Error, PROTOCOL_VERSION, Result, Step, 
 use crate::auth::Authorization;
 use crate::config::ClientConfig;
 use crate::error::BridgeError;
+use crate::framed::{Endpoint as Endpoint_, FramedLink};
 
 /// What a server said in its handshake, decoded and validated.
 #[derive(Clone, Debug)]
@@ -282,8 +283,17 @@ impl Client {
 }
 
 enum Link {
-    Stream { tx: mpsc::Sender<pb::SessionRequest>, rx: Streaming<pb::SessionResponse> },
-    Unary { client: Box<Client>, ready: VecDeque<Result<Resp>> },
+    Stream {
+        tx: mpsc::Sender<pb::SessionRequest>,
+        rx: Streaming<pb::SessionResponse>,
+    },
+    Unary {
+        client: Box<Client>,
+        ready: VecDeque<Result<Resp>>,
+    },
+    /// The framed fast path (`tcp://`, `unix:`); requests are written on `send` and flushed
+    /// when a reply is awaited, so that pipelined requests share one write.
+    Framed(Box<FramedLink>),
 }
 
 /// An open session: env instances on the server, driven by typed calls.
@@ -340,6 +350,30 @@ macro_rules! expect_resp {
 }
 
 impl Session {
+    /// Opens a session over the framed fast path (`tcp://HOST:PORT`, `unix:PATH`; see
+    /// [`crate::framed`]), sending `config.token` first where set.
+    pub async fn open_framed(
+        endpoint: &Endpoint_,
+        opts: &OpenOptions,
+        config: &ClientConfig,
+    ) -> Result<Session, BridgeError> {
+        let link =
+            FramedLink::connect(endpoint, config.token.as_ref(), config.connect_timeout, config.max_message_bytes)
+                .await?;
+        let mut session = Session {
+            link: Link::Framed(Box::new(link)),
+            handshake: None,
+            session_id: String::new(),
+            next_id: 0,
+            timeout: config.timeout,
+        };
+        match session.call(Req::Open(opts.to_pb())).await? {
+            Resp::Open(o) => session.opened(o)?,
+            other => return Err(unexpected("open", &other).into()),
+        }
+        Ok(session)
+    }
+
     fn opened(&mut self, o: pb::OpenResponse) -> Result<()> {
         self.session_id = o.session_id;
         self.handshake = Some(Handshake::from_pb(
@@ -385,6 +419,7 @@ impl Session {
                 };
                 ready.push_back(r);
             }
+            Link::Framed(link) => link.send(&pb::SessionRequest { id, kind: Some(kind) }).await?,
         }
         Ok(id)
     }
@@ -405,6 +440,17 @@ impl Session {
             Link::Unary { ready, .. } => ready
                 .pop_front()
                 .ok_or_else(|| Error::FailedPrecondition("recv without a request in flight".into()))??,
+            Link::Framed(link) => {
+                link.flush().await?;
+                tokio::time::timeout(self.timeout, link.recv())
+                    .await
+                    .map_err(|_| Error::Remote {
+                        code: Code::DeadlineExceeded,
+                        message: format!("no reply within {:?}", self.timeout),
+                    })??
+                    .kind
+                    .ok_or_else(|| Error::InvalidArgument("reply has no result".into()))?
+            }
         };
         match kind {
             Resp::Error(s) => Err(Error::remote(s.code, s.message)),

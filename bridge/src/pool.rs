@@ -28,9 +28,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use gymwire_proto::Code;
 use tokio::sync::watch;
 use tokio::task::JoinSet;
-use tonic::Code;
 
 use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
@@ -57,7 +57,7 @@ pub enum WorkerSource {
         /// The address.
         address: String,
     },
-    /// Any [`Backend`] in this process (an [`crate::EnvServer`], a test double), under `name`.
+    /// Any [`Backend`] in this process (a [`crate::Service`], a test double), under `name`.
     Backend {
         /// How events and stats name it.
         name: String,
@@ -750,7 +750,7 @@ fn prefix_error(e: Error, what: &str) -> Error {
 }
 
 fn unavailable(message: String) -> Error {
-    Error::Remote { code: gymwire_proto::Code::Unavailable, message }
+    Error::Remote { code: Code::Unavailable, message }
 }
 
 /// One job on one worker: a session (an idle one, or a new one), one `Rollout` call.

@@ -48,6 +48,22 @@ impl RemoteEnv {
         Ok(RemoteEnv { runtime, session: Mutex::new(Some(session)), spec, supports_state, server: None, bridge: None })
     }
 
+    /// Opens one instance over the framed fast path (`tcp://HOST:PORT`, `unix:PATH`).
+    pub fn connect_framed(
+        endpoint: &crate::framed::Endpoint,
+        opts: &OpenOptions,
+        config: ClientConfig,
+    ) -> Result<RemoteEnv, BridgeError> {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| BridgeError::Connect { addr: endpoint.to_string(), reason: e.to_string() })?;
+        let session = runtime.block_on(Session::open_framed(endpoint, opts, &config))?;
+        let spec = session.spec().clone();
+        let supports_state = session.handshake().has("state");
+        Ok(RemoteEnv { runtime, session: Mutex::new(Some(session)), spec, supports_state, server: None, bridge: None })
+    }
+
     /// Runs `f` on the open session.
     fn with<T>(&self, f: impl AsyncFnOnce(&mut Session) -> Result<T>) -> Result<T> {
         let mut guard = self.session.lock().map_err(|_| Error::Env("RemoteEnv session lock poisoned".into()))?;
@@ -99,6 +115,10 @@ pub fn make_env(address: &str, config: ClientConfig) -> Result<Box<dyn Env>, Bri
     match Address::parse(address)? {
         Address::Local { env_id } => Ok(gymwire_envs::registry().make(&env_id, None)?),
         a @ Address::Grpc { .. } => Ok(Box::new(RemoteEnv::connect(&a.to_string(), &OpenOptions::default(), config)?)),
+        // No keepalive to service between calls: a plain socket needs no background worker.
+        Address::Framed { endpoint } => {
+            Ok(Box::new(RemoteEnv::connect_framed(&endpoint, &OpenOptions::default(), config)?))
+        }
         Address::Spawn { env_id } => {
             let server = crate::spawn::SpawnedServer::start(&env_id, &crate::spawn::SpawnOptions::default())?;
             let mut env = RemoteEnv::connect(server.authority(), &OpenOptions::default(), config)?;

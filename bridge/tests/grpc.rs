@@ -56,9 +56,12 @@ fn local_addresses_make_native_envs_and_bad_ones_say_why() {
     env.reset(Some(0), &Dict::new()).unwrap();
     let e = make_env("local:Nope-v1", ClientConfig::default()).err().unwrap().to_string();
     assert!(e.contains("available: PointMass-v0, Nav2D-v0"), "{e}");
-    let e = make_env("tcp://x:1", ClientConfig::default()).err().unwrap().to_string();
+    let e = make_env("udp://x:1", ClientConfig::default()).err().unwrap().to_string();
     assert!(
-        e.contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), zenoh:KEYEXPR, local:ENV_ID or spawn:ENV_ID"),
+        e.contains(
+            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT or unix:PATH (framed), zenoh:KEYEXPR, \
+             local:ENV_ID or spawn:ENV_ID"
+        ),
         "{e}"
     );
 }

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use gymwire_bridge::pool::{PoolConfig, PoolEvent, WorkerPool, WorkerSource};
 use gymwire_bridge::zenoh_transport::{ZenohOptions, serve_zenoh};
-use gymwire_bridge::{EnvServer, ServerConfig};
+use gymwire_bridge::{ServerConfig, Service};
 use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::rollout::{Noise, RolloutSpec, Trajectory, rollout};
 use gymwire_proto::{Dict, Env, EnvSpec, Registry, Step, Value};
@@ -70,7 +70,7 @@ impl ZWorker {
     async fn start_with(ns: &str, name: &str, delay: Duration, connect: &[String]) -> ZWorker {
         let stall = Arc::new(AtomicBool::new(false));
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let server = EnvServer::new(registry(delay, stall.clone()), ServerConfig::default());
+        let server = Service::new(registry(delay, stall.clone()), ServerConfig::default());
         let opts = ZenohOptions { listen: vec![endpoint.clone()], connect: connect.to_vec(), ..Default::default() };
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<()>();

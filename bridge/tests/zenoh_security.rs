@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use gymwire_bridge::zenoh_transport::{Backend, ZenohClient, ZenohOptions, serve_zenoh};
-use gymwire_bridge::{BridgeError, EnvServer, ServerConfig};
+use gymwire_bridge::{BridgeError, ServerConfig, Service};
 use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
 use prost::Message;
 use rcgen::{
@@ -179,7 +179,7 @@ impl Net {
     async fn worker(&self, name: &str) -> Worker {
         let registry = gymwire_envs::registry().only(ENV).unwrap();
         let ids = registry.ids();
-        let backend = Arc::new(EnvServer::new(registry, ServerConfig::default()));
+        let backend = Arc::new(Service::new(registry, ServerConfig::default()));
         let opts = self.options("worker");
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
         let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -248,15 +248,15 @@ async fn workers_until(session: &zenoh::Session, want: &str) -> Vec<String> {
 }
 
 /// A handshake with worker `key` over `session`.
-async fn handshake(session: &zenoh::Session, key: &str) -> Result<pb::HandshakeResponse, tonic::Status> {
+async fn handshake(session: &zenoh::Session, key: &str) -> Result<pb::HandshakeResponse, gymwire_proto::Error> {
     let client = ZenohClient::attach(session.clone(), key, CALL);
     tokio::time::timeout(BOUND, client.handshake(pb::HandshakeRequest::default())).await.expect("bounded by CALL")
 }
 
 /// Asserts that a call failed as a query that got no reply does (not with an error reply).
-fn assert_unanswered<T: std::fmt::Debug>(r: Result<T, tonic::Status>, who: &str) {
+fn assert_unanswered<T: std::fmt::Debug>(r: Result<T, gymwire_proto::Error>, who: &str) {
     let e = r.expect_err(&format!("{who}: expected no reply"));
-    assert_eq!(e.code(), tonic::Code::Unavailable, "{who}: {e:?}");
+    assert_eq!(e.code(), gymwire_proto::Code::Unavailable, "{who}: {e:?}");
     assert!(e.message().contains("no reply from worker"), "{who}: {e:?}");
 }
 

@@ -588,16 +588,17 @@ impl Experiment {
                 }
                 registry.make(&env_id, mode)?
             }
-            a @ Address::Grpc { .. } => {
+            a @ (Address::Grpc { .. } | Address::Framed { .. }) => {
                 let opts = gymwire_bridge::OpenOptions {
                     render_mode: mode.map(String::from),
                     ..gymwire_bridge::OpenOptions::env("")
                 };
-                match gymwire_bridge::RemoteEnv::connect(
-                    &a.to_string(),
-                    &opts,
-                    gymwire_bridge::ClientConfig::from_env()?,
-                ) {
+                let config = gymwire_bridge::ClientConfig::from_env()?;
+                let env = match &a {
+                    Address::Framed { endpoint } => gymwire_bridge::RemoteEnv::connect_framed(endpoint, &opts, config),
+                    _ => gymwire_bridge::RemoteEnv::connect(&a.to_string(), &opts, config),
+                };
+                match env {
                     Ok(e) => Box::new(e),
                     // A server whose env cannot render refuses the mode at open.
                     Err(e) if e.to_string().contains("render_mode") => return Ok(None),

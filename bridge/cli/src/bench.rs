@@ -149,27 +149,73 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
         })),
     }
     .encoded_len();
-    let raw = raw_tcp(req_len, resp_len, args.steps as usize).await?;
-    let raw_p50 = {
-        let s = stats(format!("raw TCP ping-pong ({req_len} B → {resp_len} B)"), raw);
-        let p = s.p50;
-        rows.push(s);
-        p
-    };
-
-    // Session stream, one step per round trip.
-    let mut d = Vec::with_capacity(args.steps as usize);
-    for _ in 0..args.steps {
-        let t0 = Instant::now();
-        let st = s.step(0, &action).await?;
-        d.push(t0.elapsed());
-        if st.terminated || st.truncated {
-            s.reset(0, None, &Dict::new()).await?;
+    // Per-step round trips on every path, taking turns. On this 2-core VM a cross-thread
+    // wake-up costs 5–90 µs depending on whether the other core sleeps, and series timed one
+    // after another disagreed by up to 10× from run to run.
+    let n = args.steps as usize;
+    let echo_rt = crate::server_runtime()?;
+    let mut framed = start_framed(&spec.id).await?;
+    let timed = async {
+        let mut tcp_echo = echo_tcp(&echo_rt, req_len, resp_len).await?;
+        let mut unix_echo = echo_unix(&echo_rt, req_len, resp_len).await?;
+        let out = vec![1u8; req_len];
+        let mut inb = vec![0u8; resp_len];
+        let paths = 3 + framed.as_ref().map_or(0, |f| f.sessions.len());
+        let mut d: Vec<Vec<Duration>> = vec![Vec::with_capacity(n); paths];
+        // Blocks of BLOCK consecutive round trips per path, the paths taking turns: within a block
+        // a path runs warm, as it does in use; across blocks every path samples the same machine.
+        const BLOCK: usize = 100;
+        for _ in 0..n.div_ceil(BLOCK) {
+            for (k, (_, fs)) in framed.iter_mut().flat_map(|f| f.sessions.iter_mut()).enumerate() {
+                for _ in 0..BLOCK {
+                    let t0 = Instant::now();
+                    let st = fs.step(0, &action).await?;
+                    d[3 + k].push(t0.elapsed());
+                    if st.terminated || st.truncated {
+                        fs.reset(0, None, &Dict::new()).await?;
+                    }
+                }
+            }
+            for _ in 0..BLOCK {
+                let t0 = Instant::now();
+                tcp_echo.write_all(&out).await?;
+                tcp_echo.read_exact(&mut inb).await?;
+                d[0].push(t0.elapsed());
+            }
+            for _ in 0..BLOCK {
+                let t0 = Instant::now();
+                unix_echo.1.write_all(&out).await?;
+                unix_echo.1.read_exact(&mut inb).await?;
+                d[1].push(t0.elapsed());
+            }
+            for _ in 0..BLOCK {
+                let t0 = Instant::now();
+                let st = s.step(0, &action).await?;
+                d[2].push(t0.elapsed());
+                if st.terminated || st.truncated {
+                    s.reset(0, None, &Dict::new()).await?;
+                }
+            }
         }
+        let _ = std::fs::remove_file(&unix_echo.0);
+        Ok::<_, anyhow::Error>(d)
     }
-    let stream = stats("gRPC session stream step", d);
-    let stream_p50 = stream.p50;
-    rows.push(stream);
+    .await;
+    echo_rt.shutdown_background();
+    let mut d = timed?.into_iter();
+    let raw = stats(format!("raw TCP ping-pong ({req_len} B → {resp_len} B)"), d.next().unwrap_or_default());
+    let raw_unix =
+        stats(format!("raw Unix-socket ping-pong ({req_len} B → {resp_len} B)"), d.next().unwrap_or_default());
+    let stream = stats("gRPC session stream step", d.next().unwrap_or_default());
+    let (raw_p50, raw_unix_p50, stream_p50) = (raw.p50, raw_unix.p50, stream.p50);
+    rows.extend([raw, raw_unix, stream]);
+    let names: Vec<String> = framed.iter().flat_map(|f| f.sessions.iter().map(|(n, _)| n.clone())).collect();
+    let mut framed_p50 = Vec::new();
+    for (name, series) in names.into_iter().zip(d) {
+        let r = stats(format!("framed step ({name})"), series);
+        framed_p50.push(r.p50);
+        rows.push(r);
+    }
 
     // Unary calls on a server-held session.
     let mut u = client.open_unary(&OpenOptions::env(spec.id.clone())).await?;
@@ -241,8 +287,49 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
             ));
         }
         rows.push(r);
+        match framed.as_mut() {
+            Some(f) => {
+                let (tcp, unix) = (framed_p50[0], framed_p50[1]);
+                targets.push(format!(
+                    "framed TCP step p50 / raw TCP p50 = {:.2} (target ≤ 1.3); framed Unix step p50 / raw Unix p50 = {:.2}; \
+                     framed Unix / framed TCP p50 = {:.2} (target < 1)",
+                    tcp / raw_p50,
+                    unix / raw_unix_p50,
+                    unix / tcp
+                ));
+                let fs = &mut f.sessions[0].1;
+                let mut d = Vec::with_capacity(args.rollouts as usize);
+                for k in 0..args.rollouts {
+                    let spec_k = RolloutSpec {
+                        reset_seed: Some(k as u64),
+                        reset_options: Dict::new(),
+                        noise: Noise::Seed(k as u64),
+                    };
+                    let t0 = Instant::now();
+                    fs.rollout(horizon, Some(&ctrl), &[(spec_k, None)]).await?;
+                    d.push(t0.elapsed());
+                }
+                let r = stats(format!("framed server-side rollout, T = {horizon} (TCP)"), d);
+                if let Some(m) = inproc_mean {
+                    let fastest = tcp.min(unix).min(stream_p50);
+                    let budget = 2.0 * fastest + horizon as f64 * m;
+                    targets.push(format!(
+                        "framed rollout p50 = {:.1} µs vs budget 2 × fastest step p50 + {horizon} × in-process step = {budget:.1} µs: {:.2} of budget (target ≤ 1)",
+                        r.p50,
+                        r.p50 / budget
+                    ));
+                }
+                rows.push(r);
+            }
+            None => {
+                targets.push(format!("framed path: not timed ({} is not a native env served in this process)", spec.id))
+            }
+        }
     }
     s.close().await?;
+    if let Some(f) = framed {
+        f.stop().await;
+    }
     Ok((rows, targets))
 }
 
@@ -256,8 +343,7 @@ async fn time_zenoh(env_id: &str, action: &Value, n: usize) -> Result<Stats> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let ids = registry.ids();
-    let backend =
-        std::sync::Arc::new(gymwire_bridge::EnvServer::new(registry, gymwire_bridge::ServerConfig::default()));
+    let backend = std::sync::Arc::new(gymwire_bridge::Service::new(registry, gymwire_bridge::ServerConfig::default()));
     let listen = ZenohOptions { listen: vec![endpoint.clone()], ..ZenohOptions::default() };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     // The worker gets a runtime of its own, as a separate process would have.
@@ -298,29 +384,76 @@ async fn time_zenoh(env_id: &str, action: &Value, n: usize) -> Result<Stats> {
     Ok(stats("zenoh step (query/reply, loopback TCP)", d))
 }
 
-fn time_local(env: &mut dyn Env, action: &Value, n: usize) -> Result<Vec<Duration>> {
-    env.reset(Some(0), &Dict::new())?;
-    let mut d = Vec::with_capacity(n);
-    for _ in 0..n {
-        let t0 = Instant::now();
-        let st = env.step(action)?;
-        d.push(t0.elapsed());
-        if st.terminated || st.truncated {
-            env.reset(None, &Dict::new())?;
-        }
-    }
-    Ok(d)
+/// The framed fast path to an env served in this process (a runtime of its own, as a server
+/// process would have) on loopback TCP and on a Unix socket, a session open on each.
+struct FramedBench {
+    rt: tokio::runtime::Runtime,
+    servers: Vec<gymwire_bridge::framed::FramedServer>,
+    sessions: Vec<(String, gymwire_bridge::grpc_client::Session)>,
+    dir: std::path::PathBuf,
 }
 
-/// Ping-pong of `req` bytes out and `resp` bytes back over loopback TCP with TCP_NODELAY. The
-/// echo side runs on a runtime of its own, like the in-process env server, so the floor crosses
-/// threads as a gRPC round trip does.
-async fn raw_tcp(req: usize, resp: usize, n: usize) -> Result<Vec<Duration>> {
-    let rt = crate::server_runtime()?;
+impl FramedBench {
+    async fn stop(self) {
+        for (_, s) in self.sessions {
+            let _ = s.close().await;
+        }
+        for server in self.servers {
+            let _ = self.rt.spawn(server.shutdown()).await;
+        }
+        self.rt.shutdown_background();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// [`FramedBench`] for `env_id`; `None` when it is not a native env.
+async fn start_framed(env_id: &str) -> Result<Option<FramedBench>> {
+    use gymwire_bridge::framed::{self, Endpoint};
+    let Ok(registry) = gymwire_envs::registry().only(env_id) else { return Ok(None) };
+    let service = gymwire_bridge::Service::new(registry, gymwire_bridge::ServerConfig::default());
+    let dir = std::env::temp_dir().join(format!("gymwire-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let mut f = FramedBench { rt: crate::server_runtime()?, servers: Vec::new(), sessions: Vec::new(), dir };
+    let endpoints =
+        [("TCP", Endpoint::Tcp("127.0.0.1:0".into())), ("Unix socket", Endpoint::Unix(f.dir.join("env.sock")))];
+    for (name, ep) in endpoints {
+        let svc = service.clone();
+        let opened = async {
+            let server = f.rt.spawn(async move { framed::spawn(svc, &ep).await }).await??;
+            let config = ClientConfig::from_env()?;
+            let s =
+                gymwire_bridge::grpc_client::Session::open_framed(server.endpoint(), &OpenOptions::default(), &config)
+                    .await;
+            Ok::<_, anyhow::Error>((server, s))
+        }
+        .await;
+        match opened {
+            Ok((server, Ok(mut s))) => {
+                f.servers.push(server);
+                s.reset(0, Some(0), &Dict::new()).await?;
+                f.sessions.push((name.to_string(), s));
+            }
+            Ok((server, Err(e))) => {
+                f.servers.push(server);
+                f.stop().await;
+                return Err(e.into());
+            }
+            Err(e) => {
+                f.stop().await;
+                return Err(e);
+            }
+        }
+    }
+    Ok(Some(f))
+}
+
+/// A loopback TCP echo on `rt` (the floor: it crosses threads and the kernel as a transport's
+/// round trip does, with no framing), `req` bytes in and `resp` bytes out per round.
+async fn echo_tcp(rt: &tokio::runtime::Runtime, req: usize, resp: usize) -> Result<TcpStream> {
     let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
     listener.set_nonblocking(true)?;
     let addr = listener.local_addr()?;
-    let server = rt.spawn(async move {
+    rt.spawn(async move {
         let listener = TcpListener::from_std(listener)?;
         let (mut sock, _) = listener.accept().await?;
         sock.set_nodelay(true)?;
@@ -333,19 +466,47 @@ async fn raw_tcp(req: usize, resp: usize, n: usize) -> Result<Vec<Duration>> {
             sock.write_all(&out).await?;
         }
     });
-    let mut sock = TcpStream::connect(addr).await?;
+    let sock = TcpStream::connect(addr).await?;
     sock.set_nodelay(true)?;
-    let out = vec![1u8; req];
-    let mut inb = vec![0u8; resp];
+    Ok(sock)
+}
+
+/// [`echo_tcp`] over a Unix socket; returns its path with the connection.
+async fn echo_unix(
+    rt: &tokio::runtime::Runtime,
+    req: usize,
+    resp: usize,
+) -> Result<(std::path::PathBuf, tokio::net::UnixStream)> {
+    let path = std::env::temp_dir().join(format!("gymwire-bench-echo-{}.sock", std::process::id()));
+    let _ = std::fs::remove_file(&path);
+    let listener = std::os::unix::net::UnixListener::bind(&path)?;
+    listener.set_nonblocking(true)?;
+    rt.spawn(async move {
+        let listener = tokio::net::UnixListener::from_std(listener)?;
+        let (mut sock, _) = listener.accept().await?;
+        let mut inb = vec![0u8; req];
+        let out = vec![7u8; resp];
+        loop {
+            if sock.read_exact(&mut inb).await.is_err() {
+                return Ok::<_, std::io::Error>(());
+            }
+            sock.write_all(&out).await?;
+        }
+    });
+    let sock = tokio::net::UnixStream::connect(&path).await?;
+    Ok((path, sock))
+}
+
+fn time_local(env: &mut dyn Env, action: &Value, n: usize) -> Result<Vec<Duration>> {
+    env.reset(Some(0), &Dict::new())?;
     let mut d = Vec::with_capacity(n);
     for _ in 0..n {
         let t0 = Instant::now();
-        sock.write_all(&out).await?;
-        sock.read_exact(&mut inb).await?;
+        let st = env.step(action)?;
         d.push(t0.elapsed());
+        if st.terminated || st.truncated {
+            env.reset(None, &Dict::new())?;
+        }
     }
-    drop(sock);
-    let _ = server.await;
-    rt.shutdown_background();
     Ok(d)
 }

@@ -19,7 +19,7 @@ use clap::Args;
 
 use gymwire_bridge::pool::{PoolConfig, WorkerPool, WorkerSource};
 use gymwire_bridge::zenoh_transport::{ZenohOptions, serve_zenoh};
-use gymwire_bridge::{EnvServer, ServerConfig};
+use gymwire_bridge::{ServerConfig, Service};
 use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::rollout::{Noise, RolloutSpec};
 use gymwire_proto::{Dict, Registry};
@@ -298,7 +298,7 @@ pub(crate) async fn sim_host(args: &BenchPoolArgs, router_ep: &str) -> Result<()
     let client = ZenohOptions { connect: vec![router_ep.into()], mode: Some("client".into()), ..Default::default() };
     // The sleeping steps leave the async workers (the server does so for slow calls): the
     // workers need threads, not cores.
-    let server = Arc::new(EnvServer::new(sleeping_registry(args.sim_step_ms)?, ServerConfig::default()));
+    let server = Arc::new(Service::new(sleeping_registry(args.sim_step_ms)?, ServerConfig::default()));
     let mut stops = Vec::new();
     let mut tasks = Vec::new();
     for i in 0..args.sim_workers {
@@ -396,16 +396,13 @@ struct Recorded {
 
 impl Recorded {
     async fn new(args: &BenchPoolArgs, delay_s: f64) -> Result<Recorded> {
-        use gymwire_bridge::zenoh_transport::Backend;
         use gymwire_proto::pb;
-        let server = EnvServer::new(gymwire_envs::registry().only("PointMass-v0")?, ServerConfig::default());
-        let handshake = server
-            .handshake(pb::HandshakeRequest {
-                protocol_version: gymwire_proto::PROTOCOL_VERSION,
-                env_id: String::new(),
-            })
-            .await?;
-        let open = server.open(gymwire_bridge::OpenOptions::env("PointMass-v0").num_envs(1).to_pb()).await?;
+        let server = Service::new(gymwire_envs::registry().only("PointMass-v0")?, ServerConfig::default());
+        let handshake = server.handshake(&pb::HandshakeRequest {
+            protocol_version: gymwire_proto::PROTOCOL_VERSION,
+            env_id: String::new(),
+        })?;
+        let open = server.open(&gymwire_bridge::OpenOptions::env("PointMass-v0").num_envs(1).to_pb())?;
         let c = LinearGaussianController::constant(args.horizon, 4, &[0.0, 0.0], 0.01)?;
         let spec = batch(1, 3).remove(0);
         let req = gymwire_bridge::grpc_client::rollout_request(args.horizon, None, &[(spec, Some(&c))]);
@@ -424,16 +421,19 @@ impl gymwire_bridge::zenoh_transport::Backend for Recorded {
     async fn handshake(
         &self,
         _: gymwire_proto::pb::HandshakeRequest,
-    ) -> Result<gymwire_proto::pb::HandshakeResponse, tonic::Status> {
+    ) -> Result<gymwire_proto::pb::HandshakeResponse, gymwire_proto::Error> {
         Ok(self.handshake.clone())
     }
-    async fn open(&self, _: gymwire_proto::pb::OpenRequest) -> Result<gymwire_proto::pb::OpenResponse, tonic::Status> {
+    async fn open(
+        &self,
+        _: gymwire_proto::pb::OpenRequest,
+    ) -> Result<gymwire_proto::pb::OpenResponse, gymwire_proto::Error> {
         Ok(self.open.clone())
     }
     async fn call(
         &self,
         req: gymwire_proto::pb::CallRequest,
-    ) -> Result<gymwire_proto::pb::SessionResponse, tonic::Status> {
+    ) -> Result<gymwire_proto::pb::SessionResponse, gymwire_proto::Error> {
         tokio::time::sleep(self.delay).await;
         let mut r = self.reply.clone();
         r.id = req.request.map_or(0, |r| r.id);
@@ -442,7 +442,7 @@ impl gymwire_bridge::zenoh_transport::Backend for Recorded {
     async fn close(
         &self,
         _: gymwire_proto::pb::CloseSessionRequest,
-    ) -> Result<gymwire_proto::pb::CloseSessionResponse, tonic::Status> {
+    ) -> Result<gymwire_proto::pb::CloseSessionResponse, gymwire_proto::Error> {
         Ok(gymwire_proto::pb::CloseSessionResponse::default())
     }
 }

@@ -66,6 +66,10 @@ enum Command {
         /// of on a gRPC port.
         #[arg(long)]
         zenoh: bool,
+        /// Also serve the framed fast path on tcp://HOST:PORT or unix:PATH (repeatable), from
+        /// the same sessions and limits as the gRPC port.
+        #[arg(long)]
+        framed: Vec<String>,
         #[command(flatten)]
         worker: zenoh_cmd::WorkerArgs,
         #[command(flatten)]
@@ -171,6 +175,7 @@ async fn run(cmd: Command) -> Result<ExitCode> {
             threads: _,
             auth,
             zenoh,
+            framed,
             worker,
             zenoh_args,
         } => {
@@ -195,7 +200,7 @@ async fn run(cmd: Command) -> Result<ExitCode> {
                     );
                 }
                 let ids = registry.ids();
-                let server = gymwire_bridge::EnvServer::new(registry, config);
+                let server = gymwire_bridge::Service::new(registry, config);
                 zenoh_cmd::serve_worker(std::sync::Arc::new(server), &ids, &worker, &zenoh_args).await?;
                 return Ok(ExitCode::SUCCESS);
             }
@@ -206,7 +211,18 @@ async fn run(cmd: Command) -> Result<ExitCode> {
             let addr = listener.local_addr()?;
             // Tests and scripts read this line to learn the port.
             println!("gymwire: serving {env_id} on {scheme}://{addr}");
-            gymwire_bridge::grpc_server::serve_listener(registry, config, listener, shutdown_signal()).await?;
+            let service = gymwire_bridge::Service::new(registry, config);
+            let mut framed_servers = Vec::new();
+            for f in &framed {
+                let endpoint = gymwire_bridge::framed::Endpoint::parse(f)?;
+                let server = gymwire_bridge::framed::spawn(service.clone(), &endpoint).await?;
+                println!("gymwire: serving {env_id} on {}", server.endpoint());
+                framed_servers.push(server);
+            }
+            gymwire_bridge::grpc_server::serve_service(service, listener, shutdown_signal()).await?;
+            for s in framed_servers {
+                s.shutdown().await;
+            }
             eprintln!("gymwire: stopped");
             Ok(ExitCode::SUCCESS)
         }
@@ -264,6 +280,24 @@ pub(crate) async fn with_server<T>(
     match Address::parse(address)? {
         Address::Zenoh { keyexpr } => zenoh_cmd::with_zenoh(&keyexpr, zenoh, f).await,
         a @ Address::Grpc { .. } => Ok((f(a.to_string()).await?, address.to_string())),
+        Address::Framed { endpoint } => {
+            // The suite speaks gRPC: an in-process relay turns each of its sessions into a
+            // framed connection (streams become one call per request, as through zenoh).
+            let config = gymwire_bridge::ClientConfig::default().with_env_auth()?;
+            let backend = std::sync::Arc::new(gymwire_bridge::framed::FramedBackend::new(endpoint.clone(), config));
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+            let addr = listener.local_addr()?;
+            let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+            let rt = server_runtime()?;
+            let served = rt.spawn(gymwire_bridge::relay::serve_backend_grpc(backend, listener, 64 << 20, async move {
+                let _ = rx.await;
+            }));
+            let out = f(format!("grpc://{addr}")).await;
+            let _ = tx.send(());
+            let _ = served.await;
+            rt.shutdown_background();
+            Ok((out?, format!("{endpoint} (through an in-process relay on grpc://{addr})")))
+        }
         Address::Spawn { env_id } => {
             let server = tokio::task::spawn_blocking(move || {
                 gymwire_bridge::SpawnedServer::start(&env_id, &gymwire_bridge::SpawnOptions::default())

@@ -114,9 +114,8 @@ fn bad_inputs_are_clear_errors() {
     let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
     assert!(!out.status.success());
     assert!(
-        text(&out).contains(
-            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), zenoh:KEYEXPR, local:ENV_ID or spawn:ENV_ID"
-        ),
+        text(&out)
+            .contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT or unix:PATH (framed)"),
         "{}",
         text(&out)
     );
@@ -294,4 +293,38 @@ fn zenoh_workers_and_both_bridges_pass_the_conformance_suite() {
     // Bad bridge arguments say what is expected.
     let out = run(&["bridge", "--from", &grpc.address, "--to", "zenoh:elsewhere"], Duration::from_secs(30));
     assert!(!out.status.success() && text(&out).contains("zenoh:gymwire/<namespace>"), "{}", text(&out));
+}
+
+#[test]
+fn one_server_passes_the_conformance_suite_over_grpc_and_both_framed_sockets() {
+    let dir = std::env::temp_dir().join(format!("gymwire-cli-framed-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sock = dir.join("env.sock");
+    let unix = format!("unix:{}", sock.display());
+    let mut child = Command::new(BIN)
+        .args(["serve", "Nav2D-v0", "--listen", "127.0.0.1:0", "--framed", "tcp://127.0.0.1:0", "--framed", &unix])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn gymwire serve");
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let mut addresses = Vec::new();
+    for _ in 0..3 {
+        let line = rx.recv_timeout(Duration::from_secs(30)).expect("the server printed its addresses in time");
+        addresses.push(line.trim().rsplit(' ').next().unwrap().to_string());
+    }
+    let server = Server { child, address: addresses[0].clone() };
+    assert!(addresses[1].starts_with("tcp://127.0.0.1:") && addresses[2] == unix, "{addresses:?}");
+    for a in &addresses {
+        let out = run(&["check", a], Duration::from_secs(120));
+        assert!(out.status.success(), "{a}: {}", text(&out));
+        assert!(text(&out).contains(" 0 failed, 0 skipped"), "{a}: {}", text(&out));
+    }
+    drop(server);
 }
