@@ -12,7 +12,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use gymwire_proto::Registry;
 use gymwire_proto::pb::env_service_server::{EnvService, EnvServiceServer};
-use gymwire_proto::pb::{self};
+use gymwire_proto::pb;
 
 use crate::auth::{TokenCheck, check_listen};
 use crate::config::ServerConfig;
