@@ -119,11 +119,16 @@ pub struct ClientConfig {
     pub tls: Option<ClientTls>,
     /// Sent as `authorization: Bearer <token>` on every call.
     pub token: Option<Token>,
+    /// On the framed path (`tcp://`, `unix:`), how long to poll for a reply before parking the
+    /// thread; zero parks at once. Spends up to this much CPU per call to save a wake-up (on a
+    /// virtual machine 40–80 µs, more than the round trip itself; docs/bench.md).
+    pub reply_spin: Duration,
 }
 
 impl Default for ClientConfig {
     fn default() -> Self {
         ClientConfig {
+            reply_spin: Duration::from_micros(50),
             timeout: Duration::from_secs(60),
             connect_timeout: Duration::from_secs(10),
             max_message_bytes: 64 << 20,

@@ -372,6 +372,7 @@ pub struct FramedLink {
     buf: Vec<u8>,
     scratch: Vec<u8>,
     max: usize,
+    spin: Duration,
 }
 
 impl FramedLink {
@@ -408,6 +409,7 @@ impl FramedLink {
             buf: Vec::new(),
             scratch: Vec::new(),
             max: max_message_bytes,
+            spin: Duration::ZERO,
         };
         if let Some(t) = token {
             link.scratch.clear();
@@ -418,6 +420,12 @@ impl FramedLink {
             link.writer.write_all(&link.scratch).await.map_err(|e| fail(e.to_string()))?;
         }
         Ok(link)
+    }
+
+    /// Polls for each reply for up to `spin` before parking (see [`poll_briefly`]).
+    pub fn with_reply_spin(mut self, spin: Duration) -> FramedLink {
+        self.spin = spin;
+        self
     }
 
     /// Queues a request; [`flush`](Self::flush) sends what is queued.
@@ -461,8 +469,10 @@ impl FramedLink {
 
     /// The next frame's kind, its payload in `buf`; a status frame becomes its error.
     async fn next_frame(&mut self) -> Result<u8> {
-        let k = read_frame(&mut self.reader, &mut self.buf, self.max)
-            .await?
+        let max = self.max;
+        let spin = self.spin;
+        let frame = poll_briefly(read_frame(&mut self.reader, &mut self.buf, max), spin).await;
+        let k = frame?
             .ok_or_else(|| io_error("the server closed the connection", &std::io::ErrorKind::UnexpectedEof.into()))?;
         if k == kind::STATUS {
             let s = pb::Status::decode(self.buf.as_slice())
@@ -471,6 +481,32 @@ impl FramedLink {
         }
         Ok(k)
     }
+}
+
+/// Awaits `fut`, polling it without parking for up to `spin` first (yielding to the runtime,
+/// which polls its I/O driver without blocking in between). On a virtual machine waking a
+/// halted vCPU costs more than a whole loopback round trip (docs/bench.md); a client that
+/// expects its reply within microseconds gets it sooner by not halting. Zero: plain `await`.
+pub async fn poll_briefly<F: Future>(fut: F, spin: Duration) -> F::Output {
+    let mut fut = std::pin::pin!(fut);
+    if !spin.is_zero() {
+        let until = std::time::Instant::now() + spin;
+        loop {
+            let polled = std::future::poll_fn(|cx| match fut.as_mut().poll(cx) {
+                std::task::Poll::Ready(r) => std::task::Poll::Ready(Some(r)),
+                std::task::Poll::Pending => std::task::Poll::Ready(None),
+            })
+            .await;
+            if let Some(r) = polled {
+                return r;
+            }
+            if std::time::Instant::now() >= until {
+                break;
+            }
+            tokio::task::yield_now().await;
+        }
+    }
+    fut.await
 }
 
 fn unexpected_frame(k: u8) -> Error {

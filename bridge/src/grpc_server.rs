@@ -11,8 +11,8 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::{Request, Response, Status, Streaming};
 
 use gymwire_proto::Registry;
-use gymwire_proto::pb::env_service_server::{EnvService, EnvServiceServer};
 use gymwire_proto::pb;
+use gymwire_proto::pb::env_service_server::{EnvService, EnvServiceServer};
 
 use crate::auth::{TokenCheck, check_listen};
 use crate::config::ServerConfig;

@@ -160,7 +160,8 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
         let mut unix_echo = echo_unix(&echo_rt, req_len, resp_len).await?;
         let out = vec![1u8; req_len];
         let mut inb = vec![0u8; resp_len];
-        let paths = 3 + framed.as_ref().map_or(0, |f| f.sessions.len());
+        let spin = ClientConfig::default().reply_spin;
+        let paths = 4 + framed.as_ref().map_or(0, |f| f.sessions.len());
         let mut d: Vec<Vec<Duration>> = vec![Vec::with_capacity(n); paths];
         // Blocks of BLOCK consecutive round trips per path, the paths taking turns: within a block
         // a path runs warm, as it does in use; across blocks every path samples the same machine.
@@ -170,7 +171,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
                 for _ in 0..BLOCK {
                     let t0 = Instant::now();
                     let st = fs.step(0, &action).await?;
-                    d[3 + k].push(t0.elapsed());
+                    d[4 + k].push(t0.elapsed());
                     if st.terminated || st.truncated {
                         fs.reset(0, None, &Dict::new()).await?;
                     }
@@ -181,6 +182,13 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
                 tcp_echo.write_all(&out).await?;
                 tcp_echo.read_exact(&mut inb).await?;
                 d[0].push(t0.elapsed());
+            }
+            // The same floor with the client polling for its reply as the framed client does.
+            for _ in 0..BLOCK {
+                let t0 = Instant::now();
+                tcp_echo.write_all(&out).await?;
+                gymwire_bridge::framed::poll_briefly(tcp_echo.read_exact(&mut inb), spin).await?;
+                d[3].push(t0.elapsed());
             }
             for _ in 0..BLOCK {
                 let t0 = Instant::now();
@@ -207,8 +215,12 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     let raw_unix =
         stats(format!("raw Unix-socket ping-pong ({req_len} B → {resp_len} B)"), d.next().unwrap_or_default());
     let stream = stats("gRPC session stream step", d.next().unwrap_or_default());
-    let (raw_p50, raw_unix_p50, stream_p50) = (raw.p50, raw_unix.p50, stream.p50);
-    rows.extend([raw, raw_unix, stream]);
+    let raw_polling = stats(
+        format!("raw TCP ping-pong, the client polling {:?} before parking", ClientConfig::default().reply_spin),
+        d.next().unwrap_or_default(),
+    );
+    let (raw_p50, raw_unix_p50, stream_p50, raw_polling_p50) = (raw.p50, raw_unix.p50, stream.p50, raw_polling.p50);
+    rows.extend([raw, raw_unix, raw_polling, stream]);
     let names: Vec<String> = framed.iter().flat_map(|f| f.sessions.iter().map(|(n, _)| n.clone())).collect();
     let mut framed_p50 = Vec::new();
     for (name, series) in names.into_iter().zip(d) {
@@ -291,9 +303,10 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
             Some(f) => {
                 let (tcp, unix) = (framed_p50[0], framed_p50[1]);
                 targets.push(format!(
-                    "framed TCP step p50 / raw TCP p50 = {:.2} (target ≤ 1.3); framed Unix step p50 / raw Unix p50 = {:.2}; \
-                     framed Unix / framed TCP p50 = {:.2} (target < 1)",
+                    "framed TCP step p50 / raw TCP p50 = {:.2} (target ≤ 1.3), / raw TCP with the client polling = {:.2}; \
+                     framed Unix step p50 / raw Unix p50 = {:.2}; framed Unix / framed TCP p50 = {:.2} (target < 1)",
                     tcp / raw_p50,
+                    tcp / raw_polling_p50,
                     unix / raw_unix_p50,
                     unix / tcp
                 ));
