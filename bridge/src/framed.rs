@@ -210,41 +210,38 @@ fn bind_unix(path: &Path) -> Result<UnixListener, BridgeError> {
 /// Serves framed connections on `listener` until `shutdown` resolves; its connections then end
 /// after their in-flight request (the service, which other transports may share, goes on).
 pub async fn serve_tcp(service: Service, listener: TcpListener, shutdown: impl Future<Output = ()>) {
-    let (stop, stopped) = tokio::sync::watch::channel(false);
-    tokio::pin!(shutdown);
-    loop {
-        let accepted = tokio::select! {
-            a = listener.accept() => a,
-            () = &mut shutdown => break,
-        };
-        match accepted {
-            Ok((stream, _)) => {
-                // Without it every small reply waits for the peer's delayed ACK.
-                let _ = stream.set_nodelay(true);
-                let (r, w) = stream.into_split();
-                tokio::spawn(connection(service.clone(), r, w, stopped.clone()));
-            }
-            Err(e) => {
-                tracing::warn!("framed accept failed: {e}");
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-        }
-    }
-    stop.send_replace(true);
+    let accept = || async {
+        let (stream, _) = listener.accept().await?;
+        // Without it every small reply waits for the peer's delayed ACK.
+        stream.set_nodelay(true)?;
+        Ok(stream.into_split())
+    };
+    accept_loop(service, accept, shutdown).await;
 }
 
 /// [`serve_tcp`] on a Unix socket; removes the socket file when it stops.
 pub async fn serve_unix(service: Service, listener: UnixListener, path: PathBuf, shutdown: impl Future<Output = ()>) {
+    let accept = || async { Ok(listener.accept().await?.0.into_split()) };
+    accept_loop(service, accept, shutdown).await;
+    let _ = std::fs::remove_file(&path);
+}
+
+/// Accepts connections (read and write halves) until `shutdown`, one task each.
+async fn accept_loop<R, W, F>(service: Service, mut accept: impl FnMut() -> F, shutdown: impl Future<Output = ()>)
+where
+    R: AsyncRead + Unpin + Send + 'static,
+    W: AsyncWrite + Unpin + Send + 'static,
+    F: Future<Output = std::io::Result<(R, W)>>,
+{
     let (stop, stopped) = tokio::sync::watch::channel(false);
     tokio::pin!(shutdown);
     loop {
         let accepted = tokio::select! {
-            a = listener.accept() => a,
+            a = accept() => a,
             () = &mut shutdown => break,
         };
         match accepted {
-            Ok((stream, _)) => {
-                let (r, w) = stream.into_split();
+            Ok((r, w)) => {
                 tokio::spawn(connection(service.clone(), r, w, stopped.clone()));
             }
             Err(e) => {
@@ -254,7 +251,6 @@ pub async fn serve_unix(service: Service, listener: UnixListener, path: PathBuf,
         }
     }
     stop.send_replace(true);
-    let _ = std::fs::remove_file(&path);
 }
 
 /// One connection: frames in, frames out, until the client closes, closes its session, sends

@@ -468,20 +468,25 @@ async fn echo_tcp(rt: &tokio::runtime::Runtime, req: usize, resp: usize) -> Resu
     let addr = listener.local_addr()?;
     rt.spawn(async move {
         let listener = TcpListener::from_std(listener)?;
-        let (mut sock, _) = listener.accept().await?;
+        let (sock, _) = listener.accept().await?;
         sock.set_nodelay(true)?;
-        let mut inb = vec![0u8; req];
-        let out = vec![7u8; resp];
-        loop {
-            if sock.read_exact(&mut inb).await.is_err() {
-                return Ok::<_, std::io::Error>(());
-            }
-            sock.write_all(&out).await?;
-        }
+        echo(sock, req, resp).await
     });
     let sock = TcpStream::connect(addr).await?;
     sock.set_nodelay(true)?;
     Ok(sock)
+}
+
+/// Answers every `req` bytes read with `resp` bytes until the peer goes.
+async fn echo(mut sock: impl AsyncReadExt + AsyncWriteExt + Unpin, req: usize, resp: usize) -> std::io::Result<()> {
+    let mut inb = vec![0u8; req];
+    let out = vec![7u8; resp];
+    loop {
+        if sock.read_exact(&mut inb).await.is_err() {
+            return Ok(());
+        }
+        sock.write_all(&out).await?;
+    }
 }
 
 /// [`echo_tcp`] over a Unix socket; returns its path with the connection.
@@ -496,15 +501,7 @@ async fn echo_unix(
     listener.set_nonblocking(true)?;
     rt.spawn(async move {
         let listener = tokio::net::UnixListener::from_std(listener)?;
-        let (mut sock, _) = listener.accept().await?;
-        let mut inb = vec![0u8; req];
-        let out = vec![7u8; resp];
-        loop {
-            if sock.read_exact(&mut inb).await.is_err() {
-                return Ok::<_, std::io::Error>(());
-            }
-            sock.write_all(&out).await?;
-        }
+        echo(listener.accept().await?.0, req, resp).await
     });
     let sock = tokio::net::UnixStream::connect(&path).await?;
     Ok((path, sock))
