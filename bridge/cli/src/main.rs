@@ -285,17 +285,7 @@ pub(crate) async fn with_server<T>(
             // framed connection (streams become one call per request, as through zenoh).
             let config = gymwire_bridge::ClientConfig::default().with_env_auth()?;
             let backend = std::sync::Arc::new(gymwire_bridge::framed::FramedBackend::new(endpoint.clone(), config));
-            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-            let addr = listener.local_addr()?;
-            let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-            let rt = server_runtime()?;
-            let served = rt.spawn(gymwire_bridge::relay::serve_backend_grpc(backend, listener, 64 << 20, async move {
-                let _ = rx.await;
-            }));
-            let out = f(format!("grpc://{addr}")).await;
-            let _ = tx.send(());
-            let _ = served.await;
-            rt.shutdown_background();
+            let (out, addr) = through_relay(backend, f).await?;
             Ok((out?, format!("{endpoint} (through an in-process relay on grpc://{addr})")))
         }
         Address::Spawn { env_id } => {
@@ -322,6 +312,26 @@ pub(crate) async fn with_server<T>(
             Ok((out?, format!("{address} (in-process server on grpc://{authority})")))
         }
     }
+}
+
+/// Runs `f` against an in-process gRPC relay (on a runtime of its own, as a separate process
+/// would have) in front of `backend`; returns its result and the relay's address.
+pub(crate) async fn through_relay<T>(
+    backend: std::sync::Arc<dyn gymwire_bridge::relay::Backend>,
+    f: impl AsyncFnOnce(String) -> Result<T>,
+) -> Result<(Result<T>, std::net::SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let rt = server_runtime()?;
+    let served = rt.spawn(gymwire_bridge::relay::serve_backend_grpc(backend, listener, 64 << 20, async move {
+        let _ = rx.await;
+    }));
+    let out = f(format!("grpc://{addr}")).await;
+    let _ = tx.send(());
+    let _ = served.await;
+    rt.shutdown_background();
+    Ok((out, addr))
 }
 
 /// A one-worker runtime for in-process servers (`local:` addresses, the raw TCP echo).

@@ -151,18 +151,7 @@ pub(crate) async fn with_zenoh<T>(
 ) -> Result<(T, String)> {
     let client = ZenohClient::connect(keyexpr, &z.options(), Duration::from_secs(10)).await?;
     let worker = client.worker().to_string();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let addr = listener.local_addr()?;
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    // The bridge gets a runtime of its own, as a separate process would have.
-    let rt = crate::server_runtime()?;
-    let served = rt.spawn(zenoh_transport::serve_backend_grpc(Arc::new(client), listener, 64 << 20, async move {
-        let _ = rx.await;
-    }));
-    let out = f(format!("grpc://{addr}")).await;
-    let _ = tx.send(());
-    let _ = served.await;
-    rt.shutdown_background();
+    let (out, addr) = crate::through_relay(Arc::new(client), f).await?;
     Ok((out?, format!("zenoh:{worker} (through an in-process bridge on grpc://{addr})")))
 }
 

@@ -21,6 +21,12 @@ impl Drop for Server {
 }
 
 fn serve(env_id: &str, extra: &[&str]) -> Server {
+    serve_printing(env_id, extra, 1).0
+}
+
+/// `gymwire serve` with `extra` flags; waits for the first `lines` lines it prints (one per
+/// address it serves) and returns each line's address.
+fn serve_printing(env_id: &str, extra: &[&str], lines: usize) -> (Server, Vec<String>) {
     let mut child = Command::new(BIN)
         .args(["serve", env_id, "--listen", "127.0.0.1:0"])
         .args(extra)
@@ -31,14 +37,17 @@ fn serve(env_id: &str, extra: &[&str]) -> Server {
     let stdout = child.stdout.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = BufReader::new(stdout).read_line(&mut line);
-        let _ = tx.send(line);
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
     });
-    let line = rx.recv_timeout(Duration::from_secs(30)).expect("the server printed its address in time");
-    let address = line.trim().rsplit(' ').next().unwrap().to_string();
-    assert!(address.starts_with("grpc://127.0.0.1:"), "{line}");
-    Server { child, address }
+    let mut addresses = Vec::new();
+    for _ in 0..lines {
+        let line = rx.recv_timeout(Duration::from_secs(30)).expect("the server printed its address in time");
+        addresses.push(line.trim().rsplit(' ').next().unwrap().to_string());
+    }
+    assert!(addresses[0].starts_with("grpc://127.0.0.1:"), "{addresses:?}");
+    (Server { child, address: addresses[0].clone() }, addresses)
 }
 
 /// Runs the binary with a deadline; returns its output.
@@ -301,25 +310,7 @@ fn one_server_passes_the_conformance_suite_over_grpc_and_both_framed_sockets() {
     std::fs::create_dir_all(&dir).unwrap();
     let sock = dir.join("env.sock");
     let unix = format!("unix:{}", sock.display());
-    let mut child = Command::new(BIN)
-        .args(["serve", "Nav2D-v0", "--listen", "127.0.0.1:0", "--framed", "tcp://127.0.0.1:0", "--framed", &unix])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn gymwire serve");
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let mut addresses = Vec::new();
-    for _ in 0..3 {
-        let line = rx.recv_timeout(Duration::from_secs(30)).expect("the server printed its addresses in time");
-        addresses.push(line.trim().rsplit(' ').next().unwrap().to_string());
-    }
-    let server = Server { child, address: addresses[0].clone() };
+    let (server, addresses) = serve_printing("Nav2D-v0", &["--framed", "tcp://127.0.0.1:0", "--framed", &unix], 3);
     assert!(addresses[1].starts_with("tcp://127.0.0.1:") && addresses[2] == unix, "{addresses:?}");
     for a in &addresses {
         let out = run(&["check", a], Duration::from_secs(120));
