@@ -1,5 +1,5 @@
 //! Compiles `gymwire/v1/*.proto` with protox (pure Rust; no system protoc) and generates the
-//! prost messages and the tonic service with tonic-prost-build.
+//! prost messages and the tonic service with tonic-prost-build; the same for dm_env_rpc v1.
 
 use std::path::PathBuf;
 
@@ -12,8 +12,11 @@ const PROTOS: &[&str] = &[
     "gymwire/v1/robot.proto",
 ];
 
+/// DeepMind's dm_env_rpc v1, which gymwire servers also answer (a translation of the service).
+const DM_ENV_RPC: &[&str] = &["dm_env_rpc/v1/dm_env_rpc.proto", "google/rpc/status.proto"];
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    for p in PROTOS {
+    for p in PROTOS.iter().chain(DM_ENV_RPC) {
         println!("cargo:rerun-if-changed={p}");
     }
     let fds = protox::compile(PROTOS, ["."])?;
@@ -27,5 +30,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         // The channel constructor lives in gymwire-bridge; this crate opens no sockets.
         .build_transport(false)
         .compile_fds(fds)?;
+    tonic_prost_build::configure()
+        .build_client(true)
+        .build_server(true)
+        .build_transport(false)
+        .compile_fds(protox::compile(DM_ENV_RPC, ["."])?)?;
     Ok(())
 }

@@ -11,5 +11,8 @@ fi
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e "envs/python[test]"
 # MuJoCo renders headless through EGL.
 export MUJOCO_GL=${MUJOCO_GL:-egl}
+# pytest drives the Rust server too (DeepMind's dm_env_rpc compliance suite against it).
+cargo build --locked --bin gymwire
+export GYMWIRE_BIN="$PWD/target/debug/gymwire"
 (cd envs/python && ../../.venv/bin/python -m pytest -q)
 cargo test --workspace --locked

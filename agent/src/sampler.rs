@@ -72,7 +72,8 @@ enum Backend {
 }
 
 impl Sampler {
-    /// Connects to `address` (`local:ENV_ID`, `grpc://HOST:PORT` or `spawn:ENV_ID`) and checks the
+    /// Connects to `address` (`local:ENV_ID`, `grpc://HOST:PORT`, `tcp://`, `unix:`, `zenoh:`,
+    /// `dmenv://HOST:PORT[/WORLD]` or `spawn:ENV_ID`) and checks the
     /// env's spaces.
     pub fn connect(address: &str, opts: &SamplerOptions) -> Result<Sampler> {
         let env_err = |reason: String| Error::Env { address: address.to_string(), reason };
@@ -112,6 +113,24 @@ impl Sampler {
                 let server = SpawnedServer::start(&env_id, &spawn).map_err(bridge_err)?;
                 let authority = server.authority().to_string();
                 connect_grpc(&authority, opts, Some(server)).map_err(bridge_err)?
+            }
+            Address::DmEnv { authority, world } => {
+                // Stepped here like local envs; without a world named, one world per parallel
+                // rollout, each on its own connection.
+                let n = match (&world, opts.parallel) {
+                    (Some(_), _) => 1,
+                    (None, 0) => std::thread::available_parallelism().map_or(1, NonZeroUsize::get),
+                    (None, n) => n,
+                };
+                let config = gymwire_bridge::ClientConfig::from_env().map_err(bridge_err)?;
+                let envs = (0..n)
+                    .map(|_| {
+                        gymwire_bridge::dm_env_rpc::DmEnvRemote::connect(&authority, world.as_deref(), config.clone())
+                            .map(|e| Box::new(e) as Box<dyn gymwire_proto::Env>)
+                    })
+                    .collect::<Result<Vec<_>, BridgeError>>()
+                    .map_err(bridge_err)?;
+                (envs[0].spec().clone(), Backend::Local { envs })
             }
             Address::Zenoh { .. } => unreachable!("zenoh: addresses go to the pool"),
         })
@@ -339,13 +358,7 @@ fn connect_framed(
     let config = opts.client.clone().with_env_auth()?;
     let session = runtime.block_on(async {
         if opts.parallel > 0 {
-            let mut link = gymwire_bridge::framed::FramedLink::connect(
-                endpoint,
-                config.token.as_ref(),
-                config.connect_timeout,
-                config.max_message_bytes,
-            )
-            .await?;
+            let mut link = gymwire_bridge::framed::FramedLink::connect(endpoint, &config).await?;
             let h = link.handshake(&options.env_id).await?;
             options.num_envs = options.num_envs.min(h.max_num_envs.max(1));
         }

@@ -1,5 +1,6 @@
 //! Env addresses: `grpc://HOST:PORT` or `grpcs://HOST:PORT` (a server, plaintext or TLS),
-//! `tcp://HOST:PORT` or `unix:PATH` (a server's framed fast path), `zenoh:KEYEXPR`,
+//! `tcp://HOST:PORT` or `unix:PATH` (a server's framed fast path), `dmenv://HOST:PORT[/WORLD]`
+//! (any dm_env_rpc server), `zenoh:KEYEXPR`,
 //! `local:ENV_ID` (in-process) and `spawn:ENV_ID` (a Python server started for the caller).
 
 use std::fmt;
@@ -32,6 +33,14 @@ pub enum Address {
         /// The key expression.
         keyexpr: String,
     },
+    /// A dm_env_rpc server, `dmenv://HOST:PORT` (a world created with default settings) or
+    /// `dmenv://HOST:PORT/WORLD` (an existing world joined); see [`crate::dm_env_rpc`].
+    DmEnv {
+        /// `HOST:PORT`.
+        authority: String,
+        /// The world to join; `None` creates one.
+        world: Option<String>,
+    },
     /// A Python server (`gymwire-serve ENV_ID`) started for the caller on a free loopback port
     /// and stopped afterwards, `spawn:ENV_ID` (see [`crate::spawn`]).
     Spawn {
@@ -55,7 +64,18 @@ impl Address {
             }
             return Ok(Address::Grpc { authority: rest.to_string(), tls });
         }
-        if s.starts_with("tcp://") || s.starts_with("unix:") {
+        if let Some(rest) = s.strip_prefix("dmenv://") {
+            let (authority, world) = match rest.split_once('/') {
+                Some((a, w)) => (a, (!w.is_empty()).then(|| w.to_string())),
+                None => (rest, None),
+            };
+            let port_ok = authority.rsplit_once(':').is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok());
+            if !port_ok {
+                return Err(bad("expected dmenv://HOST:PORT or dmenv://HOST:PORT/WORLD, e.g. dmenv://127.0.0.1:30000"));
+            }
+            return Ok(Address::DmEnv { authority: authority.to_string(), world });
+        }
+        if s.starts_with("tcp://") || s.starts_with("tls://") || s.starts_with("unix:") {
             return Ok(Address::Framed { endpoint: crate::framed::Endpoint::parse(s)? });
         }
         if let Some(id) = s.strip_prefix("local:") {
@@ -78,10 +98,8 @@ impl Address {
             }
             return Ok(Address::Spawn { env_id: id.to_string() });
         }
-        Err(bad(
-            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT or unix:PATH (framed), zenoh:KEYEXPR, \
-             local:ENV_ID or spawn:ENV_ID",
-        ))
+        Err(bad("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT, tls://HOST:PORT or unix:PATH \
+             (framed), zenoh:KEYEXPR, dmenv://HOST:PORT (dm_env_rpc), local:ENV_ID or spawn:ENV_ID"))
     }
 }
 
@@ -92,6 +110,8 @@ impl fmt::Display for Address {
             Address::Grpc { authority, tls: true } => write!(f, "grpcs://{authority}"),
             Address::Framed { endpoint } => write!(f, "{endpoint}"),
             Address::Local { env_id } => write!(f, "local:{env_id}"),
+            Address::DmEnv { authority, world: None } => write!(f, "dmenv://{authority}"),
+            Address::DmEnv { authority, world: Some(w) } => write!(f, "dmenv://{authority}/{w}"),
             Address::Spawn { env_id } => write!(f, "spawn:{env_id}"),
             Address::Zenoh { keyexpr } => write!(f, "zenoh:{keyexpr}"),
         }
@@ -116,7 +136,14 @@ mod tests {
         assert_eq!(Address::parse("zenoh:gymwire/**").unwrap(), Address::Zenoh { keyexpr: "gymwire/**".into() });
         assert!(Address::parse("zenoh:other/**").is_err());
         assert_eq!(Address::parse("local:Nav2D-v0").unwrap(), Address::Local { env_id: "Nav2D-v0".into() });
-        for a in ["tcp://127.0.0.1:5000", "unix:/tmp/g.sock"] {
+        assert_eq!(
+            Address::parse("dmenv://127.0.0.1:30000/w1").unwrap(),
+            Address::DmEnv { authority: "127.0.0.1:30000".into(), world: Some("w1".into()) }
+        );
+        for bad in ["dmenv://nohost", "dmenv://:5/w"] {
+            assert!(Address::parse(bad).is_err(), "{bad}");
+        }
+        for a in ["tcp://127.0.0.1:5000", "tls://h:5", "unix:/tmp/g.sock", "dmenv://h:1", "dmenv://h:1/w"] {
             assert_eq!(Address::parse(a).unwrap().to_string(), a);
         }
         for bad in ["tcp://nohost", "tcp://h:99999", "unix:"] {

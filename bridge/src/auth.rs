@@ -3,7 +3,8 @@
 //! loopback needs TLS unless the operator says `--insecure`.
 //!
 //! The wire contract, shared with the Python server and client:
-//! - TLS is chosen by the address scheme: `grpcs://HOST:PORT`;
+//! - TLS is chosen by the address scheme: `grpcs://HOST:PORT` (gRPC), `tls://HOST:PORT` (the
+//!   framed path, rustls directly with the same certificates);
 //! - the token travels as gRPC metadata `authorization: Bearer <token>` on every `EnvService`
 //!   (and `RobotService`) call; the health service stays open for probes;
 //! - a missing token and a wrong one both get `UNAUTHENTICATED`, with different messages;
@@ -123,6 +124,63 @@ impl ServerTls {
     }
 }
 
+impl ServerTls {
+    /// The rustls configuration of the framed path's `tls://` listener: the same certificate,
+    /// key and client CA as the gRPC port's.
+    pub(crate) fn to_rustls(&self) -> Result<Arc<rustls::ServerConfig>, BridgeError> {
+        let provider = ring_provider();
+        let builder = rustls::ServerConfig::builder_with_provider(provider.clone())
+            .with_safe_default_protocol_versions()
+            .map_err(|e| BridgeError::Auth(format!("TLS setup: {e}")))?;
+        let builder = match &self.client_ca_pem {
+            Some(ca) => {
+                let roots = Arc::new(root_store(ca, "client CA")?);
+                let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(roots, provider)
+                    .build()
+                    .map_err(|e| BridgeError::Auth(format!("the client CA: {e}")))?;
+                builder.with_client_cert_verifier(verifier)
+            }
+            None => builder.with_no_client_auth(),
+        };
+        let config = builder
+            .with_single_cert(cert_chain(&self.cert_pem, "TLS certificate")?, private_key(&self.key_pem, "TLS key")?)
+            .map_err(|e| BridgeError::Auth(format!("the TLS certificate and key: {e}")))?;
+        Ok(Arc::new(config))
+    }
+}
+
+/// ring, the provider tonic's `tls-ring` gives the gRPC port, so both ports negotiate alike
+/// (rustls now flags it for lacking post-quantum key exchange; aws-lc-rs, which has it, would
+/// add a C build of aws-lc for the framed path alone).
+#[allow(deprecated)]
+fn ring_provider() -> Arc<rustls::crypto::CryptoProvider> {
+    Arc::new(rustls::crypto::ring::default_provider())
+}
+
+fn cert_chain(pem: &[u8], what: &str) -> Result<Vec<rustls::pki_types::CertificateDer<'static>>, BridgeError> {
+    use rustls::pki_types::pem::PemObject;
+    let certs = rustls::pki_types::CertificateDer::pem_slice_iter(pem)
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| BridgeError::Auth(format!("{what}: {e}")))?;
+    if certs.is_empty() {
+        return Err(BridgeError::Auth(format!("{what}: no certificate in the PEM data")));
+    }
+    Ok(certs)
+}
+
+fn private_key(pem: &[u8], what: &str) -> Result<rustls::pki_types::PrivateKeyDer<'static>, BridgeError> {
+    use rustls::pki_types::pem::PemObject;
+    rustls::pki_types::PrivateKeyDer::from_pem_slice(pem).map_err(|e| BridgeError::Auth(format!("{what}: {e}")))
+}
+
+fn root_store(pem: &[u8], what: &str) -> Result<rustls::RootCertStore, BridgeError> {
+    let mut roots = rustls::RootCertStore::empty();
+    for c in cert_chain(pem, what)? {
+        roots.add(c).map_err(|e| BridgeError::Auth(format!("{what}: {e}")))?;
+    }
+    Ok(roots)
+}
+
 /// A client's TLS setup: the CA it trusts, its own certificate for mutual TLS, and the name the
 /// server's certificate must carry when it differs from the address's host.
 #[derive(Clone, Default)]
@@ -177,6 +235,32 @@ impl ClientTls {
             c = c.identity(tonic::transport::Identity::from_pem(cert, key));
         }
         c
+    }
+}
+
+impl ClientTls {
+    /// The rustls configuration of a framed `tls://` connection to `host`, and the name the
+    /// server's certificate must carry.
+    pub(crate) fn to_rustls(
+        &self,
+        host: &str,
+    ) -> Result<(Arc<rustls::ClientConfig>, rustls::pki_types::ServerName<'static>), BridgeError> {
+        let provider = ring_provider();
+        let builder = rustls::ClientConfig::builder_with_provider(provider)
+            .with_safe_default_protocol_versions()
+            .map_err(|e| BridgeError::Auth(format!("TLS setup: {e}")))?
+            .with_root_certificates(root_store(&self.ca_pem, "CA certificate")?);
+        let config = match &self.identity {
+            Some((cert, key)) => builder
+                .with_client_auth_cert(cert_chain(cert, "client certificate")?, private_key(key, "client key")?)
+                .map_err(|e| BridgeError::Auth(format!("the client certificate and key: {e}")))?,
+            None => builder.with_no_client_auth(),
+        };
+        let name =
+            self.server_name.clone().unwrap_or_else(|| host.trim_start_matches('[').trim_end_matches(']').to_string());
+        let name = rustls::pki_types::ServerName::try_from(name.clone())
+            .map_err(|e| BridgeError::Auth(format!("{name:?} is not a valid TLS server name: {e}")))?;
+        Ok((Arc::new(config), name))
     }
 }
 

@@ -15,8 +15,9 @@
 //! | `0xFF` status | server → client | `Status`: the request could not be taken (bad frame, token, handshake); after a malformed or oversized frame or a refused token the server closes the connection |
 //!
 //! One connection carries at most one session; replies come back one per request, in order.
-//! A token travels in the clear, so off loopback the server listens only with `insecure`
-//! (this path has no TLS yet: use `grpcs://` across untrusted networks).
+//! `tls://HOST:PORT` is the same over TLS (rustls, with the gRPC port's certificate, key and
+//! client CA, so mutual TLS works the same); as for gRPC, a plain `tcp://` listener off
+//! loopback is refused unless `insecure`, since the token would cross the network in the clear.
 
 use std::future::Future;
 use std::path::{Path, PathBuf};
@@ -54,22 +55,26 @@ pub mod kind {
 pub enum Endpoint {
     /// `tcp://HOST:PORT`.
     Tcp(String),
+    /// `tls://HOST:PORT`: TCP with TLS.
+    Tls(String),
     /// `unix:PATH`.
     Unix(PathBuf),
 }
 
 impl Endpoint {
-    /// Parses `tcp://HOST:PORT` or `unix:PATH`.
+    /// Parses `tcp://HOST:PORT`, `tls://HOST:PORT` or `unix:PATH`.
     pub fn parse(s: &str) -> Result<Endpoint, BridgeError> {
         let bad = |reason: &str| BridgeError::Address { address: s.to_string(), reason: reason.to_string() };
-        if let Some(rest) = s.strip_prefix("tcp://") {
+        let tcp = s.strip_prefix("tcp://").map(|r| ("tcp", r)).or_else(|| s.strip_prefix("tls://").map(|r| ("tls", r)));
+        if let Some((scheme, rest)) = tcp {
             let rest = rest.trim_end_matches('/');
-            let (host, port) =
-                rest.rsplit_once(':').ok_or_else(|| bad("expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:50061"))?;
+            let (host, port) = rest
+                .rsplit_once(':')
+                .ok_or_else(|| bad(&format!("expected {scheme}://HOST:PORT, e.g. {scheme}://127.0.0.1:50061")))?;
             if host.is_empty() || port.parse::<u16>().is_err() {
-                return Err(bad("expected tcp://HOST:PORT with a port in 0..=65535"));
+                return Err(bad(&format!("expected {scheme}://HOST:PORT with a port in 0..=65535")));
             }
-            return Ok(Endpoint::Tcp(rest.to_string()));
+            return Ok(if scheme == "tls" { Endpoint::Tls(rest.to_string()) } else { Endpoint::Tcp(rest.to_string()) });
         }
         if let Some(path) = s.strip_prefix("unix:") {
             if path.is_empty() {
@@ -77,7 +82,7 @@ impl Endpoint {
             }
             return Ok(Endpoint::Unix(PathBuf::from(path)));
         }
-        Err(bad("expected tcp://HOST:PORT or unix:PATH"))
+        Err(bad("expected tcp://HOST:PORT, tls://HOST:PORT or unix:PATH"))
     }
 }
 
@@ -85,6 +90,7 @@ impl std::fmt::Display for Endpoint {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Endpoint::Tcp(a) => write!(f, "tcp://{a}"),
+            Endpoint::Tls(a) => write!(f, "tls://{a}"),
             Endpoint::Unix(p) => write!(f, "unix:{}", p.display()),
         }
     }
@@ -158,8 +164,9 @@ impl FramedServer {
     }
 }
 
-/// Listens on `endpoint` (`tcp://…` or `unix:…`) and serves `service` in the background. Off
-/// loopback TCP is refused unless the service's config says `insecure` (this path has no TLS).
+/// Listens on `endpoint` (`tcp://…`, `tls://…` or `unix:…`) and serves `service` in the
+/// background. `tls://` needs the service's TLS settings; plain TCP off loopback is refused
+/// unless the service's config says `insecure`.
 pub async fn spawn(service: Service, endpoint: &Endpoint) -> Result<FramedServer, BridgeError> {
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let shutdown = async move {
@@ -173,11 +180,25 @@ pub async fn spawn(service: Service, endpoint: &Endpoint) -> Result<FramedServer
             let local = listener.local_addr().map_err(|e| BridgeError::Bind { addr: authority.clone(), source: e })?;
             if !(local.ip().is_loopback() || service.config().insecure) {
                 return Err(BridgeError::Auth(format!(
-                    "the framed path has no TLS: listening on {local} would send every step (and the token) \
-                     in the clear; serve gRPC with --tls-cert/--tls-key instead, or pass --insecure to accept that"
+                    "tcp://{local} would send every step (and the token) in the clear beyond loopback; listen on \
+                     tls://{local} with --tls-cert/--tls-key, or pass --insecure to accept that"
                 )));
             }
             (Endpoint::Tcp(local.to_string()), tokio::spawn(serve_tcp(service, listener, shutdown)))
+        }
+        Endpoint::Tls(authority) => {
+            let tls = service.config().tls.as_ref().ok_or_else(|| {
+                BridgeError::Auth(format!(
+                    "tls://{authority} needs the server's certificate and key (--tls-cert/--tls-key, \
+                     ServerConfig::tls)"
+                ))
+            })?;
+            let acceptor = tokio_rustls::TlsAcceptor::from(tls.to_rustls()?);
+            let listener = TcpListener::bind(authority.as_str())
+                .await
+                .map_err(|e| BridgeError::Bind { addr: authority.clone(), source: e })?;
+            let local = listener.local_addr().map_err(|e| BridgeError::Bind { addr: authority.clone(), source: e })?;
+            (Endpoint::Tls(local.to_string()), tokio::spawn(serve_tls(service, listener, acceptor, shutdown)))
         }
         Endpoint::Unix(path) => {
             let listener = bind_unix(path)?;
@@ -214,24 +235,52 @@ pub async fn serve_tcp(service: Service, listener: TcpListener, shutdown: impl F
         let (stream, _) = listener.accept().await?;
         // Without it every small reply waits for the peer's delayed ACK.
         stream.set_nodelay(true)?;
-        Ok(stream.into_split())
+        Ok(std::future::ready(Ok(stream.into_split())))
     };
     accept_loop(service, accept, shutdown).await;
 }
 
+/// [`serve_tcp`] over TLS: each connection's handshake runs in its own task (bounded by
+/// ten seconds), so a slow or silent peer holds up nobody else.
+pub async fn serve_tls(
+    service: Service,
+    listener: TcpListener,
+    acceptor: tokio_rustls::TlsAcceptor,
+    shutdown: impl Future<Output = ()>,
+) {
+    let accept = || async {
+        let (stream, peer) = listener.accept().await?;
+        stream.set_nodelay(true)?;
+        let acceptor = acceptor.clone();
+        Ok(async move {
+            let tls = tokio::time::timeout(TLS_HANDSHAKE_TIMEOUT, acceptor.accept(stream))
+                .await
+                .map_err(|_| std::io::Error::new(std::io::ErrorKind::TimedOut, "no TLS handshake"))?
+                .inspect_err(|e| tracing::info!("framed TLS handshake with {peer} failed: {e}"))?;
+            Ok(tokio::io::split(tls))
+        })
+    };
+    accept_loop(service, accept, shutdown).await;
+}
+
+/// How long a `tls://` peer has to finish its handshake.
+const TLS_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// [`serve_tcp`] on a Unix socket; removes the socket file when it stops.
 pub async fn serve_unix(service: Service, listener: UnixListener, path: PathBuf, shutdown: impl Future<Output = ()>) {
-    let accept = || async { Ok(listener.accept().await?.0.into_split()) };
+    let accept = || async { Ok(std::future::ready(Ok(listener.accept().await?.0.into_split()))) };
     accept_loop(service, accept, shutdown).await;
     let _ = std::fs::remove_file(&path);
 }
 
-/// Accepts connections (read and write halves) until `shutdown`, one task each.
-async fn accept_loop<R, W, F>(service: Service, mut accept: impl FnMut() -> F, shutdown: impl Future<Output = ()>)
+/// Accepts connections until `shutdown`, one task each, which first finishes the connection's
+/// setup (`H`: a TLS handshake, or nothing) and then serves its read and write halves.
+async fn accept_loop<R, W, H, F>(service: Service, mut accept: impl FnMut() -> F, shutdown: impl Future<Output = ()>)
 where
     R: AsyncRead + Unpin + Send + 'static,
     W: AsyncWrite + Unpin + Send + 'static,
-    F: Future<Output = std::io::Result<(R, W)>>,
+    H: Future<Output = std::io::Result<(R, W)>> + Send + 'static,
+    F: Future<Output = std::io::Result<H>>,
 {
     let (stop, stopped) = tokio::sync::watch::channel(false);
     tokio::pin!(shutdown);
@@ -241,8 +290,13 @@ where
             () = &mut shutdown => break,
         };
         match accepted {
-            Ok((r, w)) => {
-                tokio::spawn(connection(service.clone(), r, w, stopped.clone()));
+            Ok(setup) => {
+                let (service, stopped) = (service.clone(), stopped.clone());
+                tokio::spawn(async move {
+                    if let Ok((r, w)) = setup.await {
+                        connection(service, r, w, stopped).await;
+                    }
+                });
             }
             Err(e) => {
                 tracing::warn!("framed accept failed: {e}");
@@ -372,13 +426,11 @@ pub struct FramedLink {
 }
 
 impl FramedLink {
-    /// Connects to `endpoint` within `timeout` and sends `token` when given.
-    pub async fn connect(
-        endpoint: &Endpoint,
-        token: Option<&crate::auth::Token>,
-        timeout: Duration,
-        max_message_bytes: usize,
-    ) -> Result<FramedLink, BridgeError> {
+    /// Connects to `endpoint` within `config.connect_timeout` (over TLS with `config.tls` for
+    /// `tls://`) and sends `config.token` when set.
+    pub async fn connect(endpoint: &Endpoint, config: &crate::config::ClientConfig) -> Result<FramedLink, BridgeError> {
+        let (token, timeout, max_message_bytes) =
+            (config.token.as_ref(), config.connect_timeout, config.max_message_bytes);
         let fail = |reason: String| BridgeError::Connect { addr: endpoint.to_string(), reason };
         let (r, w): (Box<dyn AsyncRead + Send + Unpin>, Box<dyn AsyncWrite + Send + Unpin>) = match endpoint {
             Endpoint::Tcp(a) => {
@@ -388,6 +440,28 @@ impl FramedLink {
                     .map_err(|e| fail(e.to_string()))?;
                 s.set_nodelay(true).map_err(|e| fail(e.to_string()))?;
                 let (r, w) = s.into_split();
+                (Box::new(r), Box::new(w))
+            }
+            Endpoint::Tls(a) => {
+                let tls = config.tls.as_ref().ok_or_else(|| {
+                    fail(
+                        "a tls:// address needs the CA that signed the server's certificate: set GYMWIRE_TLS_CA \
+                         (and GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY for mutual TLS) or ClientConfig::tls"
+                            .into(),
+                    )
+                })?;
+                let host = a.rsplit_once(':').map_or(a.as_str(), |(h, _)| h);
+                let (rustls_config, name) = tls.to_rustls(host)?;
+                let connect = async {
+                    let s = TcpStream::connect(a.as_str()).await?;
+                    s.set_nodelay(true)?;
+                    tokio_rustls::TlsConnector::from(rustls_config).connect(name, s).await
+                };
+                let s = tokio::time::timeout(timeout, connect)
+                    .await
+                    .map_err(|_| fail(format!("no TLS connection within {timeout:?}")))?
+                    .map_err(|e| fail(format!("TLS: {e}")))?;
+                let (r, w) = tokio::io::split(s);
                 (Box::new(r), Box::new(w))
             }
             Endpoint::Unix(p) => {
@@ -526,7 +600,7 @@ impl FramedBackend {
 
     async fn link(&self) -> Result<FramedLink> {
         let c = &self.config;
-        FramedLink::connect(&self.endpoint, c.token.as_ref(), c.connect_timeout, c.max_message_bytes)
+        FramedLink::connect(&self.endpoint, c)
             .await
             .map_err(|e| Error::Remote { code: Code::Unavailable, message: e.to_string() })
     }

@@ -357,9 +357,7 @@ impl Session {
         opts: &OpenOptions,
         config: &ClientConfig,
     ) -> Result<Session, BridgeError> {
-        let link =
-            FramedLink::connect(endpoint, config.token.as_ref(), config.connect_timeout, config.max_message_bytes)
-                .await?;
+        let link = FramedLink::connect(endpoint, config).await?;
         let mut session = Session {
             link: Link::Framed(Box::new(link)),
             handshake: None,

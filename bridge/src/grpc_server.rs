@@ -1,5 +1,6 @@
 //! The gRPC env server: `EnvService` as a translation of [`crate::service::Service`], plus the
-//! standard health service, message-size limits, keepalive and graceful shutdown.
+//! standard health service, dm_env_rpc's `Environment` (see [`crate::dm_env_rpc`]) on the same
+//! port, message-size limits, keepalive and graceful shutdown.
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -16,6 +17,7 @@ use gymwire_proto::pb::env_service_server::{EnvService, EnvServiceServer};
 
 use crate::auth::{TokenCheck, check_listen};
 use crate::config::ServerConfig;
+use crate::dm_env_rpc::DmEnvRpcService;
 use crate::error::BridgeError;
 use crate::service::{Service, StreamSession};
 
@@ -224,7 +226,13 @@ pub async fn serve_service_with(
     if let Some(tls) = &config.tls {
         builder = builder.tls_config(tls.to_tonic()).map_err(|e| BridgeError::Auth(format!("TLS setup: {e}")))?;
     }
-    let routes = extra(tonic::service::Routes::new(health_service).add_service(server.into_service()));
+    // dm_env_rpc on the same port, a translation of the same service, behind the same token.
+    let dm_env_rpc = InterceptedService::new(
+        DmEnvRpcService::new(std::sync::Arc::new(service.clone())).into_server(config.max_message_bytes),
+        TokenCheck::new(config.token.clone()),
+    );
+    let routes =
+        extra(tonic::service::Routes::new(health_service).add_service(server.into_service()).add_service(dm_env_rpc));
     let serve = builder
         .tcp_nodelay(true)
         .http2_keepalive_interval(config.keepalive_interval)

@@ -16,11 +16,14 @@
 //!   [`make_env`] for any address.
 //! - [`zenoh_transport`]: the protocol over zenoh queries (workers, their liveliness tokens,
 //!   the client) and the gRPC⟷zenoh bridge.
+//! - [`dm_env_rpc`]: DeepMind's dm_env_rpc, served as a translation of the same handler, and
+//!   a client for any dm_env_rpc server.
 //! - [`error`]: setup errors; call errors are `gymwire_proto::Error`.
 
 pub mod address;
 pub mod auth;
 pub mod config;
+pub mod dm_env_rpc;
 pub mod error;
 pub mod framed;
 pub mod grpc_client;

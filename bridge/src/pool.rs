@@ -775,7 +775,7 @@ async fn run_job(
                     return Outcome::Retry(format!("no session free: {}", s.message()));
                 }
                 Ok(Err(s)) if retryable(s.code()) => return Outcome::Retry(format!("open failed: {}", s.message())),
-                Ok(Err(s)) => return Outcome::Fatal(Error::from(s)),
+                Ok(Err(s)) => return Outcome::Fatal(s),
                 Err(_) => return Outcome::Retry(format!("no reply to open within {timeout:?}")),
             }
         }
@@ -787,7 +787,7 @@ async fn run_job(
     let reply = match tokio::time::timeout(timeout, w.backend.call(call)).await {
         Err(_) => return Outcome::Retry(format!("no reply within {timeout:?}")),
         Ok(Err(s)) if retryable(s.code()) => return Outcome::Retry(s.message().to_string()),
-        Ok(Err(s)) => return Outcome::Fatal(Error::from(s)),
+        Ok(Err(s)) => return Outcome::Fatal(s),
         Ok(Ok(r)) => r,
     };
     if reply.id != job_id {

@@ -170,7 +170,7 @@ impl EnvService for BackendService {
     }
 }
 
-/// Serves `EnvService` over `backend` on `listener` (with the health service) until
+/// Serves `EnvService` and dm_env_rpc over `backend` on `listener` (with the health service) until
 /// `shutdown`: `gymwire bridge --from zenoh:… --listen …`.
 pub async fn serve_backend_grpc(
     backend: Arc<dyn Backend>,
@@ -180,6 +180,7 @@ pub async fn serve_backend_grpc(
 ) -> Result<(), BridgeError> {
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<EnvServiceServer<BackendService>>().await;
+    let dm_env_rpc = crate::dm_env_rpc::DmEnvRpcService::new(backend.clone()).into_server(max_message_bytes);
     let svc = EnvServiceServer::new(BackendService::new(backend))
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
@@ -188,6 +189,7 @@ pub async fn serve_backend_grpc(
         .tcp_nodelay(true)
         .add_service(health_service)
         .add_service(svc)
+        .add_service(dm_env_rpc)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
         .map_err(|e| BridgeError::Serve(e.to_string()))

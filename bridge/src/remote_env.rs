@@ -110,7 +110,8 @@ impl Drop for RemoteEnv {
 }
 
 /// An env for any address: `local:ID` makes one from the native registry in-process,
-/// `grpc://HOST:PORT` connects.
+/// `grpc://HOST:PORT`, `tcp://`, `unix:`, `zenoh:` and `dmenv://` connect, `spawn:` starts a
+/// Python server first.
 pub fn make_env(address: &str, config: ClientConfig) -> Result<Box<dyn Env>, BridgeError> {
     match Address::parse(address)? {
         Address::Local { env_id } => Ok(gymwire_envs::registry().make(&env_id, None)?),
@@ -118,6 +119,9 @@ pub fn make_env(address: &str, config: ClientConfig) -> Result<Box<dyn Env>, Bri
         // No keepalive to service between calls: a plain socket needs no background worker.
         Address::Framed { endpoint } => {
             Ok(Box::new(RemoteEnv::connect_framed(&endpoint, &OpenOptions::default(), config)?))
+        }
+        Address::DmEnv { authority, world } => {
+            Ok(Box::new(crate::dm_env_rpc::DmEnvRemote::connect(&authority, world.as_deref(), config)?))
         }
         Address::Spawn { env_id } => {
             let server = crate::spawn::SpawnedServer::start(&env_id, &crate::spawn::SpawnOptions::default())?;

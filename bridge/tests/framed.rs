@@ -169,7 +169,10 @@ async fn malformed_frames_get_a_status_and_a_closed_connection() {
     let (s, closed) = raw(&ep, &0u32.to_le_bytes()).await;
     assert!(s.message.contains("length 0") && closed, "{s:?}");
     // A step before open is an in-band error: the connection stays usable.
-    let mut link = framed::FramedLink::connect(&ep, None, Duration::from_secs(5), 1 << 16).await.unwrap();
+    let mut link =
+        framed::FramedLink::connect(&ep, &ClientConfig { max_message_bytes: 1 << 16, ..ClientConfig::default() })
+            .await
+            .unwrap();
     link.send(&pb::SessionRequest { id: 4, kind: Some(step_request(0, &Value::vector(&[0.0f64, 0.0]))) })
         .await
         .unwrap();
@@ -211,4 +214,65 @@ fn unix_sockets_replace_a_stale_socket_but_never_another_file() {
     let e = rt.block_on(framed::spawn(service, &Endpoint::Unix(path.clone()))).err().unwrap().to_string();
     assert!(e.contains("not a socket"), "{e}");
     assert_eq!(std::fs::read(&path).unwrap(), b"not a socket");
+}
+
+/// A throwaway PKI (`gymwire tls init`'s files) in a fresh folder.
+fn dev_pki(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("gymwire-framed-pki-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    gymwire_bridge::auth::write_dev_pki(&dir, &["localhost".into(), "127.0.0.1".into()]).unwrap();
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_with_mutual_certificates_and_the_token_as_on_the_grpc_port() {
+    use gymwire_bridge::{ClientTls, ServerTls};
+    let (pki, other) = (dev_pki("tls"), dev_pki("untrusted"));
+    let p = |d: &std::path::Path, f: &str| d.join(f);
+    let token = gymwire_bridge::auth::Token::read(&p(&pki, "token")).unwrap();
+    let config = ServerConfig {
+        tls: Some(ServerTls::load(&p(&pki, "server.pem"), &p(&pki, "server.key"), Some(&p(&pki, "ca.pem"))).unwrap()),
+        token: Some(token.clone()),
+        ..ServerConfig::default()
+    };
+    let server = serve(config, &Endpoint::Tls("127.0.0.1:0".into())).await;
+    let ep = server.endpoint().clone();
+    assert!(ep.to_string().starts_with("tls://127.0.0.1:"), "{ep}");
+    let client = |ca: &std::path::Path, cert: bool, token: Option<gymwire_bridge::auth::Token>| {
+        let (c, k) = (p(&pki, "client.pem"), p(&pki, "client.key"));
+        let tls = ClientTls::load(&p(ca, "ca.pem"), cert.then_some(c.as_path()), cert.then_some(k.as_path())).unwrap();
+        ClientConfig { tls: Some(tls), token, ..ClientConfig::default() }
+    };
+    let open = |c: ClientConfig| {
+        let ep = ep.clone();
+        async move { Session::open_framed(&ep, &OpenOptions::default(), &c).await }
+    };
+    // Everything right: the same env as in-process.
+    let mut s = open(client(&pki, true, Some(token.clone()))).await.unwrap();
+    let mut local = gymwire_envs::registry().make("Nav2D-v0", None).unwrap();
+    let (a, _) = s.reset(0, Some(5), &Dict::new()).await.unwrap();
+    assert_eq!(a, local.reset(Some(5), &Dict::new()).unwrap().0);
+    s.close().await.unwrap();
+    // A server certificate from another CA, no client certificate, no token: each refused.
+    let e = open(client(&other, true, Some(token.clone()))).await.err().unwrap().to_string();
+    assert!(e.contains("TLS"), "{e}");
+    let e = open(client(&pki, false, Some(token.clone()))).await.err().unwrap().to_string();
+    assert!(!e.is_empty());
+    let e = open(client(&pki, true, None)).await.err().unwrap().to_string();
+    assert!(e.contains("requires a bearer token"), "{e}");
+    // Plaintext to the TLS port, and tls:// without a CA, fail with a reason instead of hanging.
+    let Endpoint::Tls(a) = &ep else { unreachable!() };
+    let plain = Endpoint::Tcp(a.clone());
+    let c = ClientConfig { token: Some(token), ..ClientConfig::default().with_timeout(Duration::from_secs(5)) };
+    assert!(Session::open_framed(&plain, &OpenOptions::default(), &c).await.is_err());
+    let e = open(ClientConfig::default()).await.err().unwrap().to_string();
+    assert!(e.contains("needs the CA"), "{e}");
+    server.shutdown().await;
+    // And a tls:// listener without a certificate is refused at bind.
+    let service = Service::new(gymwire_envs::registry().only("Nav2D-v0").unwrap(), ServerConfig::default());
+    let e = framed::spawn(service, &Endpoint::Tls("127.0.0.1:0".into())).await.err().unwrap().to_string();
+    assert!(e.contains("--tls-cert"), "{e}");
+    for d in [pki, other] {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }

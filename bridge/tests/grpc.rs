@@ -59,8 +59,8 @@ fn local_addresses_make_native_envs_and_bad_ones_say_why() {
     let e = make_env("udp://x:1", ClientConfig::default()).err().unwrap().to_string();
     assert!(
         e.contains(
-            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT or unix:PATH (framed), zenoh:KEYEXPR, \
-             local:ENV_ID or spawn:ENV_ID"
+            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT, tls://HOST:PORT or unix:PATH \
+             (framed), zenoh:KEYEXPR, dmenv://HOST:PORT (dm_env_rpc), local:ENV_ID or spawn:ENV_ID"
         ),
         "{e}"
     );

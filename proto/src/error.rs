@@ -196,3 +196,10 @@ impl From<Error> for crate::pb::Status {
         crate::pb::Status { code: e.code() as i32, message: e.message() }
     }
 }
+
+/// dm_env_rpc's errors travel in band as a `google.rpc.Status`, with the same codes.
+impl From<Error> for crate::foreign::google::rpc::Status {
+    fn from(e: Error) -> crate::foreign::google::rpc::Status {
+        crate::foreign::google::rpc::Status { code: e.code() as i32, message: e.message(), details: Vec::new() }
+    }
+}

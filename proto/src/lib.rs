@@ -2,6 +2,7 @@
 //!
 //! # Layout
 //! - [`pb`]: the generated protobuf messages and tonic service (`proto/gymwire/v1/*.proto`).
+//! - [`foreign`]: dm_env_rpc v1's messages and service, which gymwire servers also answer.
 //! - [`dtype`], [`tensor`], [`value`]: element types, raw little-endian tensors, nested values.
 //! - [`space`]: Gymnasium spaces — `contains`, seeded `sample`, `flatten`, batching.
 //! - [`env`]: the [`Env`] trait (Gymnasium's contract), [`EnvSpec`], factories and the registry.
@@ -35,6 +36,27 @@ pub mod pb {
 
     /// The encoded `FileDescriptorSet` of `gymwire/v1/*.proto`.
     pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/gymwire_v1_descriptor.bin"));
+}
+
+/// Another project's protocol that gymwire servers also speak: DeepMind's dm_env_rpc v1
+/// (`proto/dm_env_rpc/v1/dm_env_rpc.proto`) with the `google.rpc.Status` its errors travel in.
+/// Only the messages and the tonic service; the translation lives in gymwire-bridge.
+#[allow(missing_docs, unreachable_pub, clippy::all)]
+pub mod foreign {
+    /// `dm_env_rpc.v1`
+    pub mod dm_env_rpc {
+        /// `dm_env_rpc.v1`
+        pub mod v1 {
+            tonic::include_proto!("dm_env_rpc.v1");
+        }
+    }
+    /// `google.rpc`
+    pub mod google {
+        /// `google.rpc`
+        pub mod rpc {
+            tonic::include_proto!("google.rpc");
+        }
+    }
 }
 
 /// The protocol version this crate speaks.

@@ -609,6 +609,8 @@ impl Experiment {
             // Frames over zenoh would need a render-mode session through the bridge; not wired
             // yet, so a zenoh experiment has its tables and plots but no frames.
             Address::Zenoh { .. } => return Ok(None),
+            // dm_env_rpc has no render call.
+            Address::DmEnv { .. } => return Ok(None),
         };
         let spec = gymwire_proto::rollout::RolloutSpec {
             reset_seed: Some(optimize::derive_seed(self.cfg.train.seed, &[1, m as u64])),

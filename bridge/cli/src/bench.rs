@@ -229,6 +229,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
         rows.push(r);
     }
 
+    let mut targets_early = Vec::new();
     // Unary calls on a server-held session.
     let mut u = client.open_unary(&OpenOptions::env(spec.id.clone())).await?;
     u.reset(0, Some(0), &Dict::new()).await?;
@@ -245,6 +246,18 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     let unary_p50 = unary.p50;
     rows.push(unary);
     u.close().await?;
+    // dm_env_rpc on the same port, from the agent's dm_env_rpc client (timed after the
+    // interleaved paths, so compare it with them only loosely). Python servers do not answer it.
+    let dm_authority = authority.trim_start_matches("grpc://").to_string();
+    let (dm_action, dm_n) = (action.clone(), args.steps as usize);
+    let dm_row = tokio::task::spawn_blocking(move || time_dm_env_rpc(&dm_authority, &dm_action, dm_n)).await?;
+    match dm_row {
+        Ok(r) => {
+            targets_early.push(format!("dm_env_rpc step p50 / gRPC stream step p50 = {:.2}", r.p50 / stream_p50));
+            rows.push(r);
+        }
+        Err(e) => targets_early.push(format!("dm_env_rpc: not timed ({e})")),
+    }
     let zenoh_row = if args.zenoh { Some(time_zenoh(&spec.id, &action, args.steps as usize).await?) } else { None };
 
     // Batched steps (NEXT_STEP autoreset keeps every instance running).
@@ -270,6 +283,7 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
     let horizon = spec.max_episode_steps.map_or(100, |m| (m as usize).min(100));
     let mut targets =
         vec![format!("session-stream step p50 / raw TCP p50 = {:.2} (target ≤ 1.3)", stream_p50 / raw_p50)];
+    targets.append(&mut targets_early);
     if let Some(z) = zenoh_row {
         targets.push(format!(
             "zenoh step p50 / gRPC unary step p50 = {:.2}, / gRPC stream step p50 = {:.2} (target ≤ 1)",
@@ -344,6 +358,14 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
         f.stop().await;
     }
     Ok((rows, targets))
+}
+
+/// Per-step round trips of dm_env_rpc `Step`s (every observation requested) on a world of the
+/// server at `authority`, through [`gymwire_bridge::dm_env_rpc::DmEnvRemote`].
+fn time_dm_env_rpc(authority: &str, action: &Value, n: usize) -> Result<Stats> {
+    let mut env = gymwire_bridge::dm_env_rpc::DmEnvRemote::connect(authority, None, ClientConfig::from_env()?)?;
+    let d = time_local(&mut env, action, n)?;
+    Ok(stats("dm_env_rpc step (the agent's dmenv:// client)", d))
 }
 
 /// Per-step round trips to `env_id` served as a zenoh worker in this process, over loopback

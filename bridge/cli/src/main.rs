@@ -66,7 +66,8 @@ enum Command {
         /// of on a gRPC port.
         #[arg(long)]
         zenoh: bool,
-        /// Also serve the framed fast path on tcp://HOST:PORT or unix:PATH (repeatable), from
+        /// Also serve the framed fast path on tcp://HOST:PORT, tls://HOST:PORT (with --tls-cert/--tls-key)
+        /// or unix:PATH (repeatable), from
         /// the same sessions and limits as the gRPC port.
         #[arg(long)]
         framed: Vec<String>,
@@ -75,7 +76,8 @@ enum Command {
         #[command(flatten)]
         zenoh_args: zenoh_cmd::ZenohArgs,
     },
-    /// Put a gRPC-only server on the zenoh network, or offer zenoh workers to gRPC-only clients.
+    /// Put a gRPC-only server on the zenoh network, or relay any server (zenoh, gRPC, framed) on a
+    /// loopback gRPC port that also answers dm_env_rpc.
     Bridge(zenoh_cmd::BridgeArgs),
     /// A zenoh router: the rendezvous that workers and agents on several hosts connect to.
     Router(zenoh_cmd::RouterArgs),
@@ -279,6 +281,10 @@ pub(crate) async fn with_server<T>(
 ) -> Result<(T, String)> {
     match Address::parse(address)? {
         Address::Zenoh { keyexpr } => zenoh_cmd::with_zenoh(&keyexpr, zenoh, f).await,
+        Address::DmEnv { .. } => anyhow::bail!(
+            "{address} speaks dm_env_rpc, not the gymwire protocol this command checks; DeepMind's compliance \
+             suite (dm_env_rpc.v1.compliance) checks dm_env_rpc servers (docs/protocol.md, \"dm_env_rpc\")"
+        ),
         a @ Address::Grpc { .. } => Ok((f(a.to_string()).await?, address.to_string())),
         Address::Framed { endpoint } => {
             // The suite speaks gRPC: an in-process relay turns each of its sessions into a

@@ -95,13 +95,14 @@ pub(crate) async fn serve_worker(
 #[derive(Args)]
 pub(crate) struct BridgeArgs {
     /// What to bridge from: grpc://HOST:PORT / grpcs://HOST:PORT (a gRPC-only server to put on
-    /// zenoh, with --to), or zenoh:KEYEXPR (a zenoh worker to offer over gRPC, with --listen).
+    /// zenoh, with --to), or with --listen any of zenoh:KEYEXPR, grpc(s)://, tcp://, unix: to
+    /// offer over gRPC and dm_env_rpc on a loopback port (a Python server gets dm_env_rpc so).
     #[arg(long)]
     from: String,
     /// zenoh:gymwire/<namespace>: declare the gRPC server's envs as a worker in that namespace.
     #[arg(long, conflicts_with = "listen")]
     to: Option<String>,
-    /// HOST:PORT to serve the zenoh worker on over gRPC (port 0 picks one; printed on start).
+    /// HOST:PORT to serve --from on over gRPC and dm_env_rpc (port 0 picks one; printed on start).
     #[arg(long)]
     listen: Option<SocketAddr>,
     /// The worker id under --to (default: host name and process id).
@@ -126,19 +127,40 @@ pub(crate) async fn bridge(args: BridgeArgs) -> Result<()> {
             let worker = WorkerArgs { namespace: ns, worker_id: args.worker_id };
             serve_worker(Arc::new(client), &env_ids, &worker, &args.zenoh).await
         }
-        (Address::Zenoh { keyexpr }, None, Some(listen)) => {
+        (from, None, Some(listen)) => {
             gymwire_bridge::auth::check_listen(listen, false, false)?;
-            let client = ZenohClient::connect(&keyexpr, &args.zenoh.options(), Duration::from_secs(10)).await?;
+            let (backend, what): (Arc<dyn Backend>, String) = match from {
+                Address::Zenoh { keyexpr } => {
+                    let client = ZenohClient::connect(&keyexpr, &args.zenoh.options(), Duration::from_secs(10)).await?;
+                    let what = format!("zenoh:{}", client.worker());
+                    (Arc::new(client), what)
+                }
+                a @ Address::Grpc { .. } => {
+                    (Arc::new(Client::connect(&a.to_string(), ClientConfig::from_env()?).await?), a.to_string())
+                }
+                Address::Framed { endpoint } => {
+                    let config = ClientConfig::default().with_env_auth()?;
+                    (
+                        Arc::new(gymwire_bridge::framed::FramedBackend::new(endpoint.clone(), config)),
+                        endpoint.to_string(),
+                    )
+                }
+                other => {
+                    bail!("--from {other}: expected grpc://, grpcs://, tcp://, unix: or zenoh: to relay with --listen")
+                }
+            };
             let listener =
                 tokio::net::TcpListener::bind(listen).await.with_context(|| format!("cannot listen on {listen}"))?;
             let addr = listener.local_addr()?;
-            println!("gymwire: bridging zenoh:{} on grpc://{addr}", client.worker());
-            zenoh_transport::serve_backend_grpc(Arc::new(client), listener, 64 << 20, crate::shutdown_signal()).await?;
+            // Tests and scripts read this line to learn the port.
+            println!("gymwire: bridging {what} on grpc://{addr}");
+            zenoh_transport::serve_backend_grpc(backend, listener, 64 << 20, crate::shutdown_signal()).await?;
             eprintln!("gymwire: stopped");
             Ok(())
         }
         _ => bail!(
-            "expected --from grpc://HOST:PORT --to zenoh:gymwire/<namespace>, or --from zenoh:KEYEXPR --listen HOST:PORT"
+            "expected --from grpc://HOST:PORT --to zenoh:gymwire/<namespace>, or --from ADDRESS --listen HOST:PORT \
+             (ADDRESS: zenoh:KEYEXPR, grpc://, grpcs://, tcp:// or unix:)"
         ),
     }
 }
