@@ -58,6 +58,15 @@ pub fn handshake(
     })
 }
 
+/// Keeps a copy of `obs` (for batched replies that leave the instance alone) in the buffers of
+/// the last one.
+fn keep_obs(slot: &mut Option<Value>, obs: &Value) {
+    match slot {
+        Some(kept) => obs.copy_into(kept),
+        None => *slot = Some(obs.clone()),
+    }
+}
+
 /// A decoded rollout: its controller and spec.
 type Job = (Arc<LinearGaussianController>, RolloutSpec);
 
@@ -186,7 +195,7 @@ impl Session {
         let (obs, info) = inst.env.reset(r.seed, &options)?;
         inst.started = true;
         inst.ended = false;
-        inst.last_obs = Some(obs.clone());
+        keep_obs(&mut inst.last_obs, &obs);
         Ok(pb::ResetResponse { observation: Some(value_to_pb(obs)), info: Some(dict_to_pb(info)) })
     }
 
@@ -206,7 +215,7 @@ impl Session {
         let (action, clipped) = check_action(&space.action_space, action, bounds)?;
         let mut s = inst.env.step(&action)?;
         inst.ended = s.terminated || s.truncated;
-        inst.last_obs = Some(s.observation.clone());
+        keep_obs(&mut inst.last_obs, &s.observation);
         if clipped {
             s.info.insert("gymwire.clipped", Value::bool(true));
         }

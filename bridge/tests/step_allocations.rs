@@ -1,6 +1,9 @@
 //! How many heap allocations one step costs inside the service (decoding and transport aside),
-//! counted with dhat's allocator: the handler's step path should allocate only what its reply
-//! holds.
+//! counted with dhat's allocator: the handler's step path allocates only what its reply holds
+//! (plus whatever the env itself allocates and drops inside its step, counted on the same env
+//! in-process). The copy of the observation kept for batched replies reuses its buffers, shapes
+//! change type between the wire and the core without a new vector, and the action check reads
+//! elements in place.
 
 use gymwire_bridge::grpc_client::step_request;
 use gymwire_bridge::{ServerConfig, Service};
@@ -47,16 +50,31 @@ fn a_step_allocates_only_what_its_reply_holds() {
             per_step.push(blocks() - before);
             held.push(reply_blocks(&resp));
         }
-        let (steps, reply) = (per_step[10..].iter().max().copied().unwrap(), held[10..].iter().max().copied().unwrap());
-        eprintln!("{env_id}: {steps} allocations per step, of which the reply holds {reply}");
-        // The service-core issue's target is no allocation beyond the reply; measured here: 5
-        // more (the copy of the observation kept for batched replies, two blocks; the shapes
-        // converted between the wire's and the core's types on the way in and out). This bound
-        // catches any new one until those go.
-        const EXTRA_NOW: u64 = 5;
+        // What the env allocates itself and drops within its step (scratch vectors, its own
+        // bookkeeping) is the env's, not the handler's: the same env, stepped in-process.
+        let mut env = gymwire_envs::registry().make(env_id, None).unwrap();
+        env.reset(Some(0), &gymwire_proto::Dict::new()).unwrap();
+        let mut env_scratch = Vec::new();
+        for _ in 0..90 {
+            let before = blocks();
+            let step = env.step(&action).unwrap();
+            let made = blocks() - before;
+            let before = blocks();
+            let kept = step.clone();
+            let returned = blocks() - before;
+            env_scratch.push(made - returned);
+            drop((step, kept));
+        }
+        let tail = |v: &[u64]| v[10..].iter().max().copied().unwrap();
+        let (steps, reply, scratch) = (tail(&per_step), tail(&held), tail(&env_scratch));
+        eprintln!(
+            "{env_id}: {steps} allocations per step; the reply holds {reply}, the env's own step drops {scratch}"
+        );
         assert!(
-            steps <= reply + EXTRA_NOW,
-            "{env_id}: a step allocates {steps} blocks, its reply holds {reply}: more than the {EXTRA_NOW} extra measured"
+            steps <= reply + scratch,
+            "{env_id}: a step allocates {steps} blocks: {} beyond its reply ({reply}) and the env's own scratch \
+             ({scratch})",
+            steps.saturating_sub(reply + scratch)
         );
     }
 }

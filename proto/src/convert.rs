@@ -27,13 +27,36 @@ fn shape_to_pb(shape: &[usize]) -> Vec<u64> {
 
 /// Decodes a wire tensor, checking dtype and byte length.
 pub fn tensor_from_pb(t: pb::Tensor) -> Result<Tensor> {
-    Tensor::from_bytes(DType::from_pb(t.dtype)?, shape_from_pb(&t.shape)?, t.data)
+    Tensor::from_bytes(DType::from_pb(t.dtype)?, shape_vec_from_pb(t.shape)?, t.data)
 }
 
 /// Encodes a tensor, moving its bytes.
 pub fn tensor_to_pb(t: Tensor) -> pb::Tensor {
     let (dtype, shape, data) = t.into_parts();
-    pb::Tensor { dtype: dtype.to_pb() as i32, shape: shape_to_pb(&shape), data }
+    pb::Tensor { dtype: dtype.to_pb() as i32, shape: shape_vec_to_pb(shape), data }
+}
+
+// A shape changes type between the wire (u64) and the core (usize) on every tensor of every
+// step; where the two have one layout the vector itself is reused, so that conversion costs
+// no allocation.
+#[cfg(target_pointer_width = "64")]
+fn shape_vec_from_pb(shape: Vec<u64>) -> Result<Vec<usize>> {
+    Ok(bytemuck::allocation::cast_vec(shape))
+}
+
+#[cfg(not(target_pointer_width = "64"))]
+fn shape_vec_from_pb(shape: Vec<u64>) -> Result<Vec<usize>> {
+    shape_from_pb(&shape)
+}
+
+#[cfg(target_pointer_width = "64")]
+fn shape_vec_to_pb(shape: Vec<usize>) -> Vec<u64> {
+    bytemuck::allocation::cast_vec(shape)
+}
+
+#[cfg(not(target_pointer_width = "64"))]
+fn shape_vec_to_pb(shape: Vec<usize>) -> Vec<u64> {
+    shape_to_pb(&shape)
 }
 
 /// Decodes a wire value.

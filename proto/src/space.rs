@@ -246,9 +246,11 @@ impl Space {
         match (self, value) {
             (Space::Box(b), Value::Tensor(t)) => {
                 check_dtype_shape(t, b.dtype, &b.shape, exact)?;
-                let x = t.to_f64();
+                // Element by element, not through `to_f64`: the check runs on every step's
+                // action and should not allocate.
                 let mut first_oob = None;
-                for (i, &v) in x.iter().enumerate() {
+                for i in 0..t.numel() {
+                    let v = t.get_f64(i);
                     if !v.is_finite() && (exact || v.is_nan()) {
                         return inv(format!("element {i} is {v}; expected a finite number"));
                     }
@@ -276,7 +278,8 @@ impl Space {
             }
             (Space::MultiDiscrete(m), Value::Tensor(t)) => {
                 check_dtype_shape(t, m.dtype, &m.shape, exact)?;
-                for (i, v) in t.to_f64().into_iter().enumerate() {
+                for i in 0..t.numel() {
+                    let v = t.get_f64(i);
                     let (s, k) = (m.start[i] as f64, m.nvec[i] as f64);
                     if v < s || v >= s + k {
                         return inv(format!("element {i} = {v} is not in [{s}, {})", s + k));
@@ -286,7 +289,7 @@ impl Space {
             }
             (Space::MultiBinary { shape }, Value::Tensor(t)) => {
                 check_dtype_shape(t, DType::Int8, shape, exact)?;
-                match t.to_f64().into_iter().position(|v| v != 0.0 && v != 1.0) {
+                match (0..t.numel()).position(|i| !matches!(t.get_f64(i), 0.0 | 1.0)) {
                     Some(i) => inv(format!("element {i} is {}; expected 0 or 1", t.get_f64(i))),
                     None => Ok(()),
                 }

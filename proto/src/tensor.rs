@@ -123,6 +123,12 @@ impl Tensor {
         &self.data
     }
 
+    /// The raw bytes, mutable (same length: dtype and shape stay). Bool tensors must keep
+    /// bytes 0 and 1, which copying another bool tensor's bytes does.
+    pub(crate) fn bytes_mut(&mut self) -> &mut [u8] {
+        &mut self.data
+    }
+
     /// Consumes the tensor into its parts.
     pub fn into_parts(self) -> (DType, Vec<usize>, Vec<u8>) {
         (self.dtype, self.shape, self.data)

@@ -52,6 +52,32 @@ impl Value {
         }
     }
 
+    /// Makes `dst` equal to `self`, reusing `dst`'s buffers where the two have the same
+    /// structure (dtype and shape, keys, lengths): keeping a copy of each step's observation
+    /// then allocates nothing after the first step.
+    pub fn copy_into(&self, dst: &mut Value) {
+        match (self, dst) {
+            (Value::Tensor(s), Value::Tensor(d)) if s.dtype() == d.dtype() && s.shape() == d.shape() => {
+                d.bytes_mut().copy_from_slice(s.bytes());
+            }
+            (Value::Dict(s), Value::Dict(d)) if s.keys().eq(d.keys()) => {
+                for ((_, sv), (_, dv)) in s.0.iter().zip(d.0.iter_mut()) {
+                    sv.copy_into(dv);
+                }
+            }
+            (Value::Tuple(s), Value::Tuple(d)) if s.len() == d.len() => {
+                for (sv, dv) in s.iter().zip(d.iter_mut()) {
+                    sv.copy_into(dv);
+                }
+            }
+            (Value::Text(s), Value::Text(d)) => {
+                d.clear();
+                d.push_str(s);
+            }
+            (s, d) => *d = s.clone(),
+        }
+    }
+
     /// A short description for error messages: `float64 tensor of shape (2,)`, `Dict`, ...
     pub fn describe(&self) -> String {
         match self {
@@ -128,5 +154,43 @@ impl FromIterator<(String, Value)> for Dict {
             d.insert(k, v);
         }
         d
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::DType;
+
+    #[test]
+    fn copy_into_equals_a_clone_and_reuses_matching_buffers() {
+        let a = Value::Dict(
+            Dict::new()
+                .with("x", Value::vector(&[1.0f64, 2.0]))
+                .with("t", Value::Tuple(vec![Value::i64(3), Value::Text("ab".into())])),
+        );
+        let b = Value::Dict(
+            Dict::new()
+                .with("x", Value::vector(&[5.0f64, 6.0]))
+                .with("t", Value::Tuple(vec![Value::i64(4), Value::Text("zzz".into())])),
+        );
+        let mut dst = b.clone();
+        let Value::Dict(d) = &dst else { unreachable!() };
+        let before = d.get("x").and_then(Value::as_tensor).unwrap().bytes().as_ptr();
+        a.copy_into(&mut dst);
+        assert_eq!(dst, a);
+        let Value::Dict(d) = &dst else { unreachable!() };
+        assert_eq!(d.get("x").and_then(Value::as_tensor).unwrap().bytes().as_ptr(), before, "buffer reused");
+        // Another structure (dtype, shape, keys) is replaced outright.
+        for other in [
+            Value::Tensor(Tensor::from_f64(DType::Float32, vec![2], &[1.0, 2.0]).unwrap()),
+            Value::vector(&[1.0f64, 2.0, 3.0]),
+            Value::Dict(Dict::new().with("y", Value::f64(1.0))),
+            Value::Text("q".into()),
+        ] {
+            let mut dst = a.clone();
+            other.copy_into(&mut dst);
+            assert_eq!(dst, other);
+        }
     }
 }
