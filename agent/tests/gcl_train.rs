@@ -146,6 +146,17 @@ fn a_killed_run_resumes_to_the_same_result_as_an_uninterrupted_one() {
     };
     assert_eq!(strip(&whole), strip(&killed));
 
+    // Killed before its first checkpoint (only the resolved config.toml on disk): --resume
+    // starts it over, and it is still the same run.
+    let early = dir.join("early");
+    std::fs::create_dir_all(&early).unwrap();
+    std::fs::copy(whole.join("config.toml"), early.join("config.toml")).unwrap();
+    let out = gcl_bin().arg("train").arg("--resume").arg(&early).arg("--json").output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no checkpoint yet"), "{out:?}");
+    assert_eq!(last_json(&ok(&out))["iterations"].as_u64(), Some(4));
+    let c = std::fs::read(early.join("checkpoint.safetensors")).unwrap();
+    assert!(a == c, "a run started over from its config.toml differs");
+
     // gcl eval reads the run folder.
     let out = ok(&gcl_bin().arg("eval").arg(&killed).arg("--json").output().unwrap());
     let v = last_json(&out);

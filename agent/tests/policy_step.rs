@@ -60,7 +60,10 @@ fn sampler_rejects_what_it_cannot_drive() {
     let e = Sampler::connect("local:NoSuchEnv-v0", &SamplerOptions::default()).err().unwrap().to_string();
     assert!(e.contains("NoSuchEnv-v0"), "{e}");
     let e = Sampler::connect("udp://x:1", &SamplerOptions::default()).err().unwrap().to_string();
-    assert!(e.contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT or unix:PATH"), "{e}");
+    // The address error lists every scheme the sampler takes.
+    for scheme in ["grpc://", "grpcs://", "tcp://", "tls://", "unix:", "zenoh:", "dmenv://", "local:", "spawn:"] {
+        assert!(e.contains(scheme), "{scheme} missing from: {e}");
+    }
     let mut s = Sampler::connect("local:PointMass-v0", &SamplerOptions::default()).unwrap();
     let wrong = LinearGaussianPolicy::constant(10, 3, &[0.0, 0.0], 1.0).unwrap().to_controller().unwrap();
     let spec = gymwire_proto::rollout::RolloutSpec {

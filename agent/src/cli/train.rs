@@ -434,7 +434,13 @@ pub(crate) fn run_train(
             let c = TrainConfig::load(&dir.join("config.toml"))
                 .with_context(|| format!("{} is not a run folder (its config.toml cannot be read)", dir.display()))?;
             if !dir.join("checkpoint.safetensors").exists() {
-                bail!("{} has no checkpoint.safetensors to resume; start it with --config", dir.display());
+                // Killed before its first iteration was saved: nothing to keep, and the run is
+                // seeded, so starting over from its resolved config is the same run.
+                eprintln!(
+                    "gcl: {} has no checkpoint yet (stopped during its first iteration); starting over from its \
+                     config.toml",
+                    dir.display()
+                );
             }
             (c, dir.to_path_buf())
         }

@@ -37,6 +37,10 @@ pub(crate) struct BenchArgs {
     /// per-step round trip (query/reply over loopback TCP) beside gRPC's.
     #[arg(long)]
     zenoh: bool,
+    /// A zenoh config file (JSON5) for both ends of --zenoh, e.g. one turning on
+    /// `transport.unicast.lowlatency` (which needs `transport.unicast.qos.enabled: false`).
+    #[arg(long, requires = "zenoh")]
+    zenoh_config: Option<std::path::PathBuf>,
 }
 
 impl BenchArgs {
@@ -258,7 +262,11 @@ async fn bench(authority: &str, args: &BenchArgs) -> Result<(Vec<Stats>, Vec<Str
         }
         Err(e) => targets_early.push(format!("dm_env_rpc: not timed ({e})")),
     }
-    let zenoh_row = if args.zenoh { Some(time_zenoh(&spec.id, &action, args.steps as usize).await?) } else { None };
+    let zenoh_row = if args.zenoh {
+        Some(time_zenoh(&spec.id, &action, args.steps as usize, args.zenoh_config.as_deref()).await?)
+    } else {
+        None
+    };
 
     // Batched steps (NEXT_STEP autoreset keeps every instance running).
     for &n in &args.batch {
@@ -370,7 +378,7 @@ fn time_dm_env_rpc(authority: &str, action: &Value, n: usize) -> Result<Stats> {
 
 /// Per-step round trips to `env_id` served as a zenoh worker in this process, over loopback
 /// TCP: the same unary session machinery as gRPC's `Call`, carried by a zenoh query.
-async fn time_zenoh(env_id: &str, action: &Value, n: usize) -> Result<Stats> {
+async fn time_zenoh(env_id: &str, action: &Value, n: usize, config: Option<&std::path::Path>) -> Result<Stats> {
     use gymwire_bridge::zenoh_transport::{Backend, ZenohClient, ZenohOptions, serve_zenoh};
     let registry = gymwire_envs::registry()
         .only(env_id)
@@ -379,7 +387,9 @@ async fn time_zenoh(env_id: &str, action: &Value, n: usize) -> Result<Stats> {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let ids = registry.ids();
     let backend = std::sync::Arc::new(gymwire_bridge::Service::new(registry, gymwire_bridge::ServerConfig::default()));
-    let listen = ZenohOptions { listen: vec![endpoint.clone()], ..ZenohOptions::default() };
+    let config_file = config.map(std::path::Path::to_path_buf);
+    let listen =
+        ZenohOptions { listen: vec![endpoint.clone()], config_file: config_file.clone(), ..ZenohOptions::default() };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     // The worker gets a runtime of its own, as a separate process would have.
     let rt = crate::server_runtime()?;
@@ -389,7 +399,7 @@ async fn time_zenoh(env_id: &str, action: &Value, n: usize) -> Result<Stats> {
         })
         .await
     });
-    let connect = ZenohOptions { connect: vec![endpoint], ..ZenohOptions::default() };
+    let connect = ZenohOptions { connect: vec![endpoint], config_file, ..ZenohOptions::default() };
     let client = ZenohClient::connect("gymwire/bench/**", &connect, Duration::from_secs(10)).await?;
     let open = client
         .open(pb::OpenRequest { env_id: String::new(), num_envs: 1, autoreset_mode: 0, render_mode: String::new() })
@@ -416,7 +426,11 @@ async fn time_zenoh(env_id: &str, action: &Value, n: usize) -> Result<Stats> {
     let _ = stop_tx.send(());
     let _ = worker.await;
     rt.shutdown_background();
-    Ok(stats("zenoh step (query/reply, loopback TCP)", d))
+    let name = match config {
+        Some(c) => format!("zenoh step (query/reply, loopback TCP, config {})", c.display()),
+        None => "zenoh step (query/reply, loopback TCP)".to_string(),
+    };
+    Ok(stats(name, d))
 }
 
 /// The framed fast path to an env served in this process (a runtime of its own, as a server

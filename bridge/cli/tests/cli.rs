@@ -123,8 +123,9 @@ fn bad_inputs_are_clear_errors() {
     let out = run(&["check", "127.0.0.1:50051"], Duration::from_secs(30));
     assert!(!out.status.success());
     assert!(
-        text(&out)
-            .contains("expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT or unix:PATH (framed)"),
+        text(&out).contains(
+            "expected grpc://HOST:PORT, grpcs://HOST:PORT (TLS), tcp://HOST:PORT, tls://HOST:PORT or unix:PATH"
+        ),
         "{}",
         text(&out)
     );
