@@ -47,6 +47,27 @@ async fn answer(backend: &dyn Backend, op: &str, env_id: String, payload: &[u8])
     })
 }
 
+/// Answers one query and sends the reply (or the error, a `Status`).
+async fn answer_query(backend: &dyn Backend, query: zenoh::query::Query) {
+    let key = query.key_expr().as_str().to_string();
+    let mut chunks = key.rsplit('/');
+    let op = chunks.next().unwrap_or_default().to_string();
+    let env_id = chunks.nth(1).map(env_from_chunk).unwrap_or_default();
+    let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let sent = match answer(backend, &op, env_id, &payload).await {
+        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
+        Err(error) => {
+            query
+                .reply_err(pb::Status::from(error).encode_to_vec())
+                .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF)
+                .await
+        }
+    };
+    if let Err(e) = sent {
+        tracing::warn!("zenoh reply to {key} failed: {e}");
+    }
+}
+
 /// A running worker's identity, printed by the commands.
 #[derive(Clone, Debug)]
 pub struct WorkerKeys {
@@ -75,39 +96,21 @@ pub async fn serve_zenoh(
     for k in &keys {
         tokens.push(session.liveliness().declare_token(k.as_str()).await.map_err(|e| z("liveliness token", e))?);
     }
+    // Each query is handed to this runtime from zenoh's own thread as it arrives (a callback,
+    // not a channel read by a loop here: one wake-up fewer per step), in a task of its own since
+    // calls may block (a rollout, a robot's trial).
+    let runtime = tokio::runtime::Handle::current();
     let queryable = session
         .declare_queryable(format!("{KEY_ROOT}/{namespace}/*/{worker}/*"))
+        .callback(move |query| {
+            let backend = backend.clone();
+            runtime.spawn(async move { answer_query(backend.as_ref(), query).await });
+        })
         .await
         .map_err(|e| z("queryable", e))?;
     on_ready(&WorkerKeys { keys });
-    tokio::pin!(shutdown);
-    loop {
-        let query = tokio::select! {
-            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
-            () = &mut shutdown => break,
-        };
-        let backend = backend.clone();
-        // Calls may block (a rollout, a robot's trial): each query gets its own task.
-        tokio::spawn(async move {
-            let key = query.key_expr().as_str().to_string();
-            let mut chunks = key.rsplit('/');
-            let op = chunks.next().unwrap_or_default().to_string();
-            let env_id = chunks.nth(1).map(env_from_chunk).unwrap_or_default();
-            let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-            let sent = match answer(backend.as_ref(), &op, env_id, &payload).await {
-                Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
-                Err(error) => {
-                    query
-                        .reply_err(pb::Status::from(error).encode_to_vec())
-                        .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF)
-                        .await
-                }
-            };
-            if let Err(e) = sent {
-                tracing::warn!("zenoh reply to {key} failed: {e}");
-            }
-        });
-    }
+    shutdown.await;
+    drop(queryable);
     drop(tokens);
     session.close().await.map_err(|e| z("closing the session", e))?;
     Ok(())
