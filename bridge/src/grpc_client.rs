@@ -141,7 +141,7 @@ pub struct Client {
 pub type AuthChannel = InterceptedService<Channel, Authorization>;
 
 /// An error and its sources, one line: TLS failures say what was wrong only in their sources.
-fn error_chain(e: &dyn std::error::Error) -> String {
+pub fn error_chain(e: &dyn std::error::Error) -> String {
     let mut s = e.to_string();
     let mut cur = e.source();
     while let Some(c) = cur {

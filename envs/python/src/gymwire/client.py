@@ -1,7 +1,8 @@
 """Clients: :class:`RemoteEnv`, a ``gymnasium.Env`` whose physics runs in a gymwire server, and
 :class:`RemoteVectorEnv`, a ``gymnasium.vector.VectorEnv`` over the batched protocol.
 
-Both talk over one bidirectional session stream. Seeding follows Gymnasium: ``reset(seed=s)``
+Both talk over one bidirectional session stream, carried by the Rust client
+(``gymwire._core``). Seeding follows Gymnasium: ``reset(seed=s)``
 seeds the local ``np_random`` (as ``check_env`` requires) and the remote env alike.
 
 ``grpcs://HOST:PORT`` addresses use TLS; the CA, a client certificate for mutual TLS and a bearer
@@ -12,28 +13,30 @@ token come from keyword arguments or the ``GYMWIRE_*`` environment variables (se
 from __future__ import annotations
 
 import json
-import queue
 import threading
-from collections.abc import Iterator
 from typing import Any
 
-import grpc
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from gymwire import auth, codec
+from gymwire import _core, auth, codec
 from gymwire.errors import GymwireError, InvalidArgument, Unavailable, from_status
-from gymwire.v1 import env_pb2, rollout_pb2, service_pb2, service_pb2_grpc
+from gymwire.v1 import env_pb2, rollout_pb2, service_pb2
 
 _OVER_THE_WIRE_RENDER_MODES = ("rgb_array", "depth_array")
 
 
+_FRAMED = ("tcp://", "tls://", "unix:")
+
+
 class _Stream:
-    """One session stream: requests go in through a queue, replies come back in order.
+    """One session stream, carried by the Rust client (``gymwire._core``): requests are
+    serialized here, sent and answered in Rust with the GIL released, and parsed back here.
 
     Args:
-        address: ``grpc://HOST:PORT``, ``HOST:PORT`` or ``grpcs://HOST:PORT`` (TLS).
+        address: ``grpc://HOST:PORT``, ``HOST:PORT`` or ``grpcs://HOST:PORT`` (TLS); or a Rust
+            server's framed fast path, ``tcp://HOST:PORT``, ``tls://HOST:PORT``, ``unix:PATH``.
         max_message_bytes: the largest message sent or received.
         tls_ca, tls_cert, tls_key, token, tls_server_name: see :class:`RemoteEnv`.
     """
@@ -50,50 +53,63 @@ class _Stream:
         tls_server_name: str | None = None,
     ) -> None:
         self.address = address
-        self.auth = auth.resolve_client_auth(address, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
-                                             token=token, tls_server_name=tls_server_name)
-        self.channel = auth.open_channel(
-            self.auth,
-            options=[
-                ("grpc.max_receive_message_length", max_message_bytes),
-                ("grpc.max_send_message_length", max_message_bytes),
-                ("grpc.keepalive_time_ms", 30_000),
-            ],
-        )
-        self.stub = service_pb2_grpc.EnvServiceStub(self.channel)
-        self._requests: queue.SimpleQueue[service_pb2.SessionRequest | None] = queue.SimpleQueue()
-        self._replies: Iterator[service_pb2.SessionResponse] = self.stub.Session(iter(self._requests.get, None))
+        security = {"tls_ca": tls_ca, "tls_cert": tls_cert, "tls_key": tls_key, "token": token,
+                    "tls_server_name": tls_server_name}
+        if address.startswith("unix:"):
+            # A Unix socket has no TLS; only the token applies (resolved as for a plaintext address).
+            self.auth = auth.resolve_client_auth("grpc://localhost:0", **security)
+            target = address
+        elif address.startswith(("tcp://", "tls://")):
+            # The framed path takes the same TLS material as grpcs:// for tls://.
+            scheme = "grpcs://" if address.startswith("tls://") else "grpc://"
+            self.auth = auth.resolve_client_auth(scheme + address.split("://", 1)[1], **security)
+            target = address
+        else:
+            self.auth = auth.resolve_client_auth(address, **security)
+            target = f"{'grpcs' if self.auth.tls else 'grpc'}://{self.auth.target}"
         self._next_id = 1
         self._lock = threading.Lock()
         self.closed = False
+        try:
+            self._core = _core.Stream(target, max_message_bytes=max_message_bytes, ca=self.auth.ca,
+                                      cert=self.auth.cert, key=self.auth.key, server_name=self.auth.server_name,
+                                      token=self.auth.token)
+        except _core.TransportError as e:
+            self.closed = True
+            raise self._transport_error(*e.args) from None
 
-    def _transport_error(self, e: grpc.RpcError) -> GymwireError:
-        """The exception for a failed stream, with a hint where grpc's text hides a TLS mismatch."""
-        details = e.details() or str(e)
-        if e.code() == grpc.StatusCode.UNAVAILABLE and self._next_id == 2:
-            lowered = details.lower()
-            if not self.auth.tls and "socket closed" in lowered:
+    def _transport_error(self, code: int, details: str) -> GymwireError:
+        """The exception for a failed stream, with a hint where the transport's text hides a
+        TLS mismatch."""
+        lowered = details.lower()
+        target = self.auth.target
+        if code == 14 and self._next_id <= 2:
+            if not self.auth.tls and any(w in lowered for w in ("connection reset", "connection closed",
+                                                                "broken pipe", "frame with invalid size")):
                 # A TLS server drops a plaintext client's connection without a word.
-                details += f" (if the server serves TLS, connect to grpcs://{self.auth.target})"
-            elif self.auth.tls and "wrong_version_number" in lowered:
+                details += f" (if the server serves TLS, connect to grpcs://{target})"
+            elif self.auth.tls and ("corrupt message" in lowered or "invalidcontenttype" in lowered):
                 # What a plaintext HTTP/2 server's reply to a TLS ClientHello looks like.
                 details += (f" (the server does not answer with TLS; if it is a plaintext server, connect to "
-                            f"grpc://{self.auth.target})")
-            elif self.auth.tls and any(w in lowered for w in ("socket closed", "connection reset", "broken pipe")):
+                            f"grpc://{target})")
+            elif self.auth.tls and any(w in lowered for w in ("certificaterequired", "certificate required",
+                                                              "unknownca", "unknown ca", "badcertificate",
+                                                              "bad certificate", "broken pipe",
+                                                              "connection reset", "connection error")):
                 # A mutual-TLS server ends the handshake when the client's certificate is missing
-                # or not signed by its CA; the client sees only the closed socket.
+                # or not signed by its CA; the client may see only the closed connection.
                 details += (
-                    " (the server closed the connection during the TLS handshake: if it requires client "
-                    "certificates, pass tls_cert/tls_key (or set GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY) for a "
-                    "certificate signed by the CA it trusts)"
+                    " (the server refused the TLS handshake: if it requires client certificates, pass "
+                    "tls_cert/tls_key (or set GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY) for a certificate signed by the "
+                    "CA it trusts)"
                 )
-            elif self.auth.tls and any(w in lowered for w in ("handshake", "verification", "certificate", "ssl")):
+            elif self.auth.tls and any(w in lowered for w in ("certificate", "tls", "handshake", "issuer")):
                 details += (
                     " (the TLS handshake failed: check that tls_ca / GYMWIRE_TLS_CA is the CA that signed the "
                     "server's certificate, that the certificate names the host dialled or tls_server_name, and, "
                     "if the server requires client certificates, tls_cert/tls_key)"
                 )
-        return from_status(e.code(), details)
+        return from_status(code, details)
 
     def call(self, **kind: Any) -> Any:
         """Sends one request and returns the reply's payload; an error reply raises."""
@@ -106,15 +122,12 @@ class _Stream:
                 raise Unavailable("the session is closed")
             req.id = self._next_id
             self._next_id += 1
-            self._requests.put(req)
             try:
-                resp = next(self._replies)
-            except StopIteration:
+                data = self._core.send(req.SerializeToString())
+            except _core.TransportError as e:
                 self.closed = True
-                raise Unavailable(f"{self.address} closed the session stream") from None
-            except grpc.RpcError as e:
-                self.closed = True
-                raise self._transport_error(e) from None
+                raise self._transport_error(*e.args) from None
+        resp = service_pb2.SessionResponse.FromString(data)
         which = resp.WhichOneof("kind")
         if which == "error":
             raise from_status(resp.error.code, resp.error.message)
@@ -127,8 +140,8 @@ class _Stream:
             except GymwireError:
                 pass
             self.closed = True
-        self._requests.put(None)
-        self.channel.close()
+        if hasattr(self, "_core"):
+            self._core.close()
 
 
 class RemoteEnv(gym.Env):
