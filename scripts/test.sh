@@ -8,6 +8,9 @@ python=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$python" -m venv .venv
 fi
+# The package's Rust extension (gymwire._core) builds here with cargo: on a fresh clone this
+# compiles the workspace's dependencies, several minutes, which the Rust tests then reuse.
+echo "test.sh: installing the Python package and building its Rust extension (first build: minutes)" >&2
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e "envs/python[test]"
 # MuJoCo renders headless through EGL.
 export MUJOCO_GL=${MUJOCO_GL:-egl}

@@ -194,3 +194,56 @@ def test_make_through_the_registry() -> None:
         env.reset(seed=0)
         env.step(env.action_space.sample())
         env.close()
+
+
+def test_a_stopped_server_is_a_deadline_not_a_hang() -> None:
+    """A server that stops answering (SIGSTOP) fails the call after the client's timeout."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    exe = os.path.join(os.path.dirname(sys.executable), "gymwire-serve")
+    proc = subprocess.Popen([exe, "CartPole-v1", "--listen", "127.0.0.1:0"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        address = proc.stdout.readline().split()[-1]
+        # Generous enough for a loaded machine's open and reset, short enough to tell from a hang.
+        env = gymwire.RemoteEnv(address, timeout=5.0)
+        env.reset(seed=0)
+        os.kill(proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        with pytest.raises(errors.DeadlineExceeded, match="no reply within"):
+            env.step(0)
+        assert time.monotonic() - t0 < 20
+        os.kill(proc.pid, signal.SIGCONT)
+        with pytest.raises(errors.Unavailable, match="closed"):
+            env.step(0)  # the failed stream is not reused
+        env.close()
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_constructor_arguments_are_checked_before_anything_is_opened() -> None:
+    import pickle
+
+    with running("CartPole-v1") as address:
+        with pytest.raises(errors.InvalidArgument, match="'human' cannot cross the wire"):
+            gymwire.RemoteEnv(address, render_mode="human")
+        with pytest.raises(errors.InvalidArgument, match="'depth_array' is not offered"):
+            gymwire.RemoteEnv(address, render_mode="depth_array")
+        for bad in (0, -1, 1.5, True):
+            with pytest.raises(errors.InvalidArgument, match="num_envs must be a positive integer"):
+                gymwire.RemoteVectorEnv(address, bad)  # type: ignore[arg-type]
+        with pytest.raises(errors.InvalidArgument, match="timeout must be a positive number"):
+            gymwire.RemoteEnv(address, timeout=0)
+        env = gymwire.RemoteEnv(address)
+        with pytest.raises(TypeError, match="cannot be pickled"):
+            pickle.dumps(env)
+        env.close()
+    for other in ("zenoh:gymwire/**", "local:PointMass-v0", "dmenv://127.0.0.1:1"):
+        with pytest.raises(errors.InvalidArgument, match="gymwire bridge --from ADDRESS"):
+            gymwire.RemoteEnv(other)

@@ -27,7 +27,8 @@ from gymwire.v1 import env_pb2, rollout_pb2, service_pb2
 _OVER_THE_WIRE_RENDER_MODES = ("rgb_array", "depth_array")
 
 
-_FRAMED = ("tcp://", "tls://", "unix:")
+# Addresses the Rust tools take that a Python client cannot dial itself.
+_OTHER_ADDRESSES = ("zenoh:", "local:", "spawn:", "dmenv://")
 
 
 class _Stream:
@@ -39,6 +40,7 @@ class _Stream:
             server's framed fast path, ``tcp://HOST:PORT``, ``tls://HOST:PORT``, ``unix:PATH``.
         max_message_bytes: the largest message sent or received.
         tls_ca, tls_cert, tls_key, token, tls_server_name: see :class:`RemoteEnv`.
+        timeout: seconds each call may take before it fails with ``DeadlineExceeded``.
     """
 
     def __init__(
@@ -51,10 +53,19 @@ class _Stream:
         tls_key: auth.PathLike | None = None,
         token: str | None = None,
         tls_server_name: str | None = None,
+        timeout: float = 60.0,
     ) -> None:
         self.address = address
         security = {"tls_ca": tls_ca, "tls_cert": tls_cert, "tls_key": tls_key, "token": token,
                     "tls_server_name": tls_server_name}
+        if not (isinstance(timeout, (int, float)) and 0 < timeout < float("inf")):
+            raise InvalidArgument(f"timeout must be a positive number of seconds, got {timeout!r}")
+        if isinstance(address, str) and address.startswith(_OTHER_ADDRESSES):
+            raise InvalidArgument(
+                f"{address!r}: the Python client connects to grpc://, grpcs://, tcp://, tls:// and unix: addresses; "
+                "offer a zenoh worker (or any other address) over gRPC with `gymwire bridge --from ADDRESS "
+                "--listen 127.0.0.1:0` and connect to the grpc:// address it prints"
+            )
         if address.startswith("unix:"):
             # A Unix socket has no TLS; only the token applies (resolved as for a plaintext address).
             self.auth = auth.resolve_client_auth("grpc://localhost:0", **security)
@@ -73,7 +84,7 @@ class _Stream:
         try:
             self._core = _core.Stream(target, max_message_bytes=max_message_bytes, ca=self.auth.ca,
                                       cert=self.auth.cert, key=self.auth.key, server_name=self.auth.server_name,
-                                      token=self.auth.token)
+                                      token=self.auth.token, timeout=float(timeout))
         except _core.TransportError as e:
             self.closed = True
             raise self._transport_error(*e.args) from None
@@ -159,6 +170,10 @@ class RemoteEnv(gym.Env):
             (default: ``GYMWIRE_TOKEN``, else the content of the file ``GYMWIRE_TOKEN_FILE``).
         tls_server_name: the name to verify the server's certificate against when it differs
             from the address's host (default: ``GYMWIRE_TLS_SERVER_NAME``).
+        timeout: seconds each call may take (a rollout is one call) before it raises
+            ``gymwire.errors.DeadlineExceeded``; a stopped server is noticed after this long.
+
+    A RemoteEnv cannot be pickled (it holds a live session): ``env.spec.make()`` opens another.
 
     Attributes:
         remote_spec: the server's description of the env (id, max_episode_steps, dt, metadata).
@@ -186,11 +201,18 @@ class RemoteEnv(gym.Env):
         tls_key: auth.PathLike | None = None,
         token: str | None = None,
         tls_server_name: str | None = None,
+        timeout: float = 60.0,
     ) -> None:
+        if render_mode is not None and render_mode not in _OVER_THE_WIRE_RENDER_MODES:
+            raise InvalidArgument(
+                f"render_mode {render_mode!r} cannot cross the wire; a RemoteEnv renders "
+                f"{' or '.join(repr(m) for m in _OVER_THE_WIRE_RENDER_MODES)} frames (display them yourself)"
+            )
         security = {"tls_ca": tls_ca, "tls_cert": tls_cert, "tls_key": tls_key, "token": token,
                     "tls_server_name": tls_server_name}
-        self._stream = _Stream(address, **security)
+        self._stream = _Stream(address, **security, timeout=timeout)
         try:
+            # A mode the env does not offer is refused by the server at open.
             opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=1, render_mode=render_mode or ""))
         except BaseException:
             self._stream.close()
@@ -312,6 +334,12 @@ class RemoteEnv(gym.Env):
             self._closed = True
             self._stream.close()
 
+    def __reduce__(self) -> Any:
+        raise TypeError(
+            "a RemoteEnv holds a live session and cannot be pickled; pass its spec instead "
+            "(env.spec.make() opens a new session to the same env) or the address"
+        )
+
 
 def _spec_security(security: dict[str, Any]) -> dict[str, Any]:
     """The explicitly given security arguments for a spec's kwargs (those from the environment
@@ -337,8 +365,8 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         num_envs: instances.
         env_id: the env on a multi-env server; empty for its default.
         autoreset_mode: Gymnasium's autoreset mode, applied by the server.
-        tls_ca, tls_cert, tls_key, token, tls_server_name: as for :class:`RemoteEnv`, with the
-            same ``GYMWIRE_*`` environment defaults.
+        tls_ca, tls_cert, tls_key, token, tls_server_name, timeout: as for :class:`RemoteEnv`,
+            with the same ``GYMWIRE_*`` environment defaults.
     """
 
     def __init__(
@@ -353,9 +381,13 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         tls_key: auth.PathLike | None = None,
         token: str | None = None,
         tls_server_name: str | None = None,
+        timeout: float = 60.0,
     ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise InvalidArgument(f"num_envs must be a positive integer, got {num_envs!r}")
+        num_envs = int(num_envs)
         self._stream = _Stream(address, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, token=token,
-                               tls_server_name=tls_server_name)
+                               tls_server_name=tls_server_name, timeout=timeout)
         try:
             opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=num_envs,
                                                                 autoreset_mode=_AUTORESET[autoreset_mode]))
