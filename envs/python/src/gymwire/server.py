@@ -21,6 +21,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from concurrent import futures
 
@@ -255,9 +256,30 @@ def _main_zenoh(args: argparse.Namespace, opts: ServerOptions) -> int:
     for k in worker.keys:
         print(f"gymwire: serving on zenoh:{k}", flush=True)
     _wait_for_stop(args.stop_on_stdin_eof)
+    _shutdown_watchdog()
     worker.stop(grace=5)
     print("gymwire-serve: stopped", file=sys.stderr)
     return 0
+
+
+def _shutdown_watchdog(after: float = 15.0) -> None:
+    """Makes sure a stopping worker exits. A zenoh worker's stop has, rarely, not returned (a
+    test saw it twice, undiagnosed): past ``after`` seconds this prints every thread's stack
+    (the diagnosis) and exits. A Python thread does it if it can get the GIL; faulthandler's own
+    thread, which needs none, exits with status 1 five seconds later if even that could not."""
+    import faulthandler
+    import os
+
+    faulthandler.dump_traceback_later(after + 5.0, exit=True)
+
+    def watch() -> None:
+        time.sleep(after)
+        print(f"gymwire-serve: the worker did not stop within {after:.0f} s; its threads:", file=sys.stderr)
+        faulthandler.dump_traceback(all_threads=True)
+        print("gymwire-serve: stopped (forced)", file=sys.stderr, flush=True)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="gymwire-shutdown-watchdog", daemon=True).start()
 
 
 def main(argv: list[str] | None = None) -> int:
