@@ -263,9 +263,10 @@ def _main_zenoh(args: argparse.Namespace, opts: ServerOptions) -> int:
 
 
 def _shutdown_watchdog(after: float = 15.0) -> None:
-    """Makes sure a stopping worker exits. A zenoh worker's stop has, rarely, not returned (a
-    test saw it twice, undiagnosed): past ``after`` seconds this prints every thread's stack
-    (the diagnosis) and exits. A Python thread does it if it can get the GIL; faulthandler's own
+    """Makes sure a stopping server exits. A zenoh worker's stop has, rarely, not returned (a
+    test saw it twice), and a gRPC server once outlived its 5 s grace by 30 s after a client
+    vanished, both undiagnosed: past ``after`` seconds this prints every thread's stack (the
+    diagnosis) and exits. A Python thread does it if it can get the GIL; faulthandler's own
     thread, which needs none, exits with status 1 five seconds later if even that could not."""
     import faulthandler
     import os
@@ -274,7 +275,7 @@ def _shutdown_watchdog(after: float = 15.0) -> None:
 
     def watch() -> None:
         time.sleep(after)
-        print(f"gymwire-serve: the worker did not stop within {after:.0f} s; its threads:", file=sys.stderr)
+        print(f"gymwire-serve: the server did not stop within {after:.0f} s; its threads:", file=sys.stderr)
         faulthandler.dump_traceback(all_threads=True)
         print("gymwire-serve: stopped (forced)", file=sys.stderr, flush=True)
         os._exit(0)
@@ -324,6 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     scheme = "grpc" if tls is None else "grpcs"
     print(f"gymwire-serve: serving {servicer.source.id} on {scheme}://{host}:{port}", flush=True)
     _wait_for_stop(args.stop_on_stdin_eof)
+    _shutdown_watchdog()
     servicer.closing.set()
     server.stop(grace=5).wait()
     print("gymwire-serve: stopped", file=sys.stderr)
