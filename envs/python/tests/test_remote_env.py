@@ -222,8 +222,9 @@ def test_a_stopped_server_is_a_deadline_not_a_hang() -> None:
             env.step(0)  # the failed stream is not reused
         env.close()
     finally:
-        os.kill(proc.pid, signal.SIGCONT)
-        proc.terminate()
+        # SIGKILL, not SIGTERM: in full test runs a server stopped and continued this way has
+        # twice not answered SIGTERM within 30 s (not diagnosed; this test is about the client).
+        proc.kill()
         proc.wait(timeout=30)
 
 
