@@ -303,3 +303,30 @@ def test_the_vendored_proto_is_the_wheels() -> None:
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_remote_env_over_the_framed_path_equals_grpc(_processes: list[subprocess.Popen[str]]) -> None:
+    """RemoteEnv reaches a Rust server's framed fast path (tcp:// and unix:) through the same
+    Rust client, with the same episodes as over gRPC."""
+    import gymwire
+
+    sock = Path(tempfile.mkdtemp()) / "env.sock"
+    p = subprocess.Popen([str(gymwire_bin()), "serve", "Nav2D-v0", "--listen", "127.0.0.1:0",
+                          "--framed", "tcp://127.0.0.1:0", "--framed", f"unix:{sock}"],
+                         stdout=subprocess.PIPE, text=True)
+    _processes.append(p)
+    assert p.stdout is not None
+    addresses = [p.stdout.readline().split(" on ")[-1].strip() for _ in range(3)]
+    assert [a.split(":")[0] for a in addresses] == ["grpc", "tcp", "unix"], addresses
+    runs = []
+    for address in addresses:
+        env = gymwire.RemoteEnv(address)
+        obs, _ = env.reset(seed=4)
+        steps = [env.step(np.array([0.3, -0.2]))[:4] for _ in range(5)]
+        runs.append((obs, steps))
+        env.close()
+    for obs, steps in runs[1:]:
+        np.testing.assert_array_equal(obs, runs[0][0])
+        for (o, r, te, tr), (o0, r0, te0, tr0) in zip(steps, runs[0][1]):
+            np.testing.assert_array_equal(o, o0)
+            assert (r, te, tr) == (r0, te0, tr0)

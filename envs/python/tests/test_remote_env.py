@@ -239,8 +239,9 @@ def test_constructor_arguments_are_checked_before_anything_is_opened() -> None:
         for bad in (0, -1, 1.5, True):
             with pytest.raises(errors.InvalidArgument, match="num_envs must be a positive integer"):
                 gymwire.RemoteVectorEnv(address, bad)  # type: ignore[arg-type]
-        with pytest.raises(errors.InvalidArgument, match="timeout must be a positive number"):
-            gymwire.RemoteEnv(address, timeout=0)
+        for bad in (0, -1.0, float("inf"), True, "5"):
+            with pytest.raises(errors.InvalidArgument, match="timeout must be a positive number"):
+                gymwire.RemoteEnv(address, timeout=bad)  # type: ignore[arg-type]
         env = gymwire.RemoteEnv(address)
         with pytest.raises(TypeError, match="cannot be pickled"):
             pickle.dumps(env)

@@ -58,7 +58,7 @@ class _Stream:
         self.address = address
         security = {"tls_ca": tls_ca, "tls_cert": tls_cert, "tls_key": tls_key, "token": token,
                     "tls_server_name": tls_server_name}
-        if not (isinstance(timeout, (int, float)) and 0 < timeout < float("inf")):
+        if isinstance(timeout, bool) or not (isinstance(timeout, (int, float)) and 0 < timeout < float("inf")):
             raise InvalidArgument(f"timeout must be a positive number of seconds, got {timeout!r}")
         if isinstance(address, str) and address.startswith(_OTHER_ADDRESSES):
             raise InvalidArgument(
