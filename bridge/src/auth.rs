@@ -264,6 +264,14 @@ impl ClientTls {
     }
 }
 
+/// Why a TLS address (`grpcs://`, `tls://`) cannot be dialled without a CA, and what to set.
+pub(crate) fn missing_ca(scheme: &str) -> String {
+    format!(
+        "a {scheme} address needs the CA that signed the server's certificate: set GYMWIRE_TLS_CA \
+         (and GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY for mutual TLS) or ClientConfig::tls"
+    )
+}
+
 /// The client's TLS and token settings from the environment (see the module docs); `None`
 /// where unset. An unreadable file or a certificate without its key is an error.
 pub fn client_auth_from_env() -> Result<(Option<ClientTls>, Option<Token>), BridgeError> {

@@ -443,13 +443,7 @@ impl FramedLink {
                 (Box::new(r), Box::new(w))
             }
             Endpoint::Tls(a) => {
-                let tls = config.tls.as_ref().ok_or_else(|| {
-                    fail(
-                        "a tls:// address needs the CA that signed the server's certificate: set GYMWIRE_TLS_CA \
-                         (and GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY for mutual TLS) or ClientConfig::tls"
-                            .into(),
-                    )
-                })?;
+                let tls = config.tls.as_ref().ok_or_else(|| fail(crate::auth::missing_ca("tls://")))?;
                 let host = a.rsplit_once(':').map_or(a.as_str(), |(h, _)| h);
                 let (rustls_config, name) = tls.to_rustls(host)?;
                 let connect = async {

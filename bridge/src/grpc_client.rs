@@ -185,13 +185,7 @@ impl Client {
                 .keep_alive_while_idle(true);
         }
         if tls {
-            let t = config.tls.as_ref().ok_or_else(|| {
-                fail(
-                    "a grpcs:// address needs the CA that signed the server's certificate: set GYMWIRE_TLS_CA \
-                      (and GYMWIRE_TLS_CERT/GYMWIRE_TLS_KEY for mutual TLS) or ClientConfig::tls"
-                        .into(),
-                )
-            })?;
+            let t = config.tls.as_ref().ok_or_else(|| fail(crate::auth::missing_ca("grpcs://")))?;
             let host = authority.rsplit_once(':').map_or(authority, |(h, _)| h);
             ep = ep.tls_config(t.to_tonic(host)).map_err(|e| fail(format!("TLS setup: {e}")))?;
         }

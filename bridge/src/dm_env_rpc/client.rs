@@ -88,7 +88,8 @@ impl DmEnvRemote {
             tx,
             inbound,
             timeout,
-            spec: placeholder_spec(),
+            // Replaced by `adopt` from the JoinWorld specs before `connect` returns.
+            spec: remote_spec(String::new(), Space::Dict(Vec::new()), Space::Dict(Vec::new())),
             actions: Vec::new(),
             observations: Vec::new(),
             reward_uid: None,
@@ -154,12 +155,7 @@ impl DmEnvRemote {
         if act_spaces.is_empty() {
             return Err(Error::Unsupported(format!("{id} has no actions")));
         }
-        self.spec = EnvSpec {
-            id: id.to_string(),
-            observation_space: one_or_dict(obs_spaces),
-            action_space: one_or_dict(act_spaces),
-            ..placeholder_spec()
-        };
+        self.spec = remote_spec(id.to_string(), one_or_dict(obs_spaces), one_or_dict(act_spaces));
         Ok(())
     }
 
@@ -261,11 +257,13 @@ fn type_range(d: DType) -> (f64, f64) {
     }
 }
 
-fn placeholder_spec() -> EnvSpec {
+/// The spec of a dm_env_rpc world: its spaces and name; dm_env_rpc carries no time limit, frame
+/// rate, render modes or metadata, so those stay empty.
+fn remote_spec(id: String, observation_space: Space, action_space: Space) -> EnvSpec {
     EnvSpec {
-        id: String::new(),
-        observation_space: Space::Dict(Vec::new()),
-        action_space: Space::Dict(Vec::new()),
+        id,
+        observation_space,
+        action_space,
         dt: 0.0,
         max_episode_steps: None,
         render_modes: Vec::new(),
