@@ -127,6 +127,12 @@ impl ServerTls {
 impl ServerTls {
     /// The rustls configuration of the framed path's `tls://` listener: the same certificate,
     /// key and client CA as the gRPC port's.
+    /// Checks what the listeners will check only once they serve: that the PEM blocks parse and
+    /// the key is the certificate's (a mismatch is otherwise a failed accept loop, after start).
+    pub fn check(&self) -> Result<(), BridgeError> {
+        self.to_rustls().map(drop)
+    }
+
     pub(crate) fn to_rustls(&self) -> Result<Arc<rustls::ServerConfig>, BridgeError> {
         let provider = ring_provider();
         let builder = rustls::ServerConfig::builder_with_provider(provider.clone())

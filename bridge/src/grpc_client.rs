@@ -315,6 +315,7 @@ fn unexpected(what: &str, got: &Resp) -> Error {
         Resp::GetState(_) => "get_state",
         Resp::SetState(_) => "set_state",
         Resp::Close(_) => "close",
+        Resp::Attr(_) => "attr",
     };
     Error::Remote { code: Code::Internal, message: format!("server answered a {what} request with a {name} reply") }
 }
@@ -480,7 +481,13 @@ impl Session {
         options: &Dict,
         reset_mask: Vec<bool>,
     ) -> Result<(Value, Vec<Dict>)> {
-        let req = pb::ResetBatchRequest { seed, seeds, options: Some(dict_to_pb(options.clone())), reset_mask };
+        let req = pb::ResetBatchRequest {
+            seed,
+            seeds,
+            options: Some(dict_to_pb(options.clone())),
+            reset_mask,
+            unseeded: Vec::new(),
+        };
         let r = expect_resp!(self.call(Req::ResetBatch(req)).await?, ResetBatch, "reset_batch");
         let infos = r.infos.into_iter().map(convert::dict_from_pb).collect::<Result<_>>()?;
         Ok((convert::required_value(r.observations, "reset_batch observations")?, infos))

@@ -9,7 +9,7 @@ use gymwire_proto::convert::{self, dict_to_pb, value_to_pb};
 use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
 use gymwire_proto::rollout::{self, RolloutSpec};
 use gymwire_proto::validate::{ActionBounds, check_action};
-use gymwire_proto::{Dict, Env, EnvSpec, Error, PROTOCOL_VERSION, Registry, Result, Value};
+use gymwire_proto::{Attr, Dict, Env, EnvSpec, Error, PROTOCOL_VERSION, Registry, Result, Value};
 
 use crate::config::ServerConfig;
 
@@ -25,7 +25,8 @@ pub fn handshake(
             req.protocol_version
         )));
     }
-    let spec = registry.get(&req.env_id)?.spec();
+    let factory = registry.get(&req.env_id)?;
+    let spec = factory.spec();
     let mut caps: Vec<String> =
         ["session", "unary", "batch", "rollout", "autoreset:next_step", "autoreset:same_step", "autoreset:disabled"]
             .into_iter()
@@ -39,7 +40,7 @@ pub fn handshake(
     }
     // Probing one instance is the only honest way to learn whether state snapshots work; an
     // exclusive env (a robot) says so in its spec instead, so that a handshake never claims it.
-    if !config.exclusive && registry.make(&spec.id, None).map(|e| e.supports_state()).unwrap_or(false) {
+    if !config.exclusive && factory.supports_state() {
         caps.push("state".into());
     }
     Ok(pb::HandshakeResponse {
@@ -172,7 +173,36 @@ impl Session {
                 self.close();
                 Ok(Resp::Close(pb::CloseResponse {}))
             }
+            Req::Attr(r) => self.attr(r).map(Resp::Attr),
         }
+    }
+
+    /// `VectorEnv.call`/`get_attr`/`set_attr` on one instance. Private names are refused: the
+    /// client is remote, and `_`-names (`__class__`, `__reduce__`) reach the env's internals.
+    fn attr(&mut self, r: pb::EnvAttrRequest) -> Result<pb::EnvAttrResponse> {
+        if r.name.is_empty() || r.name.starts_with('_') {
+            return Err(Error::InvalidArgument(format!(
+                "attribute name {:?}: expected a public name (not empty, not starting with \"_\")",
+                r.name
+            )));
+        }
+        let args = match r.args {
+            Some(t) => t.items.into_iter().map(convert::value_from_pb).collect::<Result<Vec<_>>>()?,
+            None => Vec::new(),
+        };
+        let kwargs = convert::opt_dict_from_pb(r.kwargs)?;
+        let value = r.value.map(convert::value_from_pb).transpose()?;
+        let request = match pb::AttrOp::try_from(r.op) {
+            Ok(pb::AttrOp::Call) => Attr::Call { name: &r.name, args: &args, kwargs: &kwargs },
+            Ok(pb::AttrOp::Get) => Attr::Get { name: &r.name },
+            Ok(pb::AttrOp::Set) => Attr::Set {
+                name: &r.name,
+                value: value.as_ref().ok_or_else(|| Error::InvalidArgument("set_attr needs a value".into()))?,
+            },
+            _ => return Err(Error::InvalidArgument(format!("attr op {} is not CALL, GET or SET", r.op))),
+        };
+        let out = self.instance(r.index)?.env.attr(request)?;
+        Ok(pb::EnvAttrResponse { value: Some(convert::value_to_pb(out)) })
     }
 
     /// Closes every instance (idempotent; also done on drop).
@@ -243,6 +273,13 @@ impl Session {
                 r.seeds.len()
             )));
         }
+        if !r.unseeded.is_empty() && r.unseeded.len() != r.seeds.len() {
+            return Err(Error::InvalidArgument(format!(
+                "unseeded has {} entries for {} seeds; it marks entries of seeds, one per instance",
+                r.unseeded.len(),
+                r.seeds.len()
+            )));
+        }
         if !r.reset_mask.is_empty() && r.reset_mask.len() != n {
             return Err(Error::InvalidArgument(format!(
                 "reset_mask has {} entries for {n} instances",
@@ -261,7 +298,13 @@ impl Session {
                 infos.push(pb::Dict::default());
                 continue;
             }
-            let seed = if !r.seeds.is_empty() { Some(r.seeds[i]) } else { r.seed.map(|s| s.wrapping_add(i as u64)) };
+            let seed = if r.seeds.is_empty() {
+                r.seed.map(|s| s.wrapping_add(i as u64))
+            } else if r.unseeded.get(i).copied().unwrap_or(false) {
+                None
+            } else {
+                Some(r.seeds[i])
+            };
             let (obs, info) = inst.env.reset(seed, &options)?;
             inst.started = true;
             inst.ended = false;

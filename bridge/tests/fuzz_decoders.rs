@@ -24,6 +24,7 @@ fn tensor(shape: &[u64], values: &[f64]) -> pb::Tensor {
         dtype: pb::DType::DtypeFloat64 as i32,
         shape: shape.to_vec(),
         data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        python_scalar: false,
     }
 }
 
@@ -44,13 +45,19 @@ fn seeds() -> Vec<pb::SessionRequest> {
     let kinds = vec![
         Req::Reset(pb::ResetRequest { index: 0, seed: Some(3), options: Some(options.clone()) }),
         Req::Step(pb::StepRequest { index: 0, action: Some(value(tensor(&[2], &[0.3, -0.2]))) }),
-        Req::ResetBatch(pb::ResetBatchRequest { seed: None, seeds: vec![1], options: None, reset_mask: vec![] }),
+        Req::ResetBatch(pb::ResetBatchRequest {
+            seed: None,
+            seeds: vec![1],
+            options: None,
+            reset_mask: vec![],
+            unseeded: vec![],
+        }),
         Req::StepBatch(pb::StepBatchRequest { actions: Some(value(tensor(&[1, 2], &[0.1, 0.2]))) }),
         Req::Rollout(pb::RolloutRequest {
             controller: Some(ctrl),
             rollouts: vec![pb::RolloutSpec {
                 reset_seed: Some(1),
-                reset_options: Some(options),
+                reset_options: Some(options.clone()),
                 noise: Some(pb::rollout_spec::Noise::NoiseSeed(4)),
                 controller: None,
             }],
@@ -59,6 +66,14 @@ fn seeds() -> Vec<pb::SessionRequest> {
         Req::GetState(pb::GetStateRequest { index: 0 }),
         Req::SetState(pb::SetStateRequest { index: 0, state: vec![1, 2, 3, 4] }),
         Req::Render(pb::RenderRequest { index: 0 }),
+        Req::Attr(pb::EnvAttrRequest {
+            index: 0,
+            name: "frame_skip".into(),
+            op: pb::AttrOp::Call as i32,
+            args: Some(pb::TupleValue { items: vec![value(tensor(&[], &[1.0]))], list: true }),
+            kwargs: Some(options),
+            value: None,
+        }),
     ];
     kinds.into_iter().enumerate().map(|(i, k)| pb::SessionRequest { id: i as u64, kind: Some(k) }).collect()
 }
@@ -208,6 +223,7 @@ fn shape_and_length_fields_cannot_make_the_server_allocate() {
                 dtype: pb::DType::DtypeFloat64 as i32,
                 shape,
                 data: vec![0; 16],
+                python_scalar: false,
             })),
         };
         let e = session.handle(Req::Step(pb::StepRequest { index: 0, action: Some(action) })).unwrap_err();

@@ -27,13 +27,15 @@ fn shape_to_pb(shape: &[usize]) -> Vec<u64> {
 
 /// Decodes a wire tensor, checking dtype and byte length.
 pub fn tensor_from_pb(t: pb::Tensor) -> Result<Tensor> {
-    Tensor::from_bytes(DType::from_pb(t.dtype)?, shape_vec_from_pb(t.shape)?, t.data)
+    let tensor = Tensor::from_bytes(DType::from_pb(t.dtype)?, shape_vec_from_pb(t.shape)?, t.data)?;
+    if t.python_scalar { tensor.into_python_scalar() } else { Ok(tensor) }
 }
 
 /// Encodes a tensor, moving its bytes.
 pub fn tensor_to_pb(t: Tensor) -> pb::Tensor {
+    let python_scalar = t.python_scalar();
     let (dtype, shape, data) = t.into_parts();
-    pb::Tensor { dtype: dtype.to_pb() as i32, shape: shape_vec_to_pb(shape), data }
+    pb::Tensor { dtype: dtype.to_pb() as i32, shape: shape_vec_to_pb(shape), data, python_scalar }
 }
 
 // A shape changes type between the wire (u64) and the core (usize) on every tensor of every
@@ -65,9 +67,13 @@ pub fn value_from_pb(v: pb::Value) -> Result<Value> {
     match v.kind {
         Some(Kind::Tensor(t)) => tensor_from_pb(t).map(Value::Tensor),
         Some(Kind::Dict(d)) => dict_from_pb(d).map(Value::Dict),
-        Some(Kind::Tuple(t)) => t.items.into_iter().map(value_from_pb).collect::<Result<_>>().map(Value::Tuple),
+        Some(Kind::Tuple(t)) => {
+            let items = t.items.into_iter().map(value_from_pb).collect::<Result<_>>()?;
+            Ok(if t.list { Value::List(items) } else { Value::Tuple(items) })
+        }
         Some(Kind::Text(s)) => Ok(Value::Text(s)),
-        None => Err(Error::InvalidArgument("value is empty; expected a tensor, dict, tuple or text".into())),
+        Some(Kind::None(_)) => Ok(Value::None),
+        None => Err(Error::InvalidArgument("value is empty; expected a tensor, dict, tuple, text or none".into())),
     }
 }
 
@@ -82,8 +88,14 @@ pub fn value_to_pb(v: Value) -> pb::Value {
     let kind = match v {
         Value::Tensor(t) => Kind::Tensor(tensor_to_pb(t)),
         Value::Dict(d) => Kind::Dict(dict_to_pb(d)),
-        Value::Tuple(items) => Kind::Tuple(pb::TupleValue { items: items.into_iter().map(value_to_pb).collect() }),
+        Value::Tuple(items) => {
+            Kind::Tuple(pb::TupleValue { items: items.into_iter().map(value_to_pb).collect(), list: false })
+        }
+        Value::List(items) => {
+            Kind::Tuple(pb::TupleValue { items: items.into_iter().map(value_to_pb).collect(), list: true })
+        }
         Value::Text(s) => Kind::Text(s),
+        Value::None => Kind::None(pb::NoneValue {}),
     };
     pb::Value { kind: Some(kind) }
 }
@@ -472,10 +484,15 @@ mod tests {
 
     #[test]
     fn malformed_values_are_rejected_with_reasons() {
-        let t = pb::Tensor { dtype: pb::DType::DtypeFloat64 as i32, shape: vec![2], data: vec![0; 15] };
+        let t = pb::Tensor {
+            dtype: pb::DType::DtypeFloat64 as i32,
+            shape: vec![2],
+            data: vec![0; 15],
+            python_scalar: false,
+        };
         let e = tensor_from_pb(t).unwrap_err();
         assert!(e.to_string().contains("needs 16 bytes, got 15"), "{e}");
-        let e = tensor_from_pb(pb::Tensor { dtype: 0, shape: vec![], data: vec![] }).unwrap_err();
+        let e = tensor_from_pb(pb::Tensor { dtype: 0, shape: vec![], data: vec![], python_scalar: false }).unwrap_err();
         assert!(e.to_string().contains("not a valid DType"), "{e}");
         let dup = pb::Dict {
             items: vec![

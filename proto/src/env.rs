@@ -109,8 +109,55 @@ pub trait Env: Send {
         None
     }
 
+    /// `VectorEnv.call`/`get_attr`/`set_attr` on this instance: a method called or an
+    /// attribute read or written by name (Python envs have them; the default, for Rust envs,
+    /// is [`Error::Unsupported`]). Names starting with `_` never get here (the session refuses
+    /// them).
+    fn attr(&mut self, request: Attr<'_>) -> Result<Value> {
+        Err(Error::Unsupported(format!(
+            "{} has no attribute {:?} to call, get or set: attribute access reaches Python envs only",
+            self.spec().id,
+            request.name()
+        )))
+    }
+
     /// Releases resources. Idempotent.
     fn close(&mut self) {}
+}
+
+/// What [`Env::attr`] does.
+#[derive(Clone, Copy, Debug)]
+pub enum Attr<'a> {
+    /// `getattr(env, name)(*args, **kwargs)` if callable, else the attribute itself.
+    Call {
+        /// The method or attribute.
+        name: &'a str,
+        /// Positional arguments.
+        args: &'a [Value],
+        /// Keyword arguments.
+        kwargs: &'a Dict,
+    },
+    /// `getattr(env, name)`.
+    Get {
+        /// The attribute.
+        name: &'a str,
+    },
+    /// `setattr(env, name, value)`.
+    Set {
+        /// The attribute.
+        name: &'a str,
+        /// Its new value.
+        value: &'a Value,
+    },
+}
+
+impl Attr<'_> {
+    /// The method or attribute named.
+    pub fn name(&self) -> &str {
+        match self {
+            Attr::Call { name, .. } | Attr::Get { name } | Attr::Set { name, .. } => name,
+        }
+    }
 }
 
 impl<E: Env + ?Sized> Env for Box<E> {
@@ -135,6 +182,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     fn supports_state(&self) -> bool {
         (**self).supports_state()
     }
+    fn attr(&mut self, request: Attr<'_>) -> Result<Value> {
+        (**self).attr(request)
+    }
     fn rollout_native(
         &mut self,
         ctrl: &LinearGaussianController,
@@ -154,6 +204,12 @@ pub trait EnvFactory: Send + Sync {
     fn spec(&self) -> EnvSpec;
     /// A new, unwrapped instance (no time limit, no order enforcement: the registry adds them).
     fn make(&self, render_mode: Option<&str>) -> Result<Box<dyn Env>>;
+    /// Whether instances support `get_state`/`set_state` (the handshake's `state` capability).
+    /// The default makes one instance to ask it; a factory whose instances are costly to make
+    /// (a MuJoCo env in Python) answers from what it learned once.
+    fn supports_state(&self) -> bool {
+        self.make(None).map(|e| e.supports_state()).unwrap_or(false)
+    }
 }
 
 impl<F> EnvFactory for (EnvSpec, F)

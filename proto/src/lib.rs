@@ -63,7 +63,7 @@ pub mod foreign {
 pub const PROTOCOL_VERSION: u32 = 1;
 
 pub use dtype::DType;
-pub use env::{Env, EnvFactory, EnvSpec, Registry, Step};
+pub use env::{Attr, Env, EnvFactory, EnvSpec, Registry, Step};
 pub use error::{Code, Error, Result};
 pub use space::{BoxSpace, Space};
 pub use tensor::Tensor;

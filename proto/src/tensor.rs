@@ -34,6 +34,8 @@ pub struct Tensor {
     dtype: DType,
     shape: Vec<usize>,
     data: Vec<u8>,
+    /// A Python `bool`/`int`/`float` rather than a NumPy value (see [`Tensor::python_scalar`]).
+    python_scalar: bool,
 }
 
 /// Product of a shape's dimensions (1 for a scalar), or None on overflow.
@@ -69,7 +71,7 @@ impl Tensor {
         if dtype == DType::Bool && data.iter().any(|&b| b > 1) {
             return Err(Error::InvalidArgument("bool tensor has bytes other than 0 and 1".into()));
         }
-        Ok(Tensor { dtype, shape, data })
+        Ok(Tensor { dtype, shape, data, python_scalar: false })
     }
 
     /// A tensor holding a copy of `values` (one memcpy).
@@ -79,7 +81,7 @@ impl Tensor {
 
     /// A 0-d tensor.
     pub fn scalar<T: Element>(value: T) -> Tensor {
-        Tensor { dtype: T::DTYPE, shape: Vec::new(), data: bytemuck::bytes_of(&value).to_vec() }
+        Tensor { dtype: T::DTYPE, shape: Vec::new(), data: bytemuck::bytes_of(&value).to_vec(), python_scalar: false }
     }
 
     /// A bool tensor.
@@ -100,7 +102,29 @@ impl Tensor {
         }
         let mut data = vec![0u8; n * dtype.itemsize()];
         write_f64(dtype, values, &mut data);
-        Ok(Tensor { dtype, shape, data })
+        Ok(Tensor { dtype, shape, data, python_scalar: false })
+    }
+
+    /// Marks a 0-d bool, int64, uint64 or float64 tensor as a Python `bool`/`int`/`float`, so
+    /// that a Python peer gives it back as one (the wire's `python_scalar`); errors for any
+    /// other tensor.
+    pub fn into_python_scalar(mut self) -> Result<Tensor> {
+        if !self.shape.is_empty() || !matches!(self.dtype, DType::Bool | DType::Int64 | DType::UInt64 | DType::Float64)
+        {
+            return Err(Error::InvalidArgument(format!(
+                "a Python scalar is a 0-d bool, int64, uint64 or float64 tensor, not {} of shape {}",
+                self.dtype,
+                shape_str(&self.shape)
+            )));
+        }
+        self.python_scalar = true;
+        Ok(self)
+    }
+
+    /// Whether this is a Python `bool`/`int`/`float` (info entries of Python envs), which a
+    /// Python peer gives back as that type rather than as a NumPy scalar.
+    pub fn python_scalar(&self) -> bool {
+        self.python_scalar
     }
 
     /// Element type.

@@ -26,7 +26,11 @@ pub fn check_action(space: &Space, action: Value, policy: ActionBounds) -> Resul
         Err(v) => Err(Error::InvalidAction(format!(
             "{}; the action space is {space}{}",
             v.message(),
-            if matches!(v, Violation::OutOfBounds(_)) { " and this server rejects out-of-bounds actions" } else { "" }
+            if matches!(v, Violation::OutOfBounds(_)) {
+                " and this server rejects out-of-bounds actions (serve with --action-bounds clip to clip them)"
+            } else {
+                ""
+            }
         ))),
     }
 }
@@ -70,7 +74,8 @@ mod tests {
         assert_eq!(
             e.to_string(),
             "invalid action: element 1 = 3 is above high = 1; the action space is \
-            Box(-1.0, 1.0, (2,), float32) and this server rejects out-of-bounds actions"
+            Box(-1.0, 1.0, (2,), float32) and this server rejects out-of-bounds actions \
+            (serve with --action-bounds clip to clip them)"
         );
         let (c, clipped) = check_action(&s, a, ActionBounds::Clip).unwrap();
         assert!(clipped);

@@ -13,6 +13,11 @@ pub enum Value {
     Tuple(Vec<Value>),
     /// Text space values, strings in info.
     Text(String),
+    /// Python's `None` (info entries, reset options; no space has it).
+    None,
+    /// A Python list (info entries): a sequence that a Python peer gives back as a list, where
+    /// [`Value::Tuple`] comes back as a tuple.
+    List(Vec<Value>),
 }
 
 impl Value {
@@ -70,6 +75,11 @@ impl Value {
                     sv.copy_into(dv);
                 }
             }
+            (Value::List(s), Value::List(d)) if s.len() == d.len() => {
+                for (sv, dv) in s.iter().zip(d.iter_mut()) {
+                    sv.copy_into(dv);
+                }
+            }
             (Value::Text(s), Value::Text(d)) => {
                 d.clear();
                 d.push_str(s);
@@ -87,6 +97,8 @@ impl Value {
             Value::Dict(d) => format!("Dict with keys {:?}", d.keys().collect::<Vec<_>>()),
             Value::Tuple(v) => format!("Tuple of {} values", v.len()),
             Value::Text(s) => format!("Text of {} characters", s.chars().count()),
+            Value::None => "None".to_string(),
+            Value::List(v) => format!("list of {} values", v.len()),
         }
     }
 }

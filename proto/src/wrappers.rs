@@ -57,6 +57,9 @@ impl<E: Env> Env for TimeLimit<E> {
     fn supports_state(&self) -> bool {
         self.env.supports_state()
     }
+    fn attr(&mut self, request: crate::env::Attr<'_>) -> Result<Value> {
+        self.env.attr(request)
+    }
     fn rollout_native(
         &mut self,
         ctrl: &LinearGaussianController,
@@ -117,6 +120,9 @@ impl<E: Env> Env for StepDelay<E> {
     }
     fn supports_state(&self) -> bool {
         self.env.supports_state()
+    }
+    fn attr(&mut self, request: crate::env::Attr<'_>) -> Result<Value> {
+        self.env.attr(request)
     }
     fn close(&mut self) {
         self.env.close()
@@ -188,6 +194,9 @@ impl<E: Env> Env for OrderEnforcing<E> {
     }
     fn supports_state(&self) -> bool {
         self.env.supports_state()
+    }
+    fn attr(&mut self, request: crate::env::Attr<'_>) -> Result<Value> {
+        self.env.attr(request)
     }
     fn rollout_native(
         &mut self,

@@ -325,7 +325,12 @@ fn bad_actions(c: &Ctx) -> Vec<(String, pb::Value)> {
         ("a Text value".into(), value_to_pb(Value::Text("not an action".into()))),
     ];
     let tensor = |dtype: DType, shape: Vec<u64>, data: Vec<u8>| pb::Value {
-        kind: Some(pb::value::Kind::Tensor(pb::Tensor { dtype: dtype.to_pb() as i32, shape, data })),
+        kind: Some(pb::value::Kind::Tensor(pb::Tensor {
+            dtype: dtype.to_pb() as i32,
+            shape,
+            data,
+            python_scalar: false,
+        })),
     };
     match space {
         Space::Box(b) => {
@@ -376,7 +381,7 @@ fn bad_actions(c: &Ctx) -> Vec<(String, pb::Value)> {
 }
 
 fn tensor_unspecified(shape: Vec<u64>, data: Vec<u8>) -> pb::Value {
-    pb::Value { kind: Some(pb::value::Kind::Tensor(pb::Tensor { dtype: 0, shape, data })) }
+    pb::Value { kind: Some(pb::value::Kind::Tensor(pb::Tensor { dtype: 0, shape, data, python_scalar: false })) }
 }
 
 async fn invalid_actions(c: &Ctx) -> R {

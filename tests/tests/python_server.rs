@@ -1,4 +1,5 @@
-//! Cross-language: the conformance suite against the Python server (`gymwire-serve`, grpcio),
+//! Cross-language: the conformance suite against the Python server (`gymwire-serve`, a Python
+//! env behind the Rust core's service),
 //! started as a subprocess from the project's virtual environment, for Reacher-v5 and the
 //! paper's MuJoCo tasks; each server stops cleanly on SIGTERM. And against the Python zenoh
 //! worker (`--transport zenoh`, eclipse-zenoh), reached through the Rust zenoh client.

@@ -20,8 +20,9 @@ pub(crate) fn decode<M: Message + Default>(bytes: &[u8], what: &str) -> Result<M
     M::decode(bytes).map_err(|e| Error::InvalidArgument(format!("undecodable {what}: {e}")))
 }
 
-/// Answers one query: decodes by op, calls the backend, encodes the reply.
-async fn answer(backend: &dyn Backend, op: &str, env_id: String, payload: &[u8]) -> Result<Vec<u8>> {
+/// Answers one query: decodes by op, calls the backend, encodes the reply (also the Python
+/// zenoh worker's answer, through `gymwire._core`).
+pub async fn answer(backend: &dyn Backend, op: &str, env_id: String, payload: &[u8]) -> Result<Vec<u8>> {
     Ok(match op {
         "handshake" => {
             let mut r: pb::HandshakeRequest = decode(payload, "HandshakeRequest")?;

@@ -3,8 +3,10 @@
 For each env: in-process ``gymnasium.make`` stepping (the limit); per-step round trips to a
 ``gymwire-serve`` process from ``RemoteEnv`` and from the Rust client (``gymwire bench``);
 server-side T = 100 rollouts (one per request, and eight per request on one and two
-instances); and the closest peer, RLMesh (``rlmesh.EnvServer`` / ``rlmesh.numpy.RemoteEnv``), on
-the same env. Every server runs in its own process.
+instances, for Box action spaces); batched steps of ``RemoteVectorEnv(8)``; and the peers on the
+same env: RLMesh (``rlmesh.EnvServer`` / ``rlmesh.numpy.RemoteEnv``) and Gymnasium's own
+``AsyncVectorEnv`` with one and eight envs (a pipe to worker processes). Every server runs in its
+own process.
 
 Usage: python benchmarks/bench_remote.py [--steps N] [--rollouts N] [--envs ID ...] [--json FILE]
 """
@@ -18,6 +20,7 @@ import platform
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -89,10 +92,32 @@ def rollout_request(dx: int, du: int, low: np.ndarray, high: np.ndarray, k: int,
     return rollout_pb2.RolloutRequest(controller=ctrl, rollouts=specs, horizon=horizon)
 
 
+def time_vector_steps(env: gym.vector.VectorEnv, n: int, seed: int = 0) -> list[float]:
+    """Per-batch step times (autoreset does the resets)."""
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(64)]
+    out = []
+    for i in range(n):
+        t0 = time.perf_counter()
+        env.step(actions[i % 64])
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bench_async_vector(env_id: str, num_envs: int, steps: int) -> dict[str, float]:
+    env = gym.vector.AsyncVectorEnv([lambda: gym.make(env_id)] * num_envs)
+    try:
+        return stats(time_vector_steps(env, steps))
+    finally:
+        env.close()
+
+
 def bench_env(env_id: str, steps: int, rollouts: int) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     local = gym.make(env_id)
     rows["in-process step"] = stats(time_steps(local, steps * 4))
+    is_box = isinstance(local.action_space, gym.spaces.Box)
     # The throughput baseline for T = 100 rollouts: whole in-process episodes, reset included,
     # the same work a rollout does next to the physics.
     local.action_space.seed(0)
@@ -110,16 +135,30 @@ def bench_env(env_id: str, steps: int, rollouts: int) -> dict[str, Any]:
     ep = stats(d)
     ep["steps_per_s"] = n_steps / (ep["p50"] * 1e-6)
     rows[f"in-process episode, reset + {n_steps} steps"] = ep
-    box = local.action_space
-    dx, du = gym.spaces.flatdim(local.observation_space), int(np.prod(box.shape))
-    low, high = box.low.reshape(-1).astype(float), box.high.reshape(-1).astype(float)
+    if is_box:
+        box = local.action_space
+        dx, du = gym.spaces.flatdim(local.observation_space), int(np.prod(box.shape))
+        low, high = box.low.reshape(-1).astype(float), box.high.reshape(-1).astype(float)
     local.close()
+    rows["Gymnasium AsyncVectorEnv(1) step (peer)"] = bench_async_vector(env_id, 1, steps)
+    rows["Gymnasium AsyncVectorEnv(8) batch step (peer)"] = bench_async_vector(env_id, 8, steps // 2)
 
-    proc, address = spawn([str(Path(sys.executable).with_name("gymwire-serve")), env_id, "--listen", "127.0.0.1:0"])
+    sock = Path(tempfile.mkdtemp()) / "env.sock"
+    proc, address = spawn([str(Path(sys.executable).with_name("gymwire-serve")), env_id, "--listen", "127.0.0.1:0",
+                           "--framed", "tcp://127.0.0.1:0", "--framed", f"unix:{sock}"])
     try:
+        assert proc.stdout is not None
+        framed = [proc.stdout.readline().strip().rsplit(" ", 1)[-1] for _ in range(2)]
         remote = gymwire.RemoteEnv(address)
         rows["gymwire RemoteEnv step (Python client)"] = stats(time_steps(remote, steps))
-        for k, n in [(1, 1), (8, 1), (8, 2)]:
+        for endpoint in framed:
+            f = gymwire.RemoteEnv(endpoint)
+            rows[f"gymwire RemoteEnv step, framed {endpoint.split(':')[0]}://"] = stats(time_steps(f, steps))
+            f.close()
+        vec = gymwire.RemoteVectorEnv(address, num_envs=8)
+        rows["gymwire RemoteVectorEnv(8) batch step"] = stats(time_vector_steps(vec, steps // 2))
+        vec.close()
+        for k, n in ([(1, 1), (8, 1), (8, 2)] if is_box else []):
             remote_k = gymwire.RemoteEnv(address) if n == 1 else None
             stream = (remote_k or remote)._stream
             if n > 1:
@@ -175,7 +214,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--rollouts", type=int, default=100)
-    p.add_argument("--envs", nargs="+", default=["Reacher-v5", "gymwire/Reacher3Link-v0", "gymwire/PegInsertion-v0"])
+    p.add_argument("--envs", nargs="+",
+                   default=["CartPole-v1", "Reacher-v5", "gymwire/Reacher3Link-v0", "gymwire/PegInsertion-v0"])
     p.add_argument("--json", type=Path)
     a = p.parse_args()
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
@@ -195,11 +235,17 @@ def main() -> int:
             print(f"| {name} | {s['p50']:.1f} | {s['p99']:.1f} | {s['mean']:.1f} | {extra} |")
         rl = rows.get("RLMesh RemoteEnv step (peer)", {})
         gw = rows["gymwire RemoteEnv step (Python client)"]
+        av1 = rows["Gymnasium AsyncVectorEnv(1) step (peer)"]
+        print(f"\nRemoteEnv step p50 overhead over in-process = {gw['p50'] - inproc['p50']:.0f} µs (target ≤ 120); "
+              f"AsyncVectorEnv(1) p50 / RemoteEnv p50 = {av1['p50'] / gw['p50']:.2f} (target > 1)")
         if "p50" in rl:
-            print(f"\nRemoteEnv step p50 is {rl['p50'] / gw['p50']:.1f}× faster than RLMesh's (target ≥ 3×)")
-        one = rows["server-side rollouts, T = 100, 1 per request on 1 instance(s)"]
-        print(f"server-side rollout throughput = {one['steps_per_s'] / episode['steps_per_s']:.2f}× in-process episodes "
-              f"(target ≥ 0.9×); {one['steps_per_s'] / (1e6 / inproc['mean']):.2f}× bare env.step")
+            print(f"RemoteEnv step p50 is {rl['p50'] / gw['p50']:.1f}× faster than RLMesh's (target ≥ 10×)")
+        av8, rv8 = rows["Gymnasium AsyncVectorEnv(8) batch step (peer)"], rows["gymwire RemoteVectorEnv(8) batch step"]
+        print(f"AsyncVectorEnv(8) batch p50 / RemoteVectorEnv(8) batch p50 = {av8['p50'] / rv8['p50']:.2f} (target > 1)")
+        one = rows.get("server-side rollouts, T = 100, 1 per request on 1 instance(s)")
+        if one is not None:
+            print(f"server-side rollout throughput = {one['steps_per_s'] / episode['steps_per_s']:.2f}× in-process "
+                  f"episodes (target ≥ 0.95×); {one['steps_per_s'] / (1e6 / inproc['mean']):.2f}× bare env.step")
     print(f"\nmachine: {machine}")
     if a.json:
         a.json.write_text(json.dumps({"machine": machine, "results": results}, indent=2))

@@ -10,19 +10,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
 
-from gymwire.server import serve  # noqa: E402
-from gymwire.session import ServerOptions  # noqa: E402
+from gymwire.server import ServerOptions, serve  # noqa: E402
 
 
 @contextmanager
 def running(env: str, **options: object) -> Iterator[str]:
     """Serves ``env`` on 127.0.0.1 with a free port; yields ``grpc://127.0.0.1:PORT``."""
-    server, port, servicer = serve(env, "127.0.0.1:0", ServerOptions(**options))  # type: ignore[arg-type]
+    server = serve(env, "127.0.0.1:0", ServerOptions(**options))  # type: ignore[arg-type]
     try:
-        yield f"grpc://127.0.0.1:{port}"
+        yield f"grpc://127.0.0.1:{server.port}"
     finally:
-        servicer.closing.set()
-        server.stop(grace=1).wait(10)
+        server.stop(grace=1)
 
 
 @pytest.fixture

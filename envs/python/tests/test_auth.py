@@ -32,7 +32,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 import gymwire
 from gymwire import auth, errors
 from gymwire.server import serve
-from gymwire.session import ServerOptions
+from gymwire.service import ServerOptions
 from gymwire.v1 import env_pb2, service_pb2, service_pb2_grpc
 
 ENV = "CartPole-v1"  # cheap to make: the tests are about the transport
@@ -162,12 +162,11 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
 @contextmanager
 def serving(listen: str = "127.0.0.1:0", **options: object) -> Iterator[int]:
     """Serves the cheap env with ``options``; yields the port."""
-    server, port, servicer = serve(ENV, listen, ServerOptions(**options))  # type: ignore[arg-type]
+    server = serve(ENV, listen, ServerOptions(**options))  # type: ignore[arg-type]
     try:
-        yield port
+        yield server.port
     finally:
-        servicer.closing.set()
-        server.stop(grace=1).wait(10)
+        server.stop(grace=1)
 
 
 def _tls(pki: Pki, mutual: bool = False, cert: str = "server_cert", key: str = "server_key") -> dict[str, object]:

@@ -20,7 +20,8 @@ sys.path.insert(0, str(Path(__file__).parent))  # for dict_env
 
 from conftest import running  # noqa: E402
 
-ENVS = ["Reacher-v5", "Pusher-v5", "InvertedPendulum-v5", "CartPole-v1", "dict_env:DictObsEnv",
+ENVS = ["Reacher-v5", "Pusher-v5", "InvertedPendulum-v5", "HalfCheetah-v5", "CartPole-v1", "Pendulum-v1",
+        "FrozenLake-v1", "Blackjack-v1", "dict_env:DictObsEnv", "nested_env:NestedEnv",
         "gymwire/Reacher3Link-v0", "gymwire/PegInsertion-v0"]
 
 
@@ -54,19 +55,23 @@ def test_check_env_gives_no_warning_the_local_env_does_not(env_id: str) -> None:
     assert remote_warnings <= local_warnings, remote_warnings - local_warnings
 
 
-@pytest.mark.parametrize("env_id", ["Reacher-v5", "CartPole-v1", "dict_env:DictObsEnv"])
+@pytest.mark.parametrize("env_id", ["Reacher-v5", "HalfCheetah-v5", "CartPole-v1", "Pendulum-v1", "FrozenLake-v1",
+                                    "Blackjack-v1", "dict_env:DictObsEnv", "nested_env:NestedEnv"])
 def test_remote_equals_local_bit_for_bit(env_id: str) -> None:
     local = _make_local(env_id)
     with running(env_id) as address:
         remote = gymwire.RemoteEnv(address)
-        o1, _ = local.reset(seed=7)
-        o2, _ = remote.reset(seed=7)
+        (o1, i1), (o2, i2) = local.reset(seed=7), remote.reset(seed=7)
+        # Observations and infos come back as they went: dtypes, and Python scalars, lists,
+        # tuples and None as themselves (data_equivalence compares types too).
         assert gym.utils.env_checker.data_equivalence(o1, o2, exact=True)
+        assert gym.utils.env_checker.data_equivalence(i1, i2, exact=True), (i1, i2)
         local.action_space.seed(3)
         for _ in range(30):
             a = local.action_space.sample()
             r1, r2 = local.step(a), remote.step(a)
             assert gym.utils.env_checker.data_equivalence(r1[0], r2[0], exact=True)
+            assert gym.utils.env_checker.data_equivalence(r1[4], r2[4], exact=True), (r1[4], r2[4])
             # Same values; RemoteEnv returns Python float and bools whatever the env returned.
             assert float(r1[1]) == r2[1] and (bool(r1[2]), bool(r1[3])) == r2[2:4]
             assert type(r2[1]) is float and type(r2[2]) is bool and type(r2[3]) is bool
@@ -132,6 +137,19 @@ def test_bad_actions_are_refused_and_change_nothing() -> None:
         clean.close()
 
 
+def test_an_exception_in_env_code_is_an_env_failure(capfd: pytest.CaptureFixture[str]) -> None:
+    with running("faulty_env:FaultyEnv") as address:
+        env = gymwire.RemoteEnv(address)
+        env.reset(seed=0)
+        with pytest.raises(errors.EnvFailure, match=r"step raised KeyError: 'gain'") as e:
+            env.step(2)
+        assert e.value.code == errors.EnvFailure.code, "an env's own bug is not the client's bad request"
+        # The server logged the traceback, and the session goes on.
+        assert "self._table[\"gain\"]" in capfd.readouterr().err
+        assert env.step(1)[1] == 0.0
+        env.close()
+
+
 def test_clip_policy_clips_and_flags() -> None:
     with running("Reacher-v5", action_bounds="clip") as address:
         env = gymwire.RemoteEnv(address)
@@ -173,7 +191,7 @@ def test_snapshots_restore_exactly() -> None:
         first = env.step(a)
         env.set_state(snap)
         assert gym.utils.env_checker.data_equivalence(first[:4], env.step(a)[:4], exact=True)
-        with pytest.raises(errors.InvalidArgument, match="malformed"):
+        with pytest.raises(errors.InvalidArgument, match="snapshot is (corrupt|malformed)"):
             env.set_state(snap[:-8])
         env.close()
 
@@ -234,7 +252,7 @@ def test_constructor_arguments_are_checked_before_anything_is_opened() -> None:
     with running("CartPole-v1") as address:
         with pytest.raises(errors.InvalidArgument, match="'human' cannot cross the wire"):
             gymwire.RemoteEnv(address, render_mode="human")
-        with pytest.raises(errors.InvalidArgument, match="'depth_array' is not offered"):
+        with pytest.raises(errors.InvalidArgument, match="depth_array.* is not offered"):
             gymwire.RemoteEnv(address, render_mode="depth_array")
         for bad in (0, -1, 1.5, True):
             with pytest.raises(errors.InvalidArgument, match="num_envs must be a positive integer"):
@@ -249,3 +267,82 @@ def test_constructor_arguments_are_checked_before_anything_is_opened() -> None:
     for other in ("zenoh:gymwire/**", "local:PointMass-v0", "dmenv://127.0.0.1:1"):
         with pytest.raises(errors.InvalidArgument, match="gymwire bridge --from ADDRESS"):
             gymwire.RemoteEnv(other)
+
+
+def test_spec_carries_the_served_limits_without_a_second_time_limit() -> None:
+    with running("Reacher-v5") as address:
+        env = gymwire.RemoteEnv(address)
+        assert (env.spec.id, env.spec.max_episode_steps, env.spec.reward_threshold) == ("Reacher-v5", 50, -3.75)
+        # TimeAwareObservation reads the limit from the spec (it failed without one).
+        timed = gym.wrappers.TimeAwareObservation(env)
+        obs, _ = timed.reset(seed=0)
+        assert obs[-1] == 0.0
+        obs, *_ = timed.step(np.zeros(2, np.float32))
+        assert obs[-1] == 1.0 and obs.shape == (11,)
+
+        def wrappers(e: gym.Env) -> list[type]:
+            out = []
+            while isinstance(e, gym.Wrapper):
+                out.append(type(e))
+                e = e.env
+            return out
+
+        # spec.make() and the registry open new sessions; the time limit stays the server's alone.
+        for made in (env.spec.make(), gym.make("gymwire/Remote-v0", address=address)):
+            assert gym.wrappers.TimeLimit not in wrappers(made), wrappers(made)
+            assert made.spec.max_episode_steps == 50 and made.spec.id == "Reacher-v5"
+            made.reset(seed=1)
+            steps = 0
+            while True:
+                steps += 1
+                *_, term, trunc, _ = made.step(np.zeros(2, np.float32))
+                if term or trunc:
+                    break
+            assert (steps, trunc) == (50, True)
+            made.close()
+        env.close()
+
+
+def test_actions_are_checked_as_the_local_env_checks_them() -> None:
+    with running("CartPole-v1") as address:
+        env = gymwire.RemoteEnv(address)
+        env.reset(seed=0)
+        local = gym.make("CartPole-v1")
+        local.reset(seed=0)
+        for bad in (1.7, 1.0, np.float64(1.0), [1], "1"):
+            with pytest.raises(AssertionError):
+                local.step(bad)
+            with pytest.raises(errors.InvalidArgument, match=r"Discrete\(2\)"):
+                env.step(bad)
+        # What the local env takes, the remote one takes.
+        for good in (1, np.int64(0), np.array(1), True):
+            local.step(good)
+            env.step(good)
+        env.close()
+        local.close()
+    with running("Reacher-v5") as address:
+        env = gymwire.RemoteEnv(address)
+        env.reset(seed=0)
+        with pytest.raises(errors.InvalidArgument, match=r"above high = 1.*--action-bounds clip"):
+            env.step([3.0, 0.0])
+        with pytest.raises(errors.InvalidArgument, match=r"shape \(3,\), expected \(2,\)"):
+            env.step([0.0, 0.0, 0.0])
+        env.close()
+    with running("nested_env:NestedEnv") as address:
+        env = gymwire.RemoteEnv(address)
+        env.reset(seed=0)
+        good = {"move": [0.1, 0.2], "turn": 1, "label": "ab"}
+        cases = [
+            ({**good, "extra": 1}, r"unexpected key\(s\) \['extra'\]"),
+            ({"move": [0.1, 0.2], "turn": 1}, r"missing key\(s\) \['label'\]"),
+            (([0.1, 0.2], 1, "ab"), r"got a tuple, expected a dict with keys \['label', 'move', 'turn'\]"),
+            ({**good, "turn": 0.5}, r"action\['turn'\]: 0.5 is not an integer"),
+            ({**good, "label": 7}, r"action\['label'\]: got a int, expected a str"),
+            ({**good, "label": "xyz"}, r"character 'x' is not in the charset"),  # the server's check
+        ]
+        for action, message in cases:
+            with pytest.raises(errors.InvalidArgument, match=message) as e:
+                env.step(action)
+            assert "the action space is " in str(e.value), "the refusal names the (sub)space"
+        env.step(good)
+        env.close()

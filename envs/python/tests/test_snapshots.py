@@ -6,18 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gymwire import codec
+import gymnasium as gym
+
+from gymwire import adapter
 from gymwire.errors import InvalidArgument
-from gymwire.server import EnvSource
-from gymwire.session import Session
-from gymwire.v1 import env_pb2, service_pb2
 from test_tasks import _descend  # the scripted descent of the task tests
 
 from gymwire.envs.peg_insertion import PegInsertionEnv
-
-
-def _call(s: Session, **kind: object) -> service_pb2.SessionResponse:
-    return s.handle(service_pb2.SessionRequest(id=1, **kind))
 
 
 def test_snapshot_in_contact_replays_bit_for_bit() -> None:
@@ -34,25 +29,29 @@ def test_snapshot_in_contact_replays_bit_for_bit() -> None:
     _descend(local, {"condition": 6}, np.array([0.03, 0.0, 0.0]))
     local.close()
 
-    s = Session(EnvSource("gymwire/PegInsertion-v0").make, 1, 0, None, "reject")
-    env = s.instances[0].env.unwrapped
-    _call(s, reset=env_pb2.ResetRequest(options=codec.dict_to_pb({"condition": 6})))
+    # Replay it on the env as the server makes it, snapshotting with the adapter the core calls.
+    served = gym.make("gymwire/PegInsertion-v0")
+    env = served.unwrapped
+    served.reset(options={"condition": 6})
     t = 0
     while env.data.ncon == 0 or not any(env.model.geom("peg").id in (c.geom1, c.geom2) for c in env.data.contact[: env.data.ncon]):
-        _call(s, step=env_pb2.StepRequest(action=codec.value_to_pb(actions[t])))
+        served.step(actions[t])
         t += 1
         assert t < len(actions) - 10, "the scripted descent never touched the hole"
-    snap = _call(s, get_state=env_pb2.GetStateRequest()).get_state.state
+    snap = adapter.get_state(served)
 
     def replay() -> list[bytes]:
-        return [_call(s, step=env_pb2.StepRequest(action=codec.value_to_pb(a))).step.SerializeToString()
-                for a in actions[t : t + 10]]
+        out = []
+        for a in actions[t : t + 10]:
+            obs, reward, terminated, truncated, _ = served.step(a)
+            out.append(obs.tobytes() + np.float64(reward).tobytes() + bytes([terminated, truncated]))
+        return out
 
     first = replay()
-    _call(s, set_state=env_pb2.SetStateRequest(state=snap))
+    adapter.set_state(served, snap)
     assert replay() == first, "a snapshot taken in contact did not replay bit for bit"
-    before = _call(s, get_state=env_pb2.GetStateRequest()).get_state.state
+    before = adapter.get_state(served)
     with pytest.raises(InvalidArgument):
-        _call(s, set_state=env_pb2.SetStateRequest(state=snap[:-1]))
-    assert _call(s, get_state=env_pb2.GetStateRequest()).get_state.state == before
-    s.close()
+        adapter.set_state(served, snap[:-1])
+    assert adapter.get_state(served) == before
+    served.close()

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import gymwire
@@ -110,3 +111,57 @@ def test_kwargs_the_env_rejects_are_a_clear_error() -> None:
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
     assert "making CartPole-v1 with {'no_such_arg': 1} failed" in r.stderr, r.stderr
+
+
+def test_serve_the_framed_path_beside_grpc_with_the_same_episodes(tmp_path: Path) -> None:
+    """``gymwire-serve --framed``: a Python env on the core's framed fast path (tcp:// and
+    unix:), one service behind every port, so the episodes are the gRPC port's."""
+    sock = tmp_path / "env.sock"
+    proc, grpc_address = _serve("Reacher-v5", "--framed", "tcp://127.0.0.1:0", "--framed", f"unix:{sock}")
+    try:
+        assert proc.stdout is not None
+        addresses = [grpc_address] + [proc.stdout.readline().strip().rsplit(" ", 1)[-1] for _ in range(2)]
+        assert [a.split(":")[0] for a in addresses] == ["grpc", "tcp", "unix"], addresses
+        runs = []
+        for address in addresses:
+            env = gymwire.RemoteEnv(address)
+            obs, _ = env.reset(seed=4)
+            runs.append([obs.tobytes()] + [env.step(np.array([0.3, -0.2], np.float32))[0].tobytes() for _ in range(5)])
+            env.close()
+        assert runs[1] == runs[0] and runs[2] == runs[0]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_framed_with_zenoh_is_a_usage_error() -> None:
+    exe = Path(sys.executable).with_name("gymwire-serve")
+    out = subprocess.run([str(exe), "Pendulum-v1", "--transport", "zenoh", "--framed", "tcp://127.0.0.1:0"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--framed with --transport zenoh" in out.stderr, out.stderr
+
+
+def test_the_package_runs_without_grpcio() -> None:
+    """grpcio is a test dependency only: serving, stepping, the zenoh worker's module and the
+    errors work with it unimportable."""
+    code = (
+        "import sys; sys.modules['grpc'] = None\n"
+        "import gymwire, gymwire.server, gymwire.zenoh_worker\n"
+        "from gymwire.server import serve\n"
+        "with serve('CartPole-v1') as s:\n"
+        "    env = gymwire.RemoteEnv(s.address)\n"
+        "    env.reset(seed=0)\n"
+        "    assert env.step(1)[1] == 1.0\n"
+        "    try:\n"
+        "        env.step(5)\n"
+        "    except gymwire.errors.InvalidArgument as e:\n"
+        "        assert e.code == gymwire.errors.StatusCode.INVALID_ARGUMENT\n"
+        "    else:\n"
+        "        raise AssertionError('action 5 of Discrete(2) was accepted')\n"
+        "    env.close()\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

@@ -1,6 +1,6 @@
 """The zenoh worker over the wire: a Python zenoh client speaks to it as the Rust ``ZenohClient``
 does (protobuf payloads, ``gymwire.v1.Status`` in error replies), and it answers as the gRPC
-server does, since both call one :class:`gymwire.service.EnvHandler`.
+server does, since both call the one Rust service (:mod:`gymwire.service`).
 
 Every zenoh query and liveliness query carries a timeout, and every subprocess wait is bounded,
 so no test can hang."""
@@ -27,7 +27,7 @@ from conftest import running
 
 from gymwire import codec
 from gymwire.errors import InvalidArgument
-from gymwire.session import ServerOptions
+from gymwire.service import ServerOptions
 from gymwire.v1 import env_pb2, rollout_pb2, service_pb2, service_pb2_grpc
 from gymwire.zenoh_worker import (
     ZenohOptions,
@@ -163,7 +163,7 @@ def test_handshake_fills_the_env_id_from_the_key(pendulum: tuple[ZenohWorker, Re
     _, remote = pendulum
     hs = remote.ok("handshake", env_pb2.HandshakeRequest(), env_pb2.HandshakeResponse)
     assert hs.spec.id == "Pendulum-v1" and hs.protocol_version == 1 and "rollout" in hs.capabilities
-    assert list(hs.env_ids) == ["Pendulum-v1"] and hs.server.startswith("gymwire-python/")
+    assert list(hs.env_ids) == ["Pendulum-v1"] and hs.server.startswith("gymwire-rust/")
     # An empty request's env id comes from the key: another env's key is an unknown env.
     st = remote.err("handshake", env_pb2.HandshakeRequest(), key="gymwire/test/CartPole-v1/w1")
     assert st.code == grpc.StatusCode.NOT_FOUND.value[0] and "CartPole-v1" in st.message

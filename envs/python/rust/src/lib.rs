@@ -1,234 +1,26 @@
-//! `gymwire._core`: the session stream of the Python client, in Rust.
+//! `gymwire._core`: the Rust core under the Python package.
 //!
-//! Python's `RemoteEnv` and `RemoteVectorEnv` keep their Gymnasium classes and their codec;
-//! what crosses the network is the Rust client's: a [`Stream`] takes a serialized
-//! `gymwire.v1.SessionRequest` and returns the serialized `SessionResponse`, over a gRPC
-//! session stream (`grpc://`, `grpcs://`, tonic) or the framed path (`tcp://`, `tls://`,
-//! `unix:`). The GIL is released while the request is on the wire.
+//! - [`stream`]: the client's session stream (`RemoteEnv`, `RemoteVectorEnv`) over gRPC or the
+//!   framed path;
+//! - [`env`]: a Python Gymnasium env behind the core's `Env` trait;
+//! - [`server`]: the Rust service, its gRPC server and framed listeners around that env, and
+//!   the calls the Python zenoh worker answers with;
+//! - [`convert`]: Python objects ⟷ values and spaces.
 
-use std::sync::Mutex;
-use std::time::Duration;
+mod convert;
+mod env;
+mod server;
+mod stream;
 
-use prost::Message;
-use pyo3::create_exception;
-use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
-use pyo3::types::PyBytes;
-use tokio::sync::mpsc;
-
-use gymwire_bridge::framed::FramedLink;
-use gymwire_bridge::{Address, Client, ClientConfig, ClientTls, Token};
-use gymwire_proto::pb;
-use gymwire_proto::{Code, Error};
-
-create_exception!(_core, TransportError, PyException, "A failed call: `args` are (grpc status code, message).");
-
-enum Link {
-    /// The stream opens with the first request: a server may send its response headers only
-    /// with its first reply (grpcio's Python server does), so nothing can be awaited before.
-    Grpc {
-        client: Box<Client>,
-        open: Option<(mpsc::Sender<pb::SessionRequest>, tonic::Streaming<pb::SessionResponse>)>,
-    },
-    Framed(Box<FramedLink>),
-}
-
-/// One session stream to a gymwire server.
-#[pyclass(module = "gymwire._core")]
-struct Stream {
-    /// The link and the runtime that drives it (one worker keeps the HTTP/2 connection
-    /// serviced between calls); `None` once closed.
-    state: Mutex<Option<(tokio::runtime::Runtime, Link)>>,
-    timeout: Duration,
-}
-
-/// A status with the errors under it: a transport failure says what happened only there, and
-/// is UNAVAILABLE (tonic reports it as UNKNOWN).
-fn status_error(s: tonic::Status) -> Error {
-    match std::error::Error::source(&s) {
-        Some(src) if s.code() == tonic::Code::Unknown => Error::Remote {
-            code: Code::Unavailable,
-            message: format!("{}: {}", s.message(), gymwire_bridge::grpc_client::error_chain(src)),
-        },
-        _ => Error::Remote { code: Code::from_i32(s.code() as i32), message: s.message().to_string() },
-    }
-}
-
-fn transport_error(e: Error) -> PyErr {
-    TransportError::new_err((e.code() as i32, e.message()))
-}
-
-fn unavailable(message: impl Into<String>) -> Error {
-    Error::Remote { code: Code::Unavailable, message: message.into() }
-}
-
-#[pymethods]
-impl Stream {
-    /// Connects to `address`. `ca`, `cert`, `key` are PEM bytes (for `grpcs://` and `tls://`),
-    /// `token` the bearer token; timeouts in seconds.
-    #[new]
-    #[pyo3(signature = (address, *, max_message_bytes = 64 << 20, ca = None, cert = None, key = None,
-                        server_name = None, token = None, timeout = 60.0, connect_timeout = 10.0))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        py: Python<'_>,
-        address: &str,
-        max_message_bytes: usize,
-        ca: Option<Vec<u8>>,
-        cert: Option<Vec<u8>>,
-        key: Option<Vec<u8>>,
-        server_name: Option<String>,
-        token: Option<String>,
-        timeout: f64,
-        connect_timeout: f64,
-    ) -> PyResult<Stream> {
-        let secs = |s: f64, what: &str| {
-            Duration::try_from_secs_f64(s).map_err(|_| {
-                pyo3::exceptions::PyValueError::new_err(format!(
-                    "{what} = {s}: expected a non-negative number of seconds"
-                ))
-            })
-        };
-        let token = token
-            .map(|t| Token::new(&t))
-            .transpose()
-            .map_err(|e| transport_error(Error::InvalidArgument(e.to_string())))?;
-        let config = ClientConfig {
-            timeout: secs(timeout, "timeout")?,
-            connect_timeout: secs(connect_timeout, "connect_timeout")?,
-            max_message_bytes,
-            tls: ca.map(|ca_pem| ClientTls { ca_pem, identity: cert.zip(key), server_name }),
-            token,
-            ..ClientConfig::default()
-        };
-        let runtime = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .thread_name("gymwire-python")
-            .enable_all()
-            .build()
-            .map_err(|e| transport_error(unavailable(e.to_string())))?;
-        let address = address.to_string();
-        let timeout = config.timeout;
-        let link = py.detach(|| {
-            runtime.block_on(async {
-                let bad = |e: gymwire_bridge::BridgeError| match e {
-                    gymwire_bridge::BridgeError::Protocol(p) => p,
-                    gymwire_bridge::BridgeError::Address { .. } => Error::InvalidArgument(e.to_string()),
-                    other => unavailable(other.to_string()),
-                };
-                match Address::parse(&address).map_err(bad)? {
-                    a @ Address::Grpc { .. } => {
-                        let client = Client::connect(&a.to_string(), config).await.map_err(bad)?;
-                        Ok::<_, Error>(Link::Grpc { client: Box::new(client), open: None })
-                    }
-                    Address::Framed { endpoint } => {
-                        let link = FramedLink::connect(&endpoint, &config).await.map_err(bad)?;
-                        Ok(Link::Framed(Box::new(link.with_reply_spin(config.reply_spin))))
-                    }
-                    other => Err(Error::InvalidArgument(format!(
-                        "{other}: the Python client speaks grpc://, grpcs://, tcp://, tls:// and unix:; \
-                         reach zenoh workers through `gymwire bridge --from zenoh:… --listen HOST:PORT`"
-                    ))),
-                }
-            })
-        });
-        let link = link.map_err(transport_error)?;
-        Ok(Stream { state: Mutex::new(Some((runtime, link))), timeout })
-    }
-
-    /// Sends one serialized `SessionRequest`; returns the serialized `SessionResponse` (errors
-    /// of the call travel in band in it; a broken stream raises `TransportError`).
-    fn send<'py>(&self, py: Python<'py>, request: &[u8]) -> PyResult<Bound<'py, PyBytes>> {
-        let req = pb::SessionRequest::decode(request).map_err(|e| {
-            transport_error(Error::InvalidArgument(format!("the request does not decode as a SessionRequest: {e}")))
-        })?;
-        let timeout = self.timeout;
-        let reply = py.detach(|| {
-            let mut guard = self.state.lock().map_err(|_| unavailable("the stream's lock is poisoned"))?;
-            let (runtime, link) = guard.as_mut().ok_or_else(|| unavailable("the session stream is closed"))?;
-            let r = runtime.block_on(async {
-                match link {
-                    Link::Grpc { client, open } => {
-                        let inbound = match open {
-                            Some((tx, inbound)) => {
-                                tx.send(req).await.map_err(|_| unavailable("the server closed the session stream"))?;
-                                inbound
-                            }
-                            None => {
-                                let (tx, rx) = mpsc::channel(4);
-                                tx.send(req).await.map_err(|_| unavailable("the session stream is closed"))?;
-                                let mut raw = client.raw();
-                                let call = raw.session(tokio_stream::wrappers::ReceiverStream::new(rx));
-                                let inbound = match tokio::time::timeout(timeout, call).await {
-                                    Err(_) => {
-                                        return Err(Error::Remote {
-                                            code: Code::DeadlineExceeded,
-                                            message: format!("the session stream did not open within {timeout:?}"),
-                                        });
-                                    }
-                                    Ok(r) => r.map_err(status_error)?.into_inner(),
-                                };
-                                &mut open.insert((tx, inbound)).1
-                            }
-                        };
-                        match tokio::time::timeout(timeout, inbound.message()).await {
-                            Err(_) => Err(Error::Remote {
-                                code: Code::DeadlineExceeded,
-                                message: format!("no reply within {timeout:?}"),
-                            }),
-                            Ok(Err(s)) => Err(status_error(s)),
-                            Ok(Ok(None)) => Err(unavailable("the server closed the session stream")),
-                            Ok(Ok(Some(r))) => Ok(r),
-                        }
-                    }
-                    Link::Framed(l) => {
-                        l.send(&req).await?;
-                        l.flush().await?;
-                        match tokio::time::timeout(timeout, l.recv()).await {
-                            Err(_) => Err(Error::Remote {
-                                code: Code::DeadlineExceeded,
-                                message: format!("no reply within {timeout:?}"),
-                            }),
-                            Ok(r) => r,
-                        }
-                    }
-                }
-            });
-            if r.is_err() {
-                // A broken stream cannot carry another request.
-                if let Some((rt, link)) = guard.take() {
-                    drop(link);
-                    rt.shutdown_background();
-                }
-            }
-            r.map(|resp| resp.encode_to_vec())
-        });
-        Ok(PyBytes::new(py, &reply.map_err(transport_error)?))
-    }
-
-    /// Ends the stream and its connection (the server closes the session's envs).
-    fn close(&self, py: Python<'_>) {
-        let taken = self.state.lock().ok().and_then(|mut g| g.take());
-        if let Some((rt, link)) = taken {
-            py.detach(|| {
-                drop(link);
-                // The connection's tasks go with the runtime, so the server sees it close now.
-                rt.shutdown_background();
-            });
-        }
-    }
-
-    /// Whether the stream is closed (by `close` or a transport failure).
-    #[getter]
-    fn closed(&self) -> bool {
-        self.state.lock().map(|g| g.is_none()).unwrap_or(true)
-    }
-}
 
 /// The module.
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_class::<Stream>()?;
-    m.add("TransportError", m.py().get_type::<TransportError>())?;
+    m.add_class::<stream::Stream>()?;
+    m.add_class::<env::PyFactory>()?;
+    m.add_class::<server::Service>()?;
+    m.add_class::<server::Server>()?;
+    m.add("TransportError", m.py().get_type::<stream::TransportError>())?;
     Ok(())
 }

@@ -1,6 +1,7 @@
-"""Authenticated transports: TLS and mutual TLS through grpcio's credentials, a bearer token
-checked by a server interceptor, and the rule that a server listening beyond loopback needs TLS
-unless the operator says ``--insecure``.
+"""Authentication settings, checked in Python with messages that name the flag or field: TLS and
+mutual TLS material, the bearer token, and the rule that a server listening beyond loopback
+needs TLS unless the operator says ``--insecure``. The transports that use them are the Rust
+core's (``bridge/src/auth.rs``): the server's listeners and the clients' session stream.
 
 The wire contract, shared with the Rust server and client (``bridge/src/auth.rs``):
 
@@ -15,33 +16,26 @@ The wire contract, shared with the Rust server and client (``bridge/src/auth.rs`
 
 from __future__ import annotations
 
-import collections
-import hmac
 import ipaddress
 import os
 import ssl
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Union
-
-import grpc
 
 from gymwire.errors import InvalidArgument
 
 PathLike = Union[str, os.PathLike]
 
+# The Rust server's refusals (bridge/src/auth.rs), which clients and tests match on.
 MISSING_TOKEN = (
     "this server requires a bearer token: send metadata authorization: Bearer <token> "
     "(GYMWIRE_TOKEN or GYMWIRE_TOKEN_FILE)"
 )
 INVALID_TOKEN = "the bearer token is not valid"
 
-# Probes (Kubernetes, load balancers, `gymwire check`) must reach the health service without
-# credentials; everything else the server offers requires the token.
-OPEN_METHOD_PREFIXES: tuple[str, ...] = ("/grpc.health.v1.Health/",)
-
 CERT_KINDS = ("CERTIFICATE",)
-# grpc (BoringSSL) reads unencrypted keys only, so "ENCRYPTED PRIVATE KEY" is deliberately absent.
+# rustls reads unencrypted keys only, so "ENCRYPTED PRIVATE KEY" is deliberately absent.
 KEY_KINDS = ("PRIVATE KEY", "EC PRIVATE KEY", "RSA PRIVATE KEY")
 
 
@@ -112,7 +106,7 @@ def check_pem(data: bytes, what: str, kinds: Sequence[str]) -> bytes:
     """Checks that ``data`` holds at least one PEM block of one of ``kinds``.
 
     Done at startup so that a swapped or truncated file is reported by name rather than as a
-    handshake failure (or grpc's "Failed to bind") later.
+    handshake failure later.
 
     Raises:
         InvalidArgument: no such block; the message names ``what`` and the expected kind.
@@ -135,14 +129,14 @@ def read_pem(path: PathLike, what: str, kinds: Sequence[str]) -> bytes:
 
 def _no_password() -> bytes:
     # Without a callback OpenSSL would prompt on the terminal and hang a non-interactive server.
-    raise InvalidArgument("the key is encrypted; expected an unencrypted PEM private key (grpc cannot decrypt keys)")
+    raise InvalidArgument("the key is encrypted; expected an unencrypted PEM private key (the transports cannot decrypt keys)")
 
 
 def check_key_pair(cert_path: PathLike, key_path: PathLike, what: str) -> None:
     """Checks with the standard ``ssl`` module that the key is the certificate's.
 
-    grpc only reports a mismatched pair as "Failed to bind to address" (server) or as a failed
-    handshake (client); this names the files instead.
+    A transport reports a mismatched pair only as a failed listener (server) or handshake
+    (client); this names the files instead.
 
     Raises:
         InvalidArgument: they are not a usable pair.
@@ -178,17 +172,9 @@ class ServerTls:
     key: bytes = field(repr=False)
     client_ca: bytes | None = None
 
-    def credentials(self) -> grpc.ServerCredentials:
-        """grpcio's server credentials; with a client CA, clients must present a certificate."""
-        return grpc.ssl_server_credentials(
-            [(self.key, self.cert)],
-            root_certificates=self.client_ca,
-            require_client_auth=self.client_ca is not None,
-        )
-
 
 def server_tls_from_bytes(cert: bytes | None, key: bytes | None, client_ca: bytes | None) -> ServerTls | None:
-    """Validates :class:`~gymwire.session.ServerOptions`' TLS fields; ``None`` for plaintext.
+    """Validates :class:`~gymwire.service.ServerOptions`' TLS fields; ``None`` for plaintext.
 
     Raises:
         InvalidArgument: only one of cert/key, a client CA without them, or a field that holds
@@ -283,63 +269,6 @@ def check_listen(listen: str, tls: bool, insecure: bool) -> None:
         f"listening on {listen} without TLS would let anyone on the network drive this env; "
         "pass --tls-cert/--tls-key (see `gymwire tls init`), or --insecure to accept that"
     )
-
-
-# -- server side: the token check -------------------------------------------------------------
-
-
-def _refusal(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
-    """A handler of the same shape as ``handler`` that only fails with ``UNAUTHENTICATED``.
-
-    The shape must match: grpc reads the request stream according to the handler it is given.
-    """
-
-    def refuse(_request: Any, context: grpc.ServicerContext) -> Any:
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
-
-    des, ser = handler.request_deserializer, handler.response_serializer
-    if handler.request_streaming and handler.response_streaming:
-        return grpc.stream_stream_rpc_method_handler(refuse, des, ser)
-    if handler.request_streaming:
-        return grpc.stream_unary_rpc_method_handler(refuse, des, ser)
-    if handler.response_streaming:
-        return grpc.unary_stream_rpc_method_handler(refuse, des, ser)
-    return grpc.unary_unary_rpc_method_handler(refuse, des, ser)
-
-
-class BearerTokenInterceptor(grpc.ServerInterceptor):
-    """Requires ``authorization: Bearer <token>`` on every call except the health service's.
-
-    Args:
-        token: the expected token (see :func:`check_token`).
-        open_prefixes: method-name prefixes that need no token.
-    """
-
-    def __init__(self, token: str, open_prefixes: Sequence[str] = OPEN_METHOD_PREFIXES) -> None:
-        self._token = check_token(token, "the server's token").encode("ascii")
-        self._open = tuple(open_prefixes)
-
-    def intercept_service(
-        self,
-        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
-        handler_call_details: grpc.HandlerCallDetails,
-    ) -> grpc.RpcMethodHandler | None:
-        if handler_call_details.method.startswith(self._open):
-            return continuation(handler_call_details)
-        given = next(
-            (v for k, v in handler_call_details.invocation_metadata or () if k == "authorization"), None
-        )
-        if isinstance(given, bytes):
-            given = given.decode("ascii", "replace")
-        if given is None or not given.startswith("Bearer "):
-            message = MISSING_TOKEN
-        elif hmac.compare_digest(given[len("Bearer "):].encode("utf-8", "replace"), self._token):
-            return continuation(handler_call_details)
-        else:
-            message = INVALID_TOKEN
-        handler = continuation(handler_call_details)
-        # An unknown method stays UNIMPLEMENTED, as it would be for an authenticated caller.
-        return None if handler is None else _refusal(handler, message)
 
 
 # -- client side ------------------------------------------------------------------------------
@@ -454,66 +383,3 @@ def resolve_client_auth(
         key = read_pem(key_path, f"client key ({key_src})", KEY_KINDS)
         check_key_pair(cert_path, key_path, "client")
     return ClientAuth(target, True, ca, cert, key, name.strip() if name else None, bearer)
-
-
-class _CallDetails(
-    collections.namedtuple(
-        "_CallDetails", ("method", "timeout", "metadata", "credentials", "wait_for_ready", "compression")
-    ),
-    grpc.ClientCallDetails,
-):
-    pass
-
-
-class _BearerToken(
-    grpc.UnaryUnaryClientInterceptor,
-    grpc.UnaryStreamClientInterceptor,
-    grpc.StreamUnaryClientInterceptor,
-    grpc.StreamStreamClientInterceptor,
-):
-    """Adds ``authorization: Bearer <token>`` to every call.
-
-    An interceptor rather than ``grpc.metadata_call_credentials``: grpcio sends call credentials
-    only over TLS, and a token on a loopback plaintext server is a supported setup.
-    """
-
-    def __init__(self, token: str) -> None:
-        self._header = ("authorization", f"Bearer {token}")
-
-    def _details(self, d: grpc.ClientCallDetails) -> _CallDetails:
-        return _CallDetails(d.method, d.timeout, [*(d.metadata or ()), self._header], d.credentials,
-                            getattr(d, "wait_for_ready", None), getattr(d, "compression", None))
-
-    def intercept_unary_unary(self, continuation: Callable[..., Any], client_call_details: grpc.ClientCallDetails,
-                              request: Any) -> Any:
-        return continuation(self._details(client_call_details), request)
-
-    def intercept_unary_stream(self, continuation: Callable[..., Any], client_call_details: grpc.ClientCallDetails,
-                               request: Any) -> Any:
-        return continuation(self._details(client_call_details), request)
-
-    def intercept_stream_unary(self, continuation: Callable[..., Any], client_call_details: grpc.ClientCallDetails,
-                               request_iterator: Any) -> Any:
-        return continuation(self._details(client_call_details), request_iterator)
-
-    def intercept_stream_stream(self, continuation: Callable[..., Any], client_call_details: grpc.ClientCallDetails,
-                                request_iterator: Any) -> Any:
-        return continuation(self._details(client_call_details), request_iterator)
-
-
-def open_channel(auth: ClientAuth, options: Sequence[tuple[str, Any]] = ()) -> grpc.Channel:
-    """A channel to ``auth.target``: TLS or plaintext, with the token on every call."""
-    opts = list(options)
-    if auth.tls:
-        if auth.server_name is not None:
-            # For a certificate issued to another name than the host dialled (a "localhost"
-            # certificate reached at 127.0.0.1, or a server behind a forwarded port).
-            opts.append(("grpc.ssl_target_name_override", auth.server_name))
-        creds = grpc.ssl_channel_credentials(root_certificates=auth.ca, private_key=auth.key,
-                                             certificate_chain=auth.cert)
-        channel = grpc.secure_channel(auth.target, creds, options=opts)
-    else:
-        channel = grpc.insecure_channel(auth.target, options=opts)
-    if auth.token is not None:
-        channel = grpc.intercept_channel(channel, _BearerToken(auth.token))
-    return channel

@@ -12,6 +12,7 @@ token come from keyword arguments or the ``GYMWIRE_*`` environment variables (se
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 from typing import Any
@@ -21,7 +22,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from gymwire import _core, auth, codec
-from gymwire.errors import GymwireError, InvalidArgument, Unavailable, from_status
+from gymwire.errors import GymwireError, InvalidArgument, NotFound, Unavailable, from_status
 from gymwire.v1 import env_pb2, rollout_pb2, service_pb2
 
 _OVER_THE_WIRE_RENDER_MODES = ("rgb_array", "depth_array")
@@ -96,7 +97,8 @@ class _Stream:
         target = self.auth.target
         if code == 14 and self._next_id <= 2:
             if not self.auth.tls and any(w in lowered for w in ("connection reset", "connection closed",
-                                                                "broken pipe", "frame with invalid size")):
+                                                                "broken pipe", "frame with invalid size",
+                                                                "http2 error")):
                 # A TLS server drops a plaintext client's connection without a word.
                 details += f" (if the server serves TLS, connect to grpcs://{target})"
             elif self.auth.tls and ("corrupt message" in lowered or "invalidcontenttype" in lowered):
@@ -155,6 +157,22 @@ class _Stream:
             self._core.close()
 
 
+def _check_render_mode(render_mode: str | None) -> None:
+    if render_mode is not None and render_mode not in _OVER_THE_WIRE_RENDER_MODES:
+        raise InvalidArgument(
+            f"render_mode {render_mode!r} cannot cross the wire; a remote env renders "
+            f"{' or '.join(repr(m) for m in _OVER_THE_WIRE_RENDER_MODES)} frames (display them yourself)"
+        )
+
+
+class _RemoteSpec(gym.envs.registration.EnvSpec):
+    """A RemoteEnv's spec: its time limit is the server's, so making it adds none."""
+
+    def make(self, **kwargs: Any) -> gym.Env:
+        kwargs.setdefault("max_episode_steps", -1)  # -1: gymnasium.make adds no TimeLimit
+        return gym.make(self, **kwargs)
+
+
 class RemoteEnv(gym.Env):
     """A Gymnasium env served by a gymwire server (``gymwire-serve`` or ``gymwire serve``).
 
@@ -203,11 +221,7 @@ class RemoteEnv(gym.Env):
         tls_server_name: str | None = None,
         timeout: float = 60.0,
     ) -> None:
-        if render_mode is not None and render_mode not in _OVER_THE_WIRE_RENDER_MODES:
-            raise InvalidArgument(
-                f"render_mode {render_mode!r} cannot cross the wire; a RemoteEnv renders "
-                f"{' or '.join(repr(m) for m in _OVER_THE_WIRE_RENDER_MODES)} frames (display them yourself)"
-            )
+        _check_render_mode(render_mode)
         security = {"tls_ca": tls_ca, "tls_cert": tls_cert, "tls_key": tls_key, "token": token,
                     "tls_server_name": tls_server_name}
         self._stream = _Stream(address, **security, timeout=timeout)
@@ -235,8 +249,13 @@ class RemoteEnv(gym.Env):
             "render_fps": spec.render_fps or None,
         }
         self.render_mode = render_mode
+        # What the spec says of the served env, whoever sets the spec (gymnasium.make replaces it).
+        self._served = {
+            "id": spec.id,
+            "max_episode_steps": self.remote_spec["max_episode_steps"],
+            "reward_threshold": spec.reward_threshold if spec.HasField("reward_threshold") else None,
+        }
         # A spec of our own: check_env and copies (spec.make) open new sessions to the same env.
-        # The server applies the time limit, so the local spec has none.
         self.spec = gym.envs.registration.EnvSpec(
             id="gymwire/Remote-v0",
             entry_point="gymwire.client:RemoteEnv",
@@ -245,6 +264,22 @@ class RemoteEnv(gym.Env):
             disable_env_checker=True,
         )
         self._closed = False
+
+    @property  # type: ignore[override]
+    def spec(self) -> gym.envs.registration.EnvSpec | None:
+        """The spec, with the served env's id, ``max_episode_steps`` and ``reward_threshold``
+        (so ``TimeAwareObservation`` and the like see the server's time limit). The server
+        applies that limit: ``spec.make()`` opens another session without a second
+        ``TimeLimit``."""
+        base = self._spec
+        if base is None:
+            return None
+        fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base) if f.init}
+        return _RemoteSpec(**{**fields, **self._served})
+
+    @spec.setter
+    def spec(self, value: gym.envs.registration.EnvSpec | None) -> None:
+        self._spec = value
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """``env.reset``: seeds the local RNG and the remote env, returns (obs, info)."""
@@ -259,7 +294,7 @@ class RemoteEnv(gym.Env):
         """``env.step``: the action is converted to the action space's dtype before sending."""
         req = service_pb2.SessionRequest()
         # Filled in place: a submessage passed to a constructor is copied.
-        codec.fill_value(req.step.action, codec.to_space_dtype(self.action_space, action))
+        codec.fill_value(req.step.action, codec.to_action(self.action_space, action))
         r = self._stream.send(req)
         obs = codec.from_wire(self.observation_space, r.observation)
         return obs, float(r.reward), bool(r.terminated), bool(r.truncated), codec.dict_from_pb(r.info)
@@ -365,8 +400,14 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         num_envs: instances.
         env_id: the env on a multi-env server; empty for its default.
         autoreset_mode: Gymnasium's autoreset mode, applied by the server.
+        render_mode: ``"rgb_array"`` or ``"depth_array"`` if the remote env offers it;
+            ``render()`` returns one frame per instance.
         tls_ca, tls_cert, tls_key, token, tls_server_name, timeout: as for :class:`RemoteEnv`,
             with the same ``GYMWIRE_*`` environment defaults.
+
+    ``call``, ``get_attr`` and ``set_attr`` reach the remote envs' Python attributes (public names
+    only), as Gymnasium's vector envs reach their envs'. ``gymnasium.make_vec("gymwire/Remote-v0",
+    num_envs, vectorization_mode="vector_entry_point", address=...)`` makes one.
     """
 
     def __init__(
@@ -375,6 +416,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         num_envs: int,
         env_id: str = "",
         autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
         *,
         tls_ca: auth.PathLike | None = None,
         tls_cert: auth.PathLike | None = None,
@@ -386,11 +428,13 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise InvalidArgument(f"num_envs must be a positive integer, got {num_envs!r}")
         num_envs = int(num_envs)
+        _check_render_mode(render_mode)
         self._stream = _Stream(address, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key, token=token,
                                tls_server_name=tls_server_name, timeout=timeout)
         try:
             opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=num_envs,
-                                                                autoreset_mode=_AUTORESET[autoreset_mode]))
+                                                                autoreset_mode=_AUTORESET[autoreset_mode],
+                                                                render_mode=render_mode or ""))
         except BaseException:
             self._stream.close()
             raise
@@ -400,8 +444,13 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         self.single_action_space = codec.space_from_pb(spec.action_space)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
-        self.metadata = {"autoreset_mode": autoreset_mode, **json.loads(spec.metadata_json or "{}")}
-        self.render_mode = None
+        self.metadata = {
+            **json.loads(spec.metadata_json or "{}"),
+            "autoreset_mode": autoreset_mode,
+            "render_modes": [m for m in spec.render_modes if m in _OVER_THE_WIRE_RENDER_MODES],
+            "render_fps": spec.render_fps or None,
+        }
+        self.render_mode = render_mode
         self._closed = False
 
     def _infos(self, infos: list[Any]) -> dict[str, Any]:
@@ -422,9 +471,17 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         if isinstance(seed, int):
             req.seed = seed
         elif seed is not None:
-            if len(seed) != self.num_envs or any(s is None for s in seed):
-                raise InvalidArgument(f"seed must be an int or a list of {self.num_envs} ints")
-            req.seeds.extend(int(s) for s in seed)
+            if not isinstance(seed, (list, tuple)) or len(seed) != self.num_envs or not all(
+                s is None or (isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0) for s in seed
+            ):
+                raise InvalidArgument(
+                    f"seed must be a non-negative int or a list of {self.num_envs} non-negative ints or None, "
+                    f"got {seed!r}"
+                )
+            # A None entry resets that instance without a seed, as SyncVectorEnv does.
+            req.seeds.extend(0 if s is None else int(s) for s in seed)
+            if any(s is None for s in seed):
+                req.unseeded.extend(s is None for s in seed)
         if mask is not None:
             req.reset_mask.extend(bool(m) for m in np.asarray(mask).reshape(-1))
         r = self._stream.call(reset_batch=req)
@@ -432,7 +489,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
 
     def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """``VectorEnv.step`` with batched actions."""
-        a = codec.to_space_dtype(self.action_space, actions)
+        a = codec.to_action(self.action_space, actions)
         r = self._stream.call(step_batch=env_pb2.StepBatchRequest(actions=codec.value_to_pb(a)))
         return (
             codec.from_wire(self.observation_space, r.observations),
@@ -441,6 +498,52 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
             np.asarray(r.truncated, dtype=np.bool_),
             self._infos(r.infos),
         )
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """One frame per instance (as ``SyncVectorEnv.render``), or ``None`` without a render mode."""
+        if self.render_mode is None:
+            gym.logger.warn("RemoteVectorEnv.render() called without a render_mode; pass render_mode at construction")
+            return None
+        return tuple(codec.tensor_from_pb(self._stream.call(render=env_pb2.RenderRequest(index=i)).frame)
+                     for i in range(self.num_envs))
+
+    def _attr(self, index: int, op: int, name: str, args: tuple[Any, ...] = (), kwargs: dict[str, Any] | None = None,
+              value: Any = None) -> Any:
+        if not isinstance(name, str):
+            raise TypeError(f"attribute name must be a str, got {type(name).__name__}")
+        req = env_pb2.EnvAttrRequest(index=index, name=name, op=op)
+        if op == env_pb2.ATTR_OP_CALL:
+            for a in args:
+                codec.fill_value(req.args.items.add(), a)
+            req.args.SetInParent()
+            codec.fill_dict(req.kwargs, kwargs or {})
+        if op == env_pb2.ATTR_OP_SET:
+            codec.fill_value(req.value, value)
+        try:
+            r = self._stream.call(attr=req)
+        except NotFound as e:
+            # Gymnasium's vector envs raise AttributeError for a missing attribute.
+            raise AttributeError(str(e)) from None
+        return codec.value_from_pb(r.value)
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """``VectorEnv.call``: each instance's ``name(*args, **kwargs)`` (or the attribute, if it is
+        not callable), in instance order."""
+        return tuple(self._attr(i, env_pb2.ATTR_OP_CALL, name, args, kwargs) for i in range(self.num_envs))
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """``VectorEnv.get_attr``, which Gymnasium's vector envs answer as ``call(name)``."""
+        return self.call(name)
+
+    def set_attr(self, name: str, values: list[Any] | tuple[Any, ...] | Any) -> None:
+        """``VectorEnv.set_attr``: one value per instance, or one value for all."""
+        if not isinstance(values, (list, tuple)):
+            values = [values] * self.num_envs
+        if len(values) != self.num_envs:
+            raise ValueError(f"values must be a list or tuple of length {self.num_envs} (one per instance), "
+                             f"got length {len(values)}")
+        for i, v in enumerate(values):
+            self._attr(i, env_pb2.ATTR_OP_SET, name, value=v)
 
     def close_extras(self, **kwargs: Any) -> None:
         """Closes the remote session."""

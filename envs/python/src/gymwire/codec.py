@@ -1,19 +1,21 @@
-"""Conversions between NumPy/Gymnasium objects and the gymwire v1 wire messages.
+"""The clients' conversions between NumPy/Gymnasium objects and the gymwire v1 wire messages
+(the server's are the Rust core's, ``envs/python/rust/src/convert.rs``, with the same rules).
 
 Tensors travel as raw little-endian bytes plus dtype and shape, so decoding is one
 ``numpy.frombuffer`` per tensor, never a per-element loop. Dtypes are kept exactly: a float32
 array is sent as float32 and comes back as float32.
 
 Decoding is space-aware where a space is known (an observation of a Box is always an
-``ndarray``, of a Discrete a NumPy integer scalar) and generic otherwise (``info``: 0-d tensors
-become NumPy scalars).
+``ndarray``, of a Discrete a NumPy integer scalar unless the env returned a Python int) and
+generic otherwise (``info``: values come back as the type they went as). :func:`to_action`
+checks a user's action as a local env of the space would.
 """
 
 from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -106,8 +108,9 @@ def value_to_pb(x: Any) -> tensor_pb2.Value:
     """Encodes an observation, action or info entry.
 
     NumPy arrays and scalars become tensors; Python bool/int/float become 0-d bool/int64/float64
-    tensors; str becomes text; mappings become dicts (``None`` entries are dropped: the schema
-    has no null); lists and tuples become tuples. Anything else travels as its ``repr`` text.
+    tensors marked ``python_scalar``; ``None`` becomes the wire's none; str becomes text;
+    mappings become dicts; tuples become tuples and lists lists. Anything else travels as its
+    ``repr`` text. :func:`value_from_pb` gives each back as the type it went as.
     """
     out = tensor_pb2.Value()
     fill_value(out, x)
@@ -118,7 +121,10 @@ def fill_value(out: tensor_pb2.Value, x: Any) -> None:
     """:func:`value_to_pb` into an existing message (nested messages are filled in place:
     protobuf copies a submessage passed to a constructor, which costs more than the encoding)."""
     # Python and NumPy scalars (most info entries) are packed directly: no array round trip.
-    if isinstance(x, (float, np.float64)):
+    if type(x) is float:
+        t = out.tensor
+        t.dtype, t.data, t.python_scalar = _F64, struct.pack("<d", x), True
+    elif isinstance(x, np.float64):
         t = out.tensor
         t.dtype, t.data = _F64, struct.pack("<d", x)
     elif isinstance(x, np.ndarray):
@@ -132,10 +138,21 @@ def fill_value(out: tensor_pb2.Value, x: Any) -> None:
         t.dtype, t.data = dtype_to_pb(x.dtype), x.tobytes()
     elif isinstance(x, bool):
         t = out.tensor
-        t.dtype, t.data = _BOOL, b"\x01" if x else b"\x00"
+        t.dtype, t.data, t.python_scalar = _BOOL, b"\x01" if x else b"\x00", True
     elif isinstance(x, int):
         t = out.tensor
-        t.dtype, t.data = _I64, struct.pack("<q", x)
+        if -(1 << 63) <= x < (1 << 63):
+            t.dtype, t.data = _I64, struct.pack("<q", x)
+        elif 0 <= x < (1 << 64):
+            t.dtype, t.data = tensor_pb2.DTYPE_UINT64, struct.pack("<Q", x)
+        else:
+            raise InvalidArgument(f"the integer {x} does not fit in 64 bits")
+        t.python_scalar = True
+    elif isinstance(x, float):
+        t = out.tensor
+        t.dtype, t.data, t.python_scalar = _F64, struct.pack("<d", x), True
+    elif x is None:
+        out.none.SetInParent()
     elif isinstance(x, str):
         out.text = x
     elif isinstance(x, Mapping):
@@ -144,14 +161,15 @@ def fill_value(out: tensor_pb2.Value, x: Any) -> None:
         items = out.tuple.items
         for v in x:
             fill_value(items.add(), v)
-        if not x:
-            out.tuple.SetInParent()
+        out.tuple.SetInParent()
+        if isinstance(x, list):
+            out.tuple.list = True
     else:
         out.text = repr(x)
 
 
 def dict_to_pb(d: Mapping[str, Any]) -> tensor_pb2.Dict:
-    """Encodes a mapping with string keys, in order, dropping ``None`` values."""
+    """Encodes a mapping with string keys, in order (``None`` values too)."""
     out = tensor_pb2.Dict()
     fill_dict(out, d)
     return out
@@ -161,16 +179,17 @@ def fill_dict(out: tensor_pb2.Dict, d: Mapping[str, Any]) -> None:
     """:func:`dict_to_pb` into an existing message."""
     items = out.items
     for k, v in d.items():
-        if v is not None:
-            item = items.add()
-            item.key = str(k)
-            fill_value(item.value, v)
+        item = items.add()
+        item.key = str(k)
+        fill_value(item.value, v)
     if not d:
         out.SetInParent()
 
 
 def value_from_pb(v: tensor_pb2.Value) -> Any:
-    """Decodes a value without a space: 0-d tensors become NumPy scalars.
+    """Decodes a value without a space, as the type it went as: Python scalars as Python
+    ``bool``/``int``/``float``, other 0-d tensors as NumPy scalars, lists as lists, tuples as
+    tuples, none as ``None``.
 
     Raises:
         InvalidArgument: the value is empty or malformed.
@@ -178,14 +197,25 @@ def value_from_pb(v: tensor_pb2.Value) -> Any:
     kind = v.WhichOneof("kind")
     if kind == "tensor":
         arr = tensor_from_pb(v.tensor)
+        if v.tensor.python_scalar:
+            return _python_scalar(arr)
         return arr[()] if arr.ndim == 0 else arr
     if kind == "dict":
         return dict_from_pb(v.dict)
     if kind == "tuple":
-        return tuple(value_from_pb(i) for i in v.tuple.items)
+        items = [value_from_pb(i) for i in v.tuple.items]
+        return items if v.tuple.list else tuple(items)
     if kind == "text":
         return v.text
-    raise InvalidArgument("value is empty; expected a tensor, dict, tuple or text")
+    if kind == "none":
+        return None
+    raise InvalidArgument("value is empty; expected a tensor, dict, tuple, text or none")
+
+
+def _python_scalar(arr: np.ndarray) -> bool | int | float:
+    if arr.ndim != 0 or arr.dtype.kind not in "biuf":
+        raise InvalidArgument(f"a python_scalar tensor must be a 0-d number, got dtype {arr.dtype} and shape {arr.shape}")
+    return arr.item()
 
 
 def dict_from_pb(d: tensor_pb2.Dict) -> dict[str, Any]:
@@ -221,6 +251,9 @@ def from_wire(space: spaces.Space, v: tensor_pb2.Value) -> Any:
         return tuple(value_from_pb(x) for x in vals)
     if kind == "tensor":
         arr = tensor_from_pb(v.tensor)
+        if v.tensor.python_scalar:
+            # A Python env's Discrete observation as a Python int (FrozenLake's).
+            return _python_scalar(arr)
         if isinstance(space, spaces.Discrete) and arr.ndim == 0:
             return arr[()]
         return arr
@@ -243,53 +276,6 @@ def dict_from_pb_raw(d: tensor_pb2.Dict) -> dict[str, tensor_pb2.Value]:
 
 # ---------------------------------------------------------------------------------------------
 # Spaces
-
-
-def space_to_pb(space: spaces.Space) -> space_pb2.Space:
-    """Encodes a Gymnasium space.
-
-    Raises:
-        InvalidArgument: a space kind the protocol does not carry (Graph, Sequence, OneOf).
-    """
-    if isinstance(space, spaces.Box):
-        return space_pb2.Space(
-            box=space_pb2.BoxSpace(
-                dtype=dtype_to_pb(space.dtype),
-                shape=space.shape,
-                low=tensor_to_pb(np.asarray(space.low, dtype=space.dtype)),
-                high=tensor_to_pb(np.asarray(space.high, dtype=space.dtype)),
-            )
-        )
-    if isinstance(space, spaces.Discrete):
-        return space_pb2.Space(
-            discrete=space_pb2.DiscreteSpace(n=int(space.n), start=int(space.start), dtype=dtype_to_pb(space.dtype))
-        )
-    if isinstance(space, spaces.MultiDiscrete):
-        return space_pb2.Space(
-            multi_discrete=space_pb2.MultiDiscreteSpace(
-                nvec=tensor_to_pb(np.asarray(space.nvec, dtype=space.dtype)),
-                start=tensor_to_pb(np.asarray(space.start, dtype=space.dtype)),
-            )
-        )
-    if isinstance(space, spaces.MultiBinary):
-        return space_pb2.Space(multi_binary=space_pb2.MultiBinarySpace(shape=space.shape))
-    if isinstance(space, spaces.Dict):
-        return space_pb2.Space(
-            dict=space_pb2.DictSpace(
-                items=[space_pb2.DictSpaceItem(key=k, space=space_to_pb(s)) for k, s in space.spaces.items()]
-            )
-        )
-    if isinstance(space, spaces.Tuple):
-        return space_pb2.Space(tuple=space_pb2.TupleSpace(spaces=[space_to_pb(s) for s in space.spaces]))
-    if isinstance(space, spaces.Text):
-        return space_pb2.Space(
-            text=space_pb2.TextSpace(
-                min_length=space.min_length, max_length=space.max_length, charset="".join(space.character_list)
-            )
-        )
-    raise InvalidArgument(
-        f"{space} cannot travel on the wire; expected Box, Discrete, MultiDiscrete, MultiBinary, Dict, Tuple or Text"
-    )
 
 
 def space_from_pb(s: space_pb2.Space) -> spaces.Space:
@@ -325,121 +311,59 @@ def space_from_pb(s: space_pb2.Space) -> spaces.Space:
 
 
 # ---------------------------------------------------------------------------------------------
-# Validation
+# Actions
 
 
-class OutOfBounds(InvalidArgument):
-    """An action of the right kind, dtype and shape with an element outside the Box bounds."""
-
-
-def check_exact(space: spaces.Space, x: Any) -> None:
-    """Checks that ``x`` (decoded from the wire) is in ``space`` with its dtype exactly.
+def to_action(space: spaces.Space, x: Any, where: str = "") -> Any:
+    """A user's action as the exact wire form of ``space``, accepted as a local env of that
+    space accepts it: array-likes of the right shape for Box (``numpy.asarray(x, dtype)``, so a
+    float64 list into a float32 Box is fine), integers for Discrete, integer array-likes for
+    MultiDiscrete, 0/1 array-likes for MultiBinary, a mapping with exactly the space's keys for
+    Dict, a sequence of the right length for Tuple, a ``str`` for Text.
 
     Raises:
-        OutOfBounds: only the Box bounds are violated (clippable).
-        InvalidArgument: anything else, with what was wrong and what the space expects.
+        InvalidArgument: anything else (a float for a Discrete, an extra or missing Dict key, a
+            tuple for a Dict), naming the space; bounds and values are the server's to check.
     """
-    if isinstance(space, spaces.Box):
-        _check_array(x, space.dtype, space.shape)
-        # One comparison answers the common case: NaN fails it, and so does ±Inf unless the
-        # bound is infinite, which only a finite-bounds Box can rule out.
-        if (x >= space.low).all() and (x <= space.high).all() and (_bounded(space) or np.isfinite(x).all()):
-            return
-        if np.issubdtype(space.dtype, np.floating) and not np.all(np.isfinite(x)):
-            i = int(np.flatnonzero(~np.isfinite(x))[0])
-            raise InvalidArgument(f"element {i} is {x.reshape(-1)[i]}; expected a finite number")
-        below, above = x < space.low, x > space.high
-        if below.any() or above.any():
-            i = int(np.flatnonzero(below | above)[0])
-            v = x.reshape(-1)[i]
-            side = f"below low = {space.low.reshape(-1)[i]}" if below.reshape(-1)[i] else f"above high = {space.high.reshape(-1)[i]}"
-            raise OutOfBounds(f"element {i} = {v} is {side}")
-        return
-    if isinstance(space, spaces.Discrete):
-        _check_array(np.asarray(x), space.dtype, ())
-        v = int(x)
-        if not space.start <= v < space.start + space.n:
-            raise InvalidArgument(f"{v} is not in {{{space.start}, ..., {space.start + space.n - 1}}}")
-        return
-    if isinstance(space, spaces.MultiDiscrete):
-        _check_array(x, space.dtype, space.shape)
-        bad = (x < space.start) | (x >= space.start + space.nvec)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise InvalidArgument(f"element {i} = {x.reshape(-1)[i]} is out of range")
-        return
-    if isinstance(space, spaces.MultiBinary):
-        _check_array(x, space.dtype, space.shape)
-        if not np.isin(x, (0, 1)).all():
-            raise InvalidArgument("MultiBinary values must be 0 or 1")
-        return
+
+    def refuse(what: str) -> InvalidArgument:
+        return InvalidArgument(f"invalid action{where}: {what}; the action space is {space}")
+
+    if isinstance(space, (spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Discrete)):
+        try:
+            raw = np.asarray(x)
+        except (ValueError, TypeError) as e:
+            raise refuse(f"{x!r} is not an array of numbers ({e})") from None
+        if raw.dtype.kind not in "biuf":
+            raise refuse(f"{x!r} is not an array of numbers (dtype {raw.dtype})")
+        want = tuple(space.shape) if not isinstance(space, spaces.Discrete) else ()
+        if raw.shape != want:
+            raise refuse(f"shape {raw.shape}, expected {want}")
+        integral = isinstance(space, (spaces.Discrete, spaces.MultiDiscrete)) or (
+            isinstance(space, spaces.Box) and np.issubdtype(space.dtype, np.integer)
+        )
+        if integral and raw.dtype.kind == "f":
+            # A local Discrete or MultiDiscrete env refuses 1.7 (and 1.0): it is not an integer.
+            raise refuse(f"{x!r} is not an integer")
+        if isinstance(space, spaces.MultiBinary) and raw.size and not np.isin(raw, (0, 1)).all():
+            raise refuse(f"{x!r} holds values other than 0 and 1")
+        return np.asarray(raw, dtype=space.dtype)
     if isinstance(space, spaces.Dict):
-        if not isinstance(x, dict) or set(x) != set(space.spaces):
-            got = sorted(x) if isinstance(x, dict) else type(x).__name__
-            raise InvalidArgument(f"Dict keys {got} do not match the space's keys {list(space.spaces)}")
-        for k, s in space.spaces.items():
-            try:
-                check_exact(s, x[k])
-            except InvalidArgument as e:
-                raise type(e)(f"[{k!r}]: {e}") from None
-        return
+        if not isinstance(x, Mapping):
+            raise refuse(f"got a {type(x).__name__}, expected a dict with keys {list(space.spaces)}")
+        extra = [k for k in x if k not in space.spaces]
+        missing = [k for k in space.spaces if k not in x]
+        if extra or missing:
+            parts = ([f"unexpected key(s) {extra}"] if extra else []) + ([f"missing key(s) {missing}"] if missing else [])
+            raise refuse(", ".join(parts))
+        return {k: to_action(s, x[k], f"{where}[{k!r}]") for k, s in space.spaces.items()}
     if isinstance(space, spaces.Tuple):
-        if not isinstance(x, tuple) or len(x) != len(space.spaces):
-            raise InvalidArgument(f"expected a Tuple of {len(space.spaces)} values, got {type(x).__name__}")
-        for i, (s, v) in enumerate(zip(space.spaces, x)):
-            try:
-                check_exact(s, v)
-            except InvalidArgument as e:
-                raise type(e)(f"[{i}]: {e}") from None
-        return
+        if not isinstance(x, (tuple, list)) or len(x) != len(space.spaces):
+            got = f"a {type(x).__name__} of {len(x)}" if isinstance(x, (tuple, list)) else f"a {type(x).__name__}"
+            raise refuse(f"got {got}, expected a tuple of {len(space.spaces)}")
+        return tuple(to_action(s, v, f"{where}[{i}]") for i, (s, v) in enumerate(zip(space.spaces, x)))
     if isinstance(space, spaces.Text):
-        if not isinstance(x, str) or not space.contains(x):
-            raise InvalidArgument(f"{x!r} is not in {space}")
-        return
-    raise InvalidArgument(f"{space} is not supported on the wire")
-
-
-_BOUNDED: dict[int, tuple[spaces.Box, bool]] = {}
-
-
-def _bounded(space: spaces.Box) -> bool:
-    # Box.is_bounded() costs more than the whole check; a space's bounds never change. The
-    # space is kept in the entry so its id cannot be reused while cached.
-    hit = _BOUNDED.get(id(space))
-    if hit is None or hit[0] is not space:
-        hit = _BOUNDED[id(space)] = (space, bool(space.is_bounded()))
-    return hit[1]
-
-
-def _check_array(x: Any, dtype: np.dtype, shape: Sequence[int]) -> None:
-    if not isinstance(x, (np.ndarray, np.generic)):
-        raise InvalidArgument(f"got a {type(x).__name__}, expected a {np.dtype(dtype)} tensor of shape {tuple(shape)}")
-    if x.dtype != dtype:
-        raise InvalidArgument(f"dtype is {x.dtype}, expected {np.dtype(dtype)}")
-    if tuple(np.shape(x)) != tuple(shape):
-        raise InvalidArgument(f"shape is {np.shape(x)}, expected {tuple(shape)}")
-
-
-def clip(space: spaces.Space, x: Any) -> Any:
-    """Clips every Box (also nested) of ``x`` into its bounds, keeping dtypes."""
-    if isinstance(space, spaces.Box):
-        return np.clip(x, space.low, space.high).astype(space.dtype, copy=False)
-    if isinstance(space, spaces.Dict):
-        return {k: clip(s, x[k]) for k, s in space.spaces.items()}
-    if isinstance(space, spaces.Tuple):
-        return tuple(clip(s, v) for s, v in zip(space.spaces, x))
-    return x
-
-
-def to_space_dtype(space: spaces.Space, x: Any) -> Any:
-    """Converts a user's action to the exact wire form of ``space`` (what ``numpy.asarray(x,
-    dtype)`` does for Box), so a client never sends a float64 action to a float32 Box."""
-    if isinstance(space, (spaces.Box, spaces.MultiDiscrete, spaces.MultiBinary)):
-        return np.asarray(x, dtype=space.dtype)
-    if isinstance(space, spaces.Discrete):
-        return np.asarray(x, dtype=space.dtype).reshape(())
-    if isinstance(space, spaces.Dict):
-        return {k: to_space_dtype(s, x[k]) for k, s in space.spaces.items()}
-    if isinstance(space, spaces.Tuple):
-        return tuple(to_space_dtype(s, v) for s, v in zip(space.spaces, x))
+        if not isinstance(x, str):
+            raise refuse(f"got a {type(x).__name__}, expected a str")
+        return x
     return x

@@ -6,26 +6,51 @@ them, so ``except gymwire.errors.InvalidArgument`` works the same on both sides.
 
 from __future__ import annotations
 
-import grpc
+import enum
+from typing import Any
+
 import gymnasium
+
+
+class StatusCode(enum.IntEnum):
+    """The gRPC status codes, by their numbers on the wire (named as ``grpc.StatusCode`` names
+    them; the package does not need grpcio)."""
+
+    OK = 0
+    CANCELLED = 1
+    UNKNOWN = 2
+    INVALID_ARGUMENT = 3
+    DEADLINE_EXCEEDED = 4
+    NOT_FOUND = 5
+    ALREADY_EXISTS = 6
+    PERMISSION_DENIED = 7
+    RESOURCE_EXHAUSTED = 8
+    FAILED_PRECONDITION = 9
+    ABORTED = 10
+    OUT_OF_RANGE = 11
+    UNIMPLEMENTED = 12
+    INTERNAL = 13
+    UNAVAILABLE = 14
+    DATA_LOSS = 15
+    UNAUTHENTICATED = 16
 
 
 class GymwireError(Exception):
     """Base class: a protocol-level failure with a gRPC status code."""
 
-    code: grpc.StatusCode = grpc.StatusCode.UNKNOWN
+    code: StatusCode = StatusCode.UNKNOWN
 
 
 class InvalidArgument(GymwireError, ValueError):
     """The request is wrong: shape, dtype, NaN/Inf, bounds, a malformed field."""
 
-    code = grpc.StatusCode.INVALID_ARGUMENT
+    code = StatusCode.INVALID_ARGUMENT
 
 
 class FailedPrecondition(GymwireError):
     """The session is not in a state for this request."""
 
-    code = grpc.StatusCode.FAILED_PRECONDITION
+    code = StatusCode.FAILED_PRECONDITION
 
 
 class ResetNeeded(FailedPrecondition, gymnasium.error.ResetNeeded):
@@ -35,7 +60,7 @@ class ResetNeeded(FailedPrecondition, gymnasium.error.ResetNeeded):
 class NotFound(GymwireError, KeyError):
     """An unknown env id or session id."""
 
-    code = grpc.StatusCode.NOT_FOUND
+    code = StatusCode.NOT_FOUND
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0]) if self.args else ""
@@ -44,53 +69,54 @@ class NotFound(GymwireError, KeyError):
 class ResourceExhausted(GymwireError):
     """A limit (sessions, instances, message size) was hit."""
 
-    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+    code = StatusCode.RESOURCE_EXHAUSTED
 
 
 class Unimplemented(GymwireError, NotImplementedError):
     """The env or server does not support this operation."""
 
-    code = grpc.StatusCode.UNIMPLEMENTED
+    code = StatusCode.UNIMPLEMENTED
 
 
 class EnvFailure(GymwireError):
     """The env itself raised while handling a valid request."""
 
-    code = grpc.StatusCode.INTERNAL
+    code = StatusCode.INTERNAL
 
 
 class Unavailable(GymwireError, ConnectionError):
     """The server cannot be reached or is shutting down."""
 
-    code = grpc.StatusCode.UNAVAILABLE
+    code = StatusCode.UNAVAILABLE
 
 
 class DeadlineExceeded(GymwireError, TimeoutError):
     """No reply within the deadline."""
 
-    code = grpc.StatusCode.DEADLINE_EXCEEDED
+    code = StatusCode.DEADLINE_EXCEEDED
 
 
 class Unauthenticated(GymwireError):
     """The server requires a bearer token and none, or a wrong one, was sent."""
 
-    code = grpc.StatusCode.UNAUTHENTICATED
+    code = StatusCode.UNAUTHENTICATED
 
 
 _BY_CODE: dict[int, type[GymwireError]] = {
-    c.code.value[0]: c
+    int(c.code): c
     for c in (InvalidArgument, FailedPrecondition, NotFound, ResourceExhausted, Unimplemented, EnvFailure, Unavailable,
               DeadlineExceeded, Unauthenticated)
 }
 
 
-def from_status(code: int | grpc.StatusCode, message: str) -> GymwireError:
-    """The exception for a status received from a peer."""
-    n = code.value[0] if isinstance(code, grpc.StatusCode) else int(code)
+def from_status(code: int | Any, message: str) -> GymwireError:
+    """The exception for a status received from a peer; ``code`` is its number (or a
+    ``grpc.StatusCode``, whose value is ``(number, name)``)."""
+    n = int(code.value[0]) if isinstance(getattr(code, "value", None), tuple) else int(code)
     cls = _BY_CODE.get(n, GymwireError)
     if cls is FailedPrecondition and message.startswith("reset needed"):
         cls = ResetNeeded
     err = cls(message)
     if cls is GymwireError:
-        err.code = next((c for c in grpc.StatusCode if c.value[0] == n), grpc.StatusCode.UNKNOWN)
+        err.code = StatusCode(n) if n in StatusCode._value2member_map_ else StatusCode.UNKNOWN
     return err

@@ -1,4 +1,5 @@
-"""Serve any Gymnasium env over the gymwire protocol, with grpcio or as a zenoh worker.
+"""Serve any Gymnasium env over the gymwire protocol: gRPC and the framed path on the Rust core,
+or as a zenoh worker.
 
 ``gymwire-serve ENV [--kwargs JSON] [--num-envs N] [--listen 127.0.0.1:PORT]`` where ENV is a
 registered Gymnasium id (``Reacher-v5``, ``gymwire/Reacher3Link-v0``), ``module:EnvId`` (the
@@ -10,84 +11,74 @@ or ``module:Class`` (a ``gymnasium.Env`` subclass, made with the kwargs).
 non-loopback address is refused unless ``--insecure``.
 
 ``--transport zenoh [--namespace NS] [--worker-id ID] [--connect EP]... [--listen EP]...`` serves
-the env as a zenoh worker instead (see :mod:`gymwire.zenoh_worker`). Both transports answer with
-the same :class:`gymwire.service.EnvHandler`.
+the env as a zenoh worker instead (see :mod:`gymwire.zenoh_worker`). ``--framed ENDPOINT`` also
+serves the framed fast path (``tcp://``, ``tls://``, ``unix:``). Every transport answers with the
+same Rust service (:mod:`gymwire.service`), the one ``gymwire serve`` runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
-from concurrent import futures
+from collections.abc import Sequence
 
-import grpc
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-
-from gymwire import auth, zenoh_worker
+from gymwire import _core, auth, zenoh_worker
+from gymwire.adapter import EnvSource
 from gymwire.errors import GymwireError, InvalidArgument
-from gymwire.service import EnvHandler, EnvSource, env_spec_pb
-from gymwire.session import ServerOptions
-from gymwire.v1 import env_pb2, service_pb2, service_pb2_grpc
+from gymwire.service import ServerOptions, make_service
 from gymwire.zenoh_worker import ZENOH_REFUSES_GRPC_SECURITY
 
-__all__ = ["SERVICE_NAME", "EnvServicer", "EnvSource", "env_spec_pb", "main", "serve"]
+__all__ = ["SERVICE_NAME", "EnvSource", "Server", "ServerOptions", "main", "serve"]
 
 SERVICE_NAME = "gymwire.v1.EnvService"
 
 
-class EnvServicer(service_pb2_grpc.EnvServiceServicer):
-    """``gymwire.v1.EnvService`` over gRPC: each RPC is :class:`gymwire.service.EnvHandler`'s call
-    of the same name, its errors aborted as statuses."""
+class Server:
+    """A running server: the core's gRPC server (with health and dm_env_rpc on the same port)
+    and its framed listeners, in background threads. ``stop()`` it when done (or use ``with``).
 
-    def __init__(self, source: EnvSource, options: ServerOptions) -> None:
-        self.handler = EnvHandler(source, options)
-        self.source = source
-        self.options = options
-        self.closing = self.handler.closing
+    Attributes:
+        port: the bound gRPC port.
+        address: ``grpc://HOST:PORT`` (``grpcs://`` with TLS).
+        framed: the framed endpoints, bound (port 0 replaced by the real port).
+        env_id: the served env.
+    """
 
-    def Handshake(self, request: env_pb2.HandshakeRequest, context: grpc.ServicerContext) -> env_pb2.HandshakeResponse:
-        try:
-            return self.handler.handshake(request)
-        except GymwireError as e:
-            context.abort(e.code, str(e))
+    def __init__(self, core: _core.Server, service: _core.Service) -> None:
+        self._core = core
+        self.service = service
+        self.port: int = core.port
+        self.address: str = core.address
+        self.framed: list[str] = list(core.framed)
+        self.env_id: str = service.id
 
-    def Session(
-        self, request_iterator: Iterator[service_pb2.SessionRequest], context: grpc.ServicerContext
-    ) -> Iterator[service_pb2.SessionResponse]:
-        try:
-            yield from self.handler.session(request_iterator)
-        except GymwireError as e:
-            context.abort(e.code, str(e))
+    def stop(self, grace: float = 5.0) -> None:
+        """Open sessions get ``grace`` seconds to finish their calls; then the listeners close
+        (idempotent)."""
+        self._core.stop(grace)
 
-    def OpenSession(self, request: env_pb2.OpenRequest, context: grpc.ServicerContext) -> env_pb2.OpenResponse:
-        try:
-            return self.handler.open_session(request)
-        except GymwireError as e:
-            context.abort(e.code, str(e))
+    def wait(self, timeout: float | None = None) -> bool:
+        """Blocks until the server stops or ``timeout`` seconds pass; whether it stopped."""
+        return self._core.wait(timeout)
 
-    def Call(self, request: service_pb2.CallRequest, context: grpc.ServicerContext) -> service_pb2.SessionResponse:
-        try:
-            return self.handler.call(request)
-        except GymwireError as e:
-            context.abort(e.code, str(e))
+    def __enter__(self) -> Server:
+        return self
 
-    def CloseSession(self, request: service_pb2.CloseSessionRequest, context: grpc.ServicerContext) -> service_pb2.CloseSessionResponse:
-        try:
-            return self.handler.close_session(request)
-        except GymwireError as e:
-            context.abort(e.code, str(e))
+    def __exit__(self, *_exc: object) -> None:
+        self.stop(grace=1)
 
 
 def serve(
     env: str,
     listen: str = "127.0.0.1:0",
     options: ServerOptions | None = None,
-) -> tuple[grpc.Server, int, EnvServicer]:
+    framed: Sequence[str] = (),
+) -> Server:
     """Starts a server in background threads.
 
     Args:
@@ -95,13 +86,13 @@ def serve(
         listen: ``HOST:PORT``; port 0 picks a free one.
         options: limits and policies, TLS material and the token; defaults to
             :class:`ServerOptions` (plaintext, no token).
-
-    Returns:
-        The grpc server, the bound port, and the servicer (for ``closing``).
+        framed: framed fast-path endpoints to serve as well: ``tcp://HOST:PORT``,
+            ``tls://HOST:PORT`` (with the TLS options), ``unix:PATH``.
 
     Raises:
         InvalidArgument: inconsistent or invalid TLS fields, an invalid token, a malformed listen
-            address, or a non-loopback address without TLS and without ``insecure``.
+            address or framed endpoint, or a non-loopback address without TLS and without
+            ``insecure``.
         NotFound: the env cannot be resolved.
         OSError: the address cannot be bound.
     """
@@ -110,44 +101,14 @@ def serve(
     # refused configuration should be reported at once.
     tls = auth.server_tls_from_bytes(opts.tls_cert, opts.tls_key, opts.tls_client_ca)
     auth.check_listen(listen, tls is not None, opts.insecure)
-    interceptors = [] if opts.token is None else [auth.BearerTokenInterceptor(opts.token)]
-    source = EnvSource(env, opts.env_kwargs)
-    servicer = EnvServicer(source, opts)
-    # A session stream holds a worker thread for its lifetime, so the pool is sized for the
-    # session limit plus the unary and health calls beside them.
-    server = grpc.server(
-        futures.ThreadPoolExecutor(max_workers=opts.max_sessions + 8, thread_name_prefix="gymwire"),
-        interceptors=interceptors,
-        options=[
-            ("grpc.max_receive_message_length", opts.max_message_bytes),
-            ("grpc.max_send_message_length", opts.max_message_bytes),
-            ("grpc.keepalive_time_ms", 30_000),
-            ("grpc.keepalive_timeout_ms", 10_000),
-            ("grpc.http2.max_pings_without_data", 0),
-            ("grpc.keepalive_permit_without_calls", 1),
-        ],
-    )
-    service_pb2_grpc.add_EnvServiceServicer_to_server(servicer, server)
-    health_servicer = health.HealthServicer()
-    health_servicer.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
-    health_servicer.set("", health_pb2.HealthCheckResponse.SERVING)
-    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    if tls is None:
-        port = server.add_insecure_port(listen)
-    else:
-        try:
-            port = server.add_secure_port(listen, tls.credentials())
-        except RuntimeError as e:
-            # grpc says "Failed to bind" both for a taken address and for a key that is not the
-            # certificate's (the PEM blocks were checked above, the pairing cannot be without files).
-            raise OSError(
-                f"cannot listen on {listen} with TLS: {e} Either the address is in use or grpc rejected the "
-                "certificate and key (is the key the one the certificate was issued for?)"
-            ) from None
-    if port == 0:
-        raise OSError(f"cannot listen on {listen}")
-    server.start()
-    return server, port, servicer
+    if opts.token is not None:
+        opts = dataclasses.replace(opts, token=auth.check_token(opts.token, "the server's token"))
+    service = make_service(EnvSource(env, opts.env_kwargs), opts)
+    try:
+        core = service.serve(listen, list(framed))
+    except ValueError as e:
+        raise InvalidArgument(str(e)) from None
+    return Server(core, service)
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -161,6 +122,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--listen", action="append", metavar="ADDRESS",
                    help="gRPC: HOST:PORT (default 127.0.0.1:50051; port 0 picks a free one); zenoh: an endpoint to "
                         "listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--framed", action="append", metavar="ENDPOINT",
+                   help="also serve the framed fast path on tcp://HOST:PORT, tls://HOST:PORT (with --tls-cert/--tls-key) "
+                        "or unix:PATH (repeatable; gRPC transport only)")
     p.add_argument("--action-bounds", choices=("reject", "clip"), default="reject",
                    help="what per-step calls do with out-of-bounds actions")
     p.add_argument("--max-message-bytes", type=int, default=64 << 20, help="largest message accepted")
@@ -196,7 +160,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
         # As `gymwire serve --zenoh`: these secure or open a gRPC port, which a worker does not have.
         grpc_only = [f for f, v in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key),
                                     ("--tls-client-ca", args.tls_client_ca), ("--token-file", args.token_file),
-                                    ("--insecure", args.insecure or None)) if v is not None]
+                                    ("--insecure", args.insecure or None), ("--framed", args.framed)) if v is not None]
         if grpc_only:
             p.error(f"{', '.join(grpc_only)} with --transport zenoh: {ZENOH_REFUSES_GRPC_SECURITY}")
         args.listen = [*(args.listen or []), *(args.zenoh_listen or [])]
@@ -313,7 +277,10 @@ def main(argv: list[str] | None = None) -> int:
                          tls_cert=tls.cert if tls else None, tls_key=tls.key if tls else None,
                          tls_client_ca=tls.client_ca if tls else None, token=token, insecure=args.insecure)
     try:
-        server, port, servicer = serve(args.env, args.listen, opts)
+        server = serve(args.env, args.listen, opts, framed=args.framed or ())
+    except InvalidArgument as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (GymwireError, OSError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -321,13 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     if tls is None and args.insecure and not auth.is_loopback(auth.listen_host(args.listen) or "localhost"):
         print(f"gymwire-serve: warning: serving plaintext on {args.listen} (--insecure): anyone who can reach it "
               f"can drive the env{' and read the token' if token else ''}", file=sys.stderr)
-    # Scripts and tests read this line to learn the port (and, from the scheme, whether to use TLS).
+    # Scripts and tests read these lines to learn the port (and, from the scheme, whether to use TLS).
     scheme = "grpc" if tls is None else "grpcs"
-    print(f"gymwire-serve: serving {servicer.source.id} on {scheme}://{host}:{port}", flush=True)
+    print(f"gymwire-serve: serving {server.env_id} on {scheme}://{host}:{server.port}", flush=True)
+    for endpoint in server.framed:
+        print(f"gymwire-serve: serving {server.env_id} on {endpoint}", flush=True)
     _wait_for_stop(args.stop_on_stdin_eof)
     _shutdown_watchdog()
-    servicer.closing.set()
-    server.stop(grace=5).wait()
+    server.stop(grace=5)
     print("gymwire-serve: stopped", file=sys.stderr)
     return 0
 

@@ -1,4 +1,4 @@
-"""Serve a Gymnasium env as a zenoh worker, wire-compatible with ``bridge/src/zenoh_transport.rs``.
+"""Serve a Gymnasium env as a zenoh worker, wire-compatible with ``bridge/src/zenoh_transport/``.
 
 A worker serving env ``ENV`` declares the liveliness token ``gymwire/<namespace>/<ENV>/<worker>``
 (an env id's ``/`` written ``~``, since a key chunk cannot hold one) and answers queries on
@@ -14,8 +14,9 @@ close    ``CloseSessionRequest``  ``CloseSessionResponse``
 ======== ======================== ==========================
 
 Payloads are protobuf encodings of ``gymwire.v1``; a failure is a zenoh error reply whose payload
-is an encoded ``gymwire.v1.Status``, with encoding ``application/protobuf``. The calls are :class:`gymwire.service.EnvHandler`'s, the
-gRPC server's own, so sessions, limits and idle expiry behave exactly as over gRPC.
+is an encoded ``gymwire.v1.Status``, with encoding ``application/protobuf``. Each query is
+answered by the core's service (:func:`gymwire.service.make_service`), the gRPC server's own, so
+sessions, limits and idle expiry behave exactly as over gRPC.
 
 ``eclipse-zenoh`` is an optional dependency (``pip install 'gymwire[zenoh]'``), imported only
 when a worker starts, so the gRPC server runs without it.
@@ -33,12 +34,11 @@ from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
 
-from google.protobuf.message import DecodeError, Message
-
-from gymwire.errors import GymwireError, InvalidArgument, ResourceExhausted, Unavailable, Unimplemented
-from gymwire.service import EnvHandler, EnvSource
-from gymwire.session import ServerOptions
-from gymwire.v1 import env_pb2, service_pb2
+from gymwire import _core
+from gymwire.adapter import EnvSource
+from gymwire.errors import GymwireError, InvalidArgument, Unavailable, from_status
+from gymwire.service import ServerOptions, make_service
+from gymwire.v1 import service_pb2
 
 #: The first chunk of every gymwire key.
 KEY_ROOT = "gymwire"
@@ -178,17 +178,8 @@ class ZenohOptions:
         return c
 
 
-def _decode(cls: type[Message], payload: bytes, what: str) -> Any:
-    msg = cls()
-    try:
-        msg.ParseFromString(payload)
-    except DecodeError as e:
-        raise InvalidArgument(f"undecodable {what}: {e}") from None
-    return msg
-
-
-def answer(handler: EnvHandler, op: str, env_id: str, payload: bytes) -> bytes:
-    """Answers one query: decodes by ``op``, calls the handler, encodes the reply.
+def answer(service: _core.Service, op: str, env_id: str, payload: bytes) -> bytes:
+    """Answers one query with the core's service: decodes by ``op``, calls it, encodes the reply.
 
     ``env_id`` (from the query's key) fills an empty ``env_id`` of a handshake or open, so a
     client may leave it out, as the Rust worker allows.
@@ -197,27 +188,11 @@ def answer(handler: EnvHandler, op: str, env_id: str, payload: bytes) -> bytes:
         GymwireError: the call failed (UNIMPLEMENTED for an unknown op, INVALID_ARGUMENT for an
             undecodable payload, RESOURCE_EXHAUSTED for one over ``max_message_bytes``).
     """
-    limit = handler.options.max_message_bytes
-    if len(payload) > limit:
-        raise ResourceExhausted(f"the {op} request is {len(payload)} bytes; this server accepts at most {limit}")
-    if op == "handshake":
-        hs = _decode(env_pb2.HandshakeRequest, payload, "HandshakeRequest")
-        hs.env_id = hs.env_id or env_id
-        reply: Message = handler.handshake(hs)
-    elif op == "open":
-        op_req = _decode(env_pb2.OpenRequest, payload, "OpenRequest")
-        op_req.env_id = op_req.env_id or env_id
-        reply = handler.open_session(op_req)
-    elif op == "call":
-        reply = handler.call(_decode(service_pb2.CallRequest, payload, "CallRequest"))
-    elif op == "close":
-        reply = handler.close_session(_decode(service_pb2.CloseSessionRequest, payload, "CloseSessionRequest"))
-    else:
-        raise Unimplemented(f"unknown operation {op!r}; a worker answers handshake, open, call and close")
-    out = reply.SerializeToString()
-    if len(out) > limit:
-        raise ResourceExhausted(f"the {op} reply is {len(out)} bytes, over this server's limit of {limit}")
-    return out
+    try:
+        return service.answer(op, env_id, payload)
+    except _core.TransportError as e:
+        code, message = e.args
+        raise from_status(code, message) from None
 
 
 def status_bytes(code: int, message: str) -> bytes:
@@ -226,18 +201,18 @@ def status_bytes(code: int, message: str) -> bytes:
 
 
 class ZenohWorker:
-    """A running worker: a liveliness token per env and one queryable, answered by ``handler``.
+    """A running worker: a liveliness token per env and one queryable, answered by ``service``.
 
     Queries are answered in a thread pool (a rollout blocks its thread for as long as it runs),
     never in zenoh's callback thread, so one long call does not hold up the others.
 
     Args:
-        handler: answers the calls.
+        service: answers the calls (the core's service, as over gRPC).
         namespace: the key space's namespace.
         worker: this worker's id.
         options: how to join the network.
-        max_workers: threads answering queries at once (default ``max_sessions + 8``, like the
-            gRPC server's pool).
+        max_workers: threads answering queries at once (default 72: the default session limit
+            plus 8 for the calls beside them).
 
     Raises:
         InvalidArgument: a bad key chunk or zenoh config.
@@ -247,16 +222,16 @@ class ZenohWorker:
 
     def __init__(
         self,
-        handler: EnvHandler,
+        service: _core.Service,
         namespace: str = "default",
         worker: str | None = None,
         options: ZenohOptions | None = None,
         max_workers: int | None = None,
     ) -> None:
-        self.handler = handler
+        self.service = service
         self.worker = worker or default_worker_id()
         # Checked before zenoh is imported or a session opened: a bad name is a usage error.
-        self.keys = [worker_key(namespace, handler.source.id, self.worker)]
+        self.keys = [worker_key(namespace, service.id, self.worker)]
         zenoh = import_zenoh()
         config = (options or ZenohOptions()).to_config(zenoh)
         # Error replies say they are a protobuf Status: zenoh's own errors (a query timing out)
@@ -267,7 +242,7 @@ class ZenohWorker:
         except Exception as e:  # noqa: BLE001 - ZError: a taken port, an unreachable endpoint
             raise OSError(f"cannot open a zenoh session: {e}") from None
         self._pool = futures.ThreadPoolExecutor(
-            max_workers=max_workers or handler.options.max_sessions + 8, thread_name_prefix="gymwire-zenoh"
+            max_workers=max_workers or 72, thread_name_prefix="gymwire-zenoh"
         )
         self._inflight: set[futures.Future[None]] = set()
         self._lock = threading.Lock()
@@ -304,7 +279,7 @@ class ZenohWorker:
         op, env_id = chunks[-1], env_from_chunk(chunks[-3]) if len(chunks) >= 3 else ""
         payload = query.payload
         try:
-            out = answer(self.handler, op, env_id, payload.to_bytes() if payload is not None else b"")
+            out = answer(self.service, op, env_id, payload.to_bytes() if payload is not None else b"")
         except Exception as e:  # noqa: BLE001 - every failure goes back as a status
             self._reply(query, None, e)
         else:
@@ -315,7 +290,7 @@ class ZenohWorker:
             if err is None:
                 query.reply(query.key_expr, out)
             elif isinstance(err, GymwireError):
-                query.reply_err(status_bytes(err.code.value[0], str(err)), encoding=self._status_encoding)
+                query.reply_err(status_bytes(int(err.code), str(err)), encoding=self._status_encoding)
             else:
                 _log.error("zenoh query %s failed", query.key_expr, exc_info=err)
                 query.reply_err(status_bytes(_UNKNOWN, f"Exception calling application: {type(err).__name__}: {err}"),
@@ -334,7 +309,7 @@ class ZenohWorker:
                 return
             self._stopped = True
             inflight = list(self._inflight)
-        self.handler.closing.set()
+        self.service.begin_shutdown()
         for t in self._tokens:
             t.undeclare()
         self._queryable.undeclare()
@@ -382,4 +357,5 @@ def serve_zenoh(
     worker = worker or default_worker_id()
     worker_key(namespace, "env", worker)
     (zenoh_options or ZenohOptions()).to_config()
-    return ZenohWorker(EnvHandler(EnvSource(env, opts.env_kwargs), opts), namespace, worker, zenoh_options)
+    service = make_service(EnvSource(env, opts.env_kwargs), opts)
+    return ZenohWorker(service, namespace, worker, zenoh_options, max_workers=opts.max_sessions + 8)

@@ -21,6 +21,13 @@ class AutoresetMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     AUTORESET_MODE_NEXT_STEP: _ClassVar[AutoresetMode]
     AUTORESET_MODE_SAME_STEP: _ClassVar[AutoresetMode]
     AUTORESET_MODE_DISABLED: _ClassVar[AutoresetMode]
+
+class AttrOp(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    ATTR_OP_UNSPECIFIED: _ClassVar[AttrOp]
+    ATTR_OP_CALL: _ClassVar[AttrOp]
+    ATTR_OP_GET: _ClassVar[AttrOp]
+    ATTR_OP_SET: _ClassVar[AttrOp]
 ACTION_BOUNDS_UNSPECIFIED: ActionBoundsPolicy
 ACTION_BOUNDS_REJECT: ActionBoundsPolicy
 ACTION_BOUNDS_CLIP: ActionBoundsPolicy
@@ -28,6 +35,10 @@ AUTORESET_MODE_UNSPECIFIED: AutoresetMode
 AUTORESET_MODE_NEXT_STEP: AutoresetMode
 AUTORESET_MODE_SAME_STEP: AutoresetMode
 AUTORESET_MODE_DISABLED: AutoresetMode
+ATTR_OP_UNSPECIFIED: AttrOp
+ATTR_OP_CALL: AttrOp
+ATTR_OP_GET: AttrOp
+ATTR_OP_SET: AttrOp
 
 class EnvSpec(_message.Message):
     __slots__ = ("id", "observation_space", "action_space", "dt", "max_episode_steps", "render_modes", "render_fps", "metadata_json", "reward_threshold", "nondeterministic")
@@ -144,16 +155,18 @@ class StepResponse(_message.Message):
     def __init__(self, observation: _Optional[_Union[_tensor_pb2.Value, _Mapping]] = ..., reward: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., info: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ...) -> None: ...
 
 class ResetBatchRequest(_message.Message):
-    __slots__ = ("seed", "seeds", "options", "reset_mask")
+    __slots__ = ("seed", "seeds", "options", "reset_mask", "unseeded")
     SEED_FIELD_NUMBER: _ClassVar[int]
     SEEDS_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     RESET_MASK_FIELD_NUMBER: _ClassVar[int]
+    UNSEEDED_FIELD_NUMBER: _ClassVar[int]
     seed: int
     seeds: _containers.RepeatedScalarFieldContainer[int]
     options: _tensor_pb2.Dict
     reset_mask: _containers.RepeatedScalarFieldContainer[bool]
-    def __init__(self, seed: _Optional[int] = ..., seeds: _Optional[_Iterable[int]] = ..., options: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ..., reset_mask: _Optional[_Iterable[bool]] = ...) -> None: ...
+    unseeded: _containers.RepeatedScalarFieldContainer[bool]
+    def __init__(self, seed: _Optional[int] = ..., seeds: _Optional[_Iterable[int]] = ..., options: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ..., reset_mask: _Optional[_Iterable[bool]] = ..., unseeded: _Optional[_Iterable[bool]] = ...) -> None: ...
 
 class ResetBatchResponse(_message.Message):
     __slots__ = ("observations", "infos")
@@ -218,6 +231,28 @@ class SetStateRequest(_message.Message):
 class SetStateResponse(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
+
+class EnvAttrRequest(_message.Message):
+    __slots__ = ("index", "name", "op", "args", "kwargs", "value")
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    OP_FIELD_NUMBER: _ClassVar[int]
+    ARGS_FIELD_NUMBER: _ClassVar[int]
+    KWARGS_FIELD_NUMBER: _ClassVar[int]
+    VALUE_FIELD_NUMBER: _ClassVar[int]
+    index: int
+    name: str
+    op: AttrOp
+    args: _tensor_pb2.TupleValue
+    kwargs: _tensor_pb2.Dict
+    value: _tensor_pb2.Value
+    def __init__(self, index: _Optional[int] = ..., name: _Optional[str] = ..., op: _Optional[_Union[AttrOp, str]] = ..., args: _Optional[_Union[_tensor_pb2.TupleValue, _Mapping]] = ..., kwargs: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ..., value: _Optional[_Union[_tensor_pb2.Value, _Mapping]] = ...) -> None: ...
+
+class EnvAttrResponse(_message.Message):
+    __slots__ = ("value",)
+    VALUE_FIELD_NUMBER: _ClassVar[int]
+    value: _tensor_pb2.Value
+    def __init__(self, value: _Optional[_Union[_tensor_pb2.Value, _Mapping]] = ...) -> None: ...
 
 class CloseRequest(_message.Message):
     __slots__ = ()

@@ -16,7 +16,7 @@ class Status(_message.Message):
     def __init__(self, code: _Optional[int] = ..., message: _Optional[str] = ...) -> None: ...
 
 class SessionRequest(_message.Message):
-    __slots__ = ("id", "open", "reset", "step", "reset_batch", "step_batch", "rollout", "render", "get_state", "set_state", "close")
+    __slots__ = ("id", "open", "reset", "step", "reset_batch", "step_batch", "rollout", "render", "get_state", "set_state", "close", "attr")
     ID_FIELD_NUMBER: _ClassVar[int]
     OPEN_FIELD_NUMBER: _ClassVar[int]
     RESET_FIELD_NUMBER: _ClassVar[int]
@@ -28,6 +28,7 @@ class SessionRequest(_message.Message):
     GET_STATE_FIELD_NUMBER: _ClassVar[int]
     SET_STATE_FIELD_NUMBER: _ClassVar[int]
     CLOSE_FIELD_NUMBER: _ClassVar[int]
+    ATTR_FIELD_NUMBER: _ClassVar[int]
     id: int
     open: _env_pb2.OpenRequest
     reset: _env_pb2.ResetRequest
@@ -39,10 +40,11 @@ class SessionRequest(_message.Message):
     get_state: _env_pb2.GetStateRequest
     set_state: _env_pb2.SetStateRequest
     close: _env_pb2.CloseRequest
-    def __init__(self, id: _Optional[int] = ..., open: _Optional[_Union[_env_pb2.OpenRequest, _Mapping]] = ..., reset: _Optional[_Union[_env_pb2.ResetRequest, _Mapping]] = ..., step: _Optional[_Union[_env_pb2.StepRequest, _Mapping]] = ..., reset_batch: _Optional[_Union[_env_pb2.ResetBatchRequest, _Mapping]] = ..., step_batch: _Optional[_Union[_env_pb2.StepBatchRequest, _Mapping]] = ..., rollout: _Optional[_Union[_rollout_pb2.RolloutRequest, _Mapping]] = ..., render: _Optional[_Union[_env_pb2.RenderRequest, _Mapping]] = ..., get_state: _Optional[_Union[_env_pb2.GetStateRequest, _Mapping]] = ..., set_state: _Optional[_Union[_env_pb2.SetStateRequest, _Mapping]] = ..., close: _Optional[_Union[_env_pb2.CloseRequest, _Mapping]] = ...) -> None: ...
+    attr: _env_pb2.EnvAttrRequest
+    def __init__(self, id: _Optional[int] = ..., open: _Optional[_Union[_env_pb2.OpenRequest, _Mapping]] = ..., reset: _Optional[_Union[_env_pb2.ResetRequest, _Mapping]] = ..., step: _Optional[_Union[_env_pb2.StepRequest, _Mapping]] = ..., reset_batch: _Optional[_Union[_env_pb2.ResetBatchRequest, _Mapping]] = ..., step_batch: _Optional[_Union[_env_pb2.StepBatchRequest, _Mapping]] = ..., rollout: _Optional[_Union[_rollout_pb2.RolloutRequest, _Mapping]] = ..., render: _Optional[_Union[_env_pb2.RenderRequest, _Mapping]] = ..., get_state: _Optional[_Union[_env_pb2.GetStateRequest, _Mapping]] = ..., set_state: _Optional[_Union[_env_pb2.SetStateRequest, _Mapping]] = ..., close: _Optional[_Union[_env_pb2.CloseRequest, _Mapping]] = ..., attr: _Optional[_Union[_env_pb2.EnvAttrRequest, _Mapping]] = ...) -> None: ...
 
 class SessionResponse(_message.Message):
-    __slots__ = ("id", "error", "open", "reset", "step", "reset_batch", "step_batch", "rollout", "render", "get_state", "set_state", "close")
+    __slots__ = ("id", "error", "open", "reset", "step", "reset_batch", "step_batch", "rollout", "render", "get_state", "set_state", "close", "attr")
     ID_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
     OPEN_FIELD_NUMBER: _ClassVar[int]
@@ -55,6 +57,7 @@ class SessionResponse(_message.Message):
     GET_STATE_FIELD_NUMBER: _ClassVar[int]
     SET_STATE_FIELD_NUMBER: _ClassVar[int]
     CLOSE_FIELD_NUMBER: _ClassVar[int]
+    ATTR_FIELD_NUMBER: _ClassVar[int]
     id: int
     error: Status
     open: _env_pb2.OpenResponse
@@ -67,7 +70,8 @@ class SessionResponse(_message.Message):
     get_state: _env_pb2.GetStateResponse
     set_state: _env_pb2.SetStateResponse
     close: _env_pb2.CloseResponse
-    def __init__(self, id: _Optional[int] = ..., error: _Optional[_Union[Status, _Mapping]] = ..., open: _Optional[_Union[_env_pb2.OpenResponse, _Mapping]] = ..., reset: _Optional[_Union[_env_pb2.ResetResponse, _Mapping]] = ..., step: _Optional[_Union[_env_pb2.StepResponse, _Mapping]] = ..., reset_batch: _Optional[_Union[_env_pb2.ResetBatchResponse, _Mapping]] = ..., step_batch: _Optional[_Union[_env_pb2.StepBatchResponse, _Mapping]] = ..., rollout: _Optional[_Union[_rollout_pb2.RolloutResponse, _Mapping]] = ..., render: _Optional[_Union[_env_pb2.RenderResponse, _Mapping]] = ..., get_state: _Optional[_Union[_env_pb2.GetStateResponse, _Mapping]] = ..., set_state: _Optional[_Union[_env_pb2.SetStateResponse, _Mapping]] = ..., close: _Optional[_Union[_env_pb2.CloseResponse, _Mapping]] = ...) -> None: ...
+    attr: _env_pb2.EnvAttrResponse
+    def __init__(self, id: _Optional[int] = ..., error: _Optional[_Union[Status, _Mapping]] = ..., open: _Optional[_Union[_env_pb2.OpenResponse, _Mapping]] = ..., reset: _Optional[_Union[_env_pb2.ResetResponse, _Mapping]] = ..., step: _Optional[_Union[_env_pb2.StepResponse, _Mapping]] = ..., reset_batch: _Optional[_Union[_env_pb2.ResetBatchResponse, _Mapping]] = ..., step_batch: _Optional[_Union[_env_pb2.StepBatchResponse, _Mapping]] = ..., rollout: _Optional[_Union[_rollout_pb2.RolloutResponse, _Mapping]] = ..., render: _Optional[_Union[_env_pb2.RenderResponse, _Mapping]] = ..., get_state: _Optional[_Union[_env_pb2.GetStateResponse, _Mapping]] = ..., set_state: _Optional[_Union[_env_pb2.SetStateResponse, _Mapping]] = ..., close: _Optional[_Union[_env_pb2.CloseResponse, _Mapping]] = ..., attr: _Optional[_Union[_env_pb2.EnvAttrResponse, _Mapping]] = ...) -> None: ...
 
 class CallRequest(_message.Message):
     __slots__ = ("session_id", "request")

@@ -24,23 +24,25 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17gymwire/v1/tensor.proto\x12\ngymwire.v1\"G\n\x06Tensor\x12 \n\x05\x64type\x18\x01 \x01(\x0e\x32\x11.gymwire.v1.DType\x12\r\n\x05shape\x18\x02 \x03(\x04\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x90\x01\n\x05Value\x12$\n\x06tensor\x18\x01 \x01(\x0b\x32\x12.gymwire.v1.TensorH\x00\x12 \n\x04\x64ict\x18\x02 \x01(\x0b\x32\x10.gymwire.v1.DictH\x00\x12\'\n\x05tuple\x18\x03 \x01(\x0b\x32\x16.gymwire.v1.TupleValueH\x00\x12\x0e\n\x04text\x18\x04 \x01(\tH\x00\x42\x06\n\x04kind\"+\n\x04\x44ict\x12#\n\x05items\x18\x01 \x03(\x0b\x32\x14.gymwire.v1.DictItem\"9\n\x08\x44ictItem\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.gymwire.v1.Value\".\n\nTupleValue\x12 \n\x05items\x18\x01 \x03(\x0b\x32\x11.gymwire.v1.Value*\xf1\x01\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0e\n\nDTYPE_BOOL\x10\x01\x12\x0e\n\nDTYPE_INT8\x10\x02\x12\x0f\n\x0b\x44TYPE_INT16\x10\x03\x12\x0f\n\x0b\x44TYPE_INT32\x10\x04\x12\x0f\n\x0b\x44TYPE_INT64\x10\x05\x12\x0f\n\x0b\x44TYPE_UINT8\x10\x06\x12\x10\n\x0c\x44TYPE_UINT16\x10\x07\x12\x10\n\x0c\x44TYPE_UINT32\x10\x08\x12\x10\n\x0c\x44TYPE_UINT64\x10\t\x12\x11\n\rDTYPE_FLOAT16\x10\n\x12\x11\n\rDTYPE_FLOAT32\x10\x0b\x12\x11\n\rDTYPE_FLOAT64\x10\x0c\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17gymwire/v1/tensor.proto\x12\ngymwire.v1\"^\n\x06Tensor\x12 \n\x05\x64type\x18\x01 \x01(\x0e\x32\x11.gymwire.v1.DType\x12\r\n\x05shape\x18\x02 \x03(\x04\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\x12\x15\n\rpython_scalar\x18\x04 \x01(\x08\"\xb7\x01\n\x05Value\x12$\n\x06tensor\x18\x01 \x01(\x0b\x32\x12.gymwire.v1.TensorH\x00\x12 \n\x04\x64ict\x18\x02 \x01(\x0b\x32\x10.gymwire.v1.DictH\x00\x12\'\n\x05tuple\x18\x03 \x01(\x0b\x32\x16.gymwire.v1.TupleValueH\x00\x12\x0e\n\x04text\x18\x04 \x01(\tH\x00\x12%\n\x04none\x18\x05 \x01(\x0b\x32\x15.gymwire.v1.NoneValueH\x00\x42\x06\n\x04kind\"\x0b\n\tNoneValue\"+\n\x04\x44ict\x12#\n\x05items\x18\x01 \x03(\x0b\x32\x14.gymwire.v1.DictItem\"9\n\x08\x44ictItem\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.gymwire.v1.Value\"<\n\nTupleValue\x12 \n\x05items\x18\x01 \x03(\x0b\x32\x11.gymwire.v1.Value\x12\x0c\n\x04list\x18\x02 \x01(\x08*\xf1\x01\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0e\n\nDTYPE_BOOL\x10\x01\x12\x0e\n\nDTYPE_INT8\x10\x02\x12\x0f\n\x0b\x44TYPE_INT16\x10\x03\x12\x0f\n\x0b\x44TYPE_INT32\x10\x04\x12\x0f\n\x0b\x44TYPE_INT64\x10\x05\x12\x0f\n\x0b\x44TYPE_UINT8\x10\x06\x12\x10\n\x0c\x44TYPE_UINT16\x10\x07\x12\x10\n\x0c\x44TYPE_UINT32\x10\x08\x12\x10\n\x0c\x44TYPE_UINT64\x10\t\x12\x11\n\rDTYPE_FLOAT16\x10\n\x12\x11\n\rDTYPE_FLOAT32\x10\x0b\x12\x11\n\rDTYPE_FLOAT64\x10\x0c\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'gymwire.v1.tensor_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_DTYPE']._serialized_start=412
-  _globals['_DTYPE']._serialized_end=653
+  _globals['_DTYPE']._serialized_start=501
+  _globals['_DTYPE']._serialized_end=742
   _globals['_TENSOR']._serialized_start=39
-  _globals['_TENSOR']._serialized_end=110
-  _globals['_VALUE']._serialized_start=113
-  _globals['_VALUE']._serialized_end=257
-  _globals['_DICT']._serialized_start=259
-  _globals['_DICT']._serialized_end=302
-  _globals['_DICTITEM']._serialized_start=304
-  _globals['_DICTITEM']._serialized_end=361
-  _globals['_TUPLEVALUE']._serialized_start=363
-  _globals['_TUPLEVALUE']._serialized_end=409
+  _globals['_TENSOR']._serialized_end=133
+  _globals['_VALUE']._serialized_start=136
+  _globals['_VALUE']._serialized_end=319
+  _globals['_NONEVALUE']._serialized_start=321
+  _globals['_NONEVALUE']._serialized_end=332
+  _globals['_DICT']._serialized_start=334
+  _globals['_DICT']._serialized_end=377
+  _globals['_DICTITEM']._serialized_start=379
+  _globals['_DICTITEM']._serialized_end=436
+  _globals['_TUPLEVALUE']._serialized_start=438
+  _globals['_TUPLEVALUE']._serialized_end=498
 # @@protoc_insertion_point(module_scope)

@@ -37,26 +37,34 @@ DTYPE_FLOAT32: DType
 DTYPE_FLOAT64: DType
 
 class Tensor(_message.Message):
-    __slots__ = ("dtype", "shape", "data")
+    __slots__ = ("dtype", "shape", "data", "python_scalar")
     DTYPE_FIELD_NUMBER: _ClassVar[int]
     SHAPE_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
+    PYTHON_SCALAR_FIELD_NUMBER: _ClassVar[int]
     dtype: DType
     shape: _containers.RepeatedScalarFieldContainer[int]
     data: bytes
-    def __init__(self, dtype: _Optional[_Union[DType, str]] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
+    python_scalar: bool
+    def __init__(self, dtype: _Optional[_Union[DType, str]] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ..., python_scalar: _Optional[bool] = ...) -> None: ...
 
 class Value(_message.Message):
-    __slots__ = ("tensor", "dict", "tuple", "text")
+    __slots__ = ("tensor", "dict", "tuple", "text", "none")
     TENSOR_FIELD_NUMBER: _ClassVar[int]
     DICT_FIELD_NUMBER: _ClassVar[int]
     TUPLE_FIELD_NUMBER: _ClassVar[int]
     TEXT_FIELD_NUMBER: _ClassVar[int]
+    NONE_FIELD_NUMBER: _ClassVar[int]
     tensor: Tensor
     dict: Dict
     tuple: TupleValue
     text: str
-    def __init__(self, tensor: _Optional[_Union[Tensor, _Mapping]] = ..., dict: _Optional[_Union[Dict, _Mapping]] = ..., tuple: _Optional[_Union[TupleValue, _Mapping]] = ..., text: _Optional[str] = ...) -> None: ...
+    none: NoneValue
+    def __init__(self, tensor: _Optional[_Union[Tensor, _Mapping]] = ..., dict: _Optional[_Union[Dict, _Mapping]] = ..., tuple: _Optional[_Union[TupleValue, _Mapping]] = ..., text: _Optional[str] = ..., none: _Optional[_Union[NoneValue, _Mapping]] = ...) -> None: ...
+
+class NoneValue(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
 
 class Dict(_message.Message):
     __slots__ = ("items",)
@@ -73,7 +81,9 @@ class DictItem(_message.Message):
     def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Value, _Mapping]] = ...) -> None: ...
 
 class TupleValue(_message.Message):
-    __slots__ = ("items",)
+    __slots__ = ("items", "list")
     ITEMS_FIELD_NUMBER: _ClassVar[int]
+    LIST_FIELD_NUMBER: _ClassVar[int]
     items: _containers.RepeatedCompositeFieldContainer[Value]
-    def __init__(self, items: _Optional[_Iterable[_Union[Value, _Mapping]]] = ...) -> None: ...
+    list: bool
+    def __init__(self, items: _Optional[_Iterable[_Union[Value, _Mapping]]] = ..., list: _Optional[bool] = ...) -> None: ...
