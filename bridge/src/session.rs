@@ -426,9 +426,20 @@ impl Session {
                 Ok(out)
             };
         let busy = per_instance.iter().filter(|l| !l.is_empty()).count();
+        let parallel = self.instances.iter().all(|i| i.env.runs_in_parallel());
         let mut results: Vec<(usize, rollout::Trajectory)> = if busy <= 1 {
             let (i, list) = per_instance.iter().enumerate().find(|(_, l)| !l.is_empty()).expect("one rollout at least");
             run(&mut self.instances[i], i, list)?
+        } else if !parallel {
+            // One instance after the other, each its own rollouts in order: the same results
+            // as in parallel (each instance's rollouts are its own).
+            let mut all = Vec::new();
+            for (i, (inst, list)) in self.instances.iter_mut().zip(&per_instance).enumerate() {
+                if !list.is_empty() {
+                    all.extend(run(inst, i, list)?);
+                }
+            }
+            all
         } else {
             // Instances run in parallel; each runs its own rollouts in order.
             std::thread::scope(|scope| {

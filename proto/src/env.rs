@@ -109,6 +109,14 @@ pub trait Env: Send {
         None
     }
 
+    /// Whether instances gain from running on parallel threads (a session spreads a request's
+    /// rollouts over its instances' threads when they do). `false` for envs that serialize on a
+    /// lock of their own: a Python env holds the GIL, and two of its instances on two threads
+    /// measured slower than one after the other (PegInsertion, 8 rollouts: 150 vs 109 ms).
+    fn runs_in_parallel(&self) -> bool {
+        true
+    }
+
     /// `VectorEnv.call`/`get_attr`/`set_attr` on this instance: a method called or an
     /// attribute read or written by name (Python envs have them; the default, for Rust envs,
     /// is [`Error::Unsupported`]). Names starting with `_` never get here (the session refuses
@@ -184,6 +192,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn attr(&mut self, request: Attr<'_>) -> Result<Value> {
         (**self).attr(request)
+    }
+    fn runs_in_parallel(&self) -> bool {
+        (**self).runs_in_parallel()
     }
     fn rollout_native(
         &mut self,

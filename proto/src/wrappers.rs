@@ -60,6 +60,9 @@ impl<E: Env> Env for TimeLimit<E> {
     fn attr(&mut self, request: crate::env::Attr<'_>) -> Result<Value> {
         self.env.attr(request)
     }
+    fn runs_in_parallel(&self) -> bool {
+        self.env.runs_in_parallel()
+    }
     fn rollout_native(
         &mut self,
         ctrl: &LinearGaussianController,
@@ -123,6 +126,9 @@ impl<E: Env> Env for StepDelay<E> {
     }
     fn attr(&mut self, request: crate::env::Attr<'_>) -> Result<Value> {
         self.env.attr(request)
+    }
+    fn runs_in_parallel(&self) -> bool {
+        self.env.runs_in_parallel()
     }
     fn close(&mut self) {
         self.env.close()
@@ -197,6 +203,9 @@ impl<E: Env> Env for OrderEnforcing<E> {
     }
     fn attr(&mut self, request: crate::env::Attr<'_>) -> Result<Value> {
         self.env.attr(request)
+    }
+    fn runs_in_parallel(&self) -> bool {
+        self.env.runs_in_parallel()
     }
     fn rollout_native(
         &mut self,

@@ -181,6 +181,32 @@ def test_server_side_rollout_equals_hand_stepping() -> None:
         env.close()
 
 
+def test_rollouts_spread_over_instances_equal_rollouts_on_one() -> None:
+    """Eight rollouts in one request on two instances of a Python env (run one instance after
+    the other: the GIL makes threads no faster) give the trajectories one instance gives."""
+    from gymwire import codec
+    from gymwire.client import _Stream
+    from gymwire.v1 import env_pb2, rollout_pb2
+
+    T, du, dx = 50, 2, 10
+    f = lambda a: codec.tensor_to_pb(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
+    ctrl = rollout_pb2.LinearGaussianController(gain=f(np.zeros((T, du, dx))), bias=f(np.zeros((T, du))),
+                                                chol=f(np.tile(0.3 * np.eye(du), (T, 1, 1))))
+    req = rollout_pb2.RolloutRequest(controller=ctrl, horizon=T,
+                                     rollouts=[rollout_pb2.RolloutSpec(reset_seed=j, noise_seed=j) for j in range(8)])
+    with running("Reacher-v5") as address:
+        runs = []
+        for n in (1, 2):
+            stream = _Stream(address)
+            stream.call(open=env_pb2.OpenRequest(num_envs=n))
+            reply = stream.call(rollout=req)
+            runs.append(reply.trajectories)
+            assert [t.index for t in reply.trajectories] == [j % n for j in range(8)]
+            stream.close()
+        for one, two in zip(*runs):
+            assert one.states == two.states and list(one.rewards) == list(two.rewards)
+
+
 def test_snapshots_restore_exactly() -> None:
     with running("Reacher-v5") as address:
         env = gymwire.RemoteEnv(address)

@@ -157,6 +157,11 @@ impl Env for PyEnv {
         self.supports_state
     }
 
+    fn runs_in_parallel(&self) -> bool {
+        // Every call holds the GIL: instances on parallel threads only contend for it.
+        false
+    }
+
     fn attr(&mut self, request: Attr<'_>) -> Result<Value> {
         Python::attach(|py| {
             let env = self.env.bind(py);
