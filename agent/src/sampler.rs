@@ -362,7 +362,7 @@ fn connect_framed(
             let h = link.handshake(&options.env_id).await?;
             options.num_envs = options.num_envs.min(h.max_num_envs.max(1));
         }
-        Ok::<_, BridgeError>(gymwire_bridge::grpc_client::Session::open_framed(endpoint, &options, &config).await?)
+        gymwire_bridge::grpc_client::Session::open_framed(endpoint, &options, &config).await
     })?;
     Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server: None }))
 }

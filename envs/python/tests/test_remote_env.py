@@ -295,6 +295,17 @@ def test_constructor_arguments_are_checked_before_anything_is_opened() -> None:
             gymwire.RemoteEnv(other)
 
 
+def test_seeds_beyond_the_wire_are_refused_by_name() -> None:
+    with running("CartPole-v1") as address:
+        env = gymwire.RemoteEnv(address)
+        env.reset(seed=2**64 - 1)
+        before = env.np_random.bit_generator.state
+        with pytest.raises(errors.InvalidArgument, match=r"seed 18446744073709551616 is out of range"):
+            env.reset(seed=2**64)
+        assert env.np_random.bit_generator.state == before, "a refused reset changes nothing"
+        env.close()
+
+
 def test_spec_carries_the_served_limits_without_a_second_time_limit() -> None:
     with running("Reacher-v5") as address:
         env = gymwire.RemoteEnv(address)

@@ -157,6 +157,16 @@ class _Stream:
             self._core.close()
 
 
+def _wire_seed(seed: Any) -> int:
+    """A seed as the wire carries it (uint64). Gymnasium takes any non-negative int; the
+    protocol does not carry larger ones yet, so they are refused by name rather than by
+    protobuf's range check."""
+    n = int(seed)
+    if not 0 <= n < 1 << 64:
+        raise InvalidArgument(f"seed {n} is out of range: a remote env takes seeds in [0, 2**64)")
+    return n
+
+
 def _check_render_mode(render_mode: str | None) -> None:
     if render_mode is not None and render_mode not in _OVER_THE_WIRE_RENDER_MODES:
         raise InvalidArgument(
@@ -283,15 +293,17 @@ class RemoteEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """``env.reset``: seeds the local RNG and the remote env, returns (obs, info)."""
-        super().reset(seed=seed)
+        # The request is checked before anything changes, the local RNG included.
         req = env_pb2.ResetRequest(index=0, options=codec.dict_to_pb(options or {}))
         if seed is not None:
-            req.seed = int(seed)
+            req.seed = _wire_seed(seed)
+        super().reset(seed=seed)
         r = self._stream.call(reset=req)
         return codec.from_wire(self.observation_space, r.observation), codec.dict_from_pb(r.info)
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        """``env.step``: the action is converted to the action space's dtype before sending."""
+        """``env.step``: the action is checked as a local env of the action space checks it and
+        converted to the space's dtype before it is sent (:func:`gymwire.codec.to_action`)."""
         req = service_pb2.SessionRequest()
         # Filled in place: a submessage passed to a constructor is copied.
         codec.fill_value(req.step.action, codec.to_action(self.action_space, action))
@@ -464,12 +476,11 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
     def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """``VectorEnv.reset``; ``options["reset_mask"]`` resets only the masked instances."""
-        super().reset(seed=seed if isinstance(seed, int) else None)
         opts = dict(options or {})
         mask = opts.pop("reset_mask", None)
         req = env_pb2.ResetBatchRequest(options=codec.dict_to_pb(opts))
         if isinstance(seed, int):
-            req.seed = seed
+            req.seed = _wire_seed(seed)
         elif seed is not None:
             if not isinstance(seed, (list, tuple)) or len(seed) != self.num_envs or not all(
                 s is None or (isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0) for s in seed
@@ -479,11 +490,13 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
                     f"got {seed!r}"
                 )
             # A None entry resets that instance without a seed, as SyncVectorEnv does.
-            req.seeds.extend(0 if s is None else int(s) for s in seed)
+            req.seeds.extend(0 if s is None else _wire_seed(s) for s in seed)
             if any(s is None for s in seed):
                 req.unseeded.extend(s is None for s in seed)
         if mask is not None:
             req.reset_mask.extend(bool(m) for m in np.asarray(mask).reshape(-1))
+        # Checked above before anything changes, the local RNG included.
+        super().reset(seed=seed if isinstance(seed, int) else None)
         r = self._stream.call(reset_batch=req)
         return codec.from_wire(self.observation_space, r.observations), self._infos(r.infos)
 
