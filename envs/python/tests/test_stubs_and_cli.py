@@ -165,3 +165,28 @@ def test_the_package_runs_without_grpcio() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_bad_framed_endpoints_are_clear_errors(tmp_path: Path) -> None:
+    from gymwire.errors import InvalidArgument
+    from gymwire.server import serve
+
+    with pytest.raises(InvalidArgument, match="udp://127.0.0.1:1"):
+        serve("CartPole-v1", framed=["udp://127.0.0.1:1"])
+    # The second endpoint cannot be bound: serve fails and the first one is not left listening.
+    with pytest.raises(OSError, match="nowhere"):
+        serve("CartPole-v1", framed=[f"unix:{tmp_path / 'ok.sock'}", f"unix:{tmp_path / 'nowhere' / 'x.sock'}"])
+    assert not (tmp_path / "ok.sock").exists() or _refuses(tmp_path / "ok.sock")
+
+
+def _refuses(path: Path) -> bool:
+    import socket
+
+    s = socket.socket(socket.AF_UNIX)
+    try:
+        s.connect(str(path))
+    except OSError:
+        return True
+    finally:
+        s.close()
+    return False

@@ -196,10 +196,18 @@ impl Service {
                     .await
                     .map_err(|e| PyOSError::new_err(format!("cannot listen on {addr}: {e}")))?;
                 let bound = listener.local_addr().map_err(|e| PyOSError::new_err(e.to_string()))?;
-                let mut framed_servers = Vec::new();
+                let mut framed_servers: Vec<FramedServer> = Vec::new();
                 for ep in &endpoints {
-                    let s = framed::spawn(service.clone(), ep).await.map_err(|e| PyOSError::new_err(e.to_string()))?;
-                    framed_servers.push(s);
+                    match framed::spawn(service.clone(), ep).await {
+                        Ok(s) => framed_servers.push(s),
+                        Err(e) => {
+                            // Nothing stays listening from a server that did not start.
+                            for s in framed_servers {
+                                s.shutdown().await;
+                            }
+                            return Err(PyOSError::new_err(e.to_string()));
+                        }
+                    }
                 }
                 let names = framed_servers.iter().map(|s| s.endpoint().to_string()).collect();
                 let (tx, rx) = tokio::sync::oneshot::channel::<()>();
@@ -286,8 +294,9 @@ impl Server {
         self.endpoints.clone()
     }
 
-    /// Stops: open sessions get `grace` seconds to finish their calls, then the listeners
-    /// close. Idempotent.
+    /// Stops: the framed listeners close, open session streams end with UNAVAILABLE (calls in
+    /// flight finish, within the service's 5 s shutdown grace), and this waits at most `grace`
+    /// seconds (plus one) for the gRPC server to finish. Idempotent.
     #[pyo3(signature = (grace = 5.0))]
     fn stop(&self, py: Python<'_>, grace: f64) -> PyResult<()> {
         let grace = secs(grace, "grace")?;

@@ -58,8 +58,8 @@ class Server:
         self.env_id: str = service.id
 
     def stop(self, grace: float = 5.0) -> None:
-        """Open sessions get ``grace`` seconds to finish their calls; then the listeners close
-        (idempotent)."""
+        """Stops: the listeners close, open session streams end with ``UNAVAILABLE`` (calls in
+        flight finish), waiting at most ``grace`` seconds (plus one) (idempotent)."""
         self._core.stop(grace)
 
     def wait(self, timeout: float | None = None) -> bool:
