@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import signal
 import sys
 import threading
@@ -191,6 +192,23 @@ def _wait_for_stop(stop_on_stdin_eof: bool) -> None:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    # CPython's C-level handler writes each signal's number to this pipe at once, whatever the
+    # main thread is doing, so a thread reading it sees the stop (and arms the forced exit of
+    # _shutdown_watchdog) even if the main thread never gets to run the Python handler: a
+    # zenoh worker once sat through 30 s after SIGTERM without running it (undiagnosed).
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    signal.set_wakeup_fd(w)
+
+    def watch_signals() -> None:
+        while True:
+            data = os.read(r, 64)
+            if not data or any(b in (signal.SIGINT, signal.SIGTERM) for b in data):
+                stop.set()
+                _shutdown_watchdog()
+                return
+
+    threading.Thread(target=watch_signals, name="gymwire-signal-watch", daemon=True).start()
     if stop_on_stdin_eof:
         def watch_stdin() -> None:
             # read() returns at EOF: the parent closed the pipe or died.
@@ -198,7 +216,9 @@ def _wait_for_stop(stop_on_stdin_eof: bool) -> None:
                 pass
             stop.set()
         threading.Thread(target=watch_stdin, name="gymwire-stdin-watch", daemon=True).start()
-    stop.wait()
+    # A timed wait comes back to the interpreter twice a second, where pending handlers run.
+    while not stop.wait(0.5):
+        pass
 
 
 def _main_zenoh(args: argparse.Namespace, opts: ServerOptions) -> int:
@@ -226,6 +246,10 @@ def _main_zenoh(args: argparse.Namespace, opts: ServerOptions) -> int:
     return 0
 
 
+_WATCHDOG_LOCK = threading.Lock()
+_WATCHDOG_ARMED = False
+
+
 def _shutdown_watchdog(after: float = 15.0) -> None:
     """Makes sure a stopping server exits. A zenoh worker's stop has, rarely, not returned (a
     test saw it twice), and a gRPC server once outlived its 5 s grace by 30 s after a client
@@ -233,8 +257,12 @@ def _shutdown_watchdog(after: float = 15.0) -> None:
     diagnosis) and exits. A Python thread does it if it can get the GIL; faulthandler's own
     thread, which needs none, exits with status 1 five seconds later if even that could not."""
     import faulthandler
-    import os
 
+    global _WATCHDOG_ARMED
+    with _WATCHDOG_LOCK:
+        if _WATCHDOG_ARMED:
+            return
+        _WATCHDOG_ARMED = True
     faulthandler.dump_traceback_later(after + 5.0, exit=True)
 
     def watch() -> None:
