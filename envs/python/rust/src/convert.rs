@@ -343,6 +343,16 @@ fn elements_as<T: numpy::Element>(x: &Bound<'_, PyAny>, dtype: DType) -> Result<
     a.to_vec().map_err(|e| Error::InvalidArgument(e.to_string()))
 }
 
+/// A space attribute's elements as float64 (a Box's bounds).
+fn attr_f64s(space: &Bound<'_, PyAny>, attr: &str) -> Result<Vec<f64>> {
+    elements_as::<f64>(&space.getattr(attr).map_err(py_error)?, DType::Float64)
+}
+
+/// A space attribute's elements as int64 (a MultiDiscrete's nvec and start).
+fn attr_i64s(space: &Bound<'_, PyAny>, attr: &str) -> Result<Vec<i64>> {
+    elements_as::<i64>(&space.getattr(attr).map_err(py_error)?, DType::Int64)
+}
+
 fn space_dtype(space: &Bound<'_, PyAny>) -> Result<DType> {
     let py = space.py();
     let d = space.getattr(intern!(py, "dtype")).map_err(py_error)?;
@@ -370,8 +380,7 @@ pub(crate) fn space_from_py(space: &Bound<'_, PyAny>) -> Result<Space> {
     if is("Box")? {
         let dtype = space_dtype(space)?;
         let shape = shape_of(space)?;
-        let low = elements_as::<f64>(&space.getattr("low").map_err(py_error)?, DType::Float64)?;
-        let high = elements_as::<f64>(&space.getattr("high").map_err(py_error)?, DType::Float64)?;
+        let (low, high) = (attr_f64s(space, "low")?, attr_f64s(space, "high")?);
         return BoxSpace::new(dtype, shape, low, high).map(Space::Box).map_err(named);
     }
     if is("Discrete")? {
@@ -380,11 +389,10 @@ pub(crate) fn space_from_py(space: &Bound<'_, PyAny>) -> Result<Space> {
         return Ok(Space::Discrete { n, start, dtype: space_dtype(space)? });
     }
     if is("MultiDiscrete")? {
-        let dtype = space_dtype(space)?;
-        let shape = shape_of(space)?;
-        let nvec = elements_as::<i64>(&space.getattr("nvec").map_err(py_error)?, DType::Int64)?;
-        let start = elements_as::<i64>(&space.getattr("start").map_err(py_error)?, DType::Int64)?;
-        return MultiDiscreteSpace::new(dtype, shape, nvec, start).map(Space::MultiDiscrete).map_err(named);
+        let (nvec, start) = (attr_i64s(space, "nvec")?, attr_i64s(space, "start")?);
+        return MultiDiscreteSpace::new(space_dtype(space)?, shape_of(space)?, nvec, start)
+            .map(Space::MultiDiscrete)
+            .map_err(named);
     }
     if is("MultiBinary")? {
         return Ok(Space::MultiBinary { shape: shape_of(space)? });
