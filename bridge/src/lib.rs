@@ -14,6 +14,8 @@
 //!   when a worker fails, each result kept once.
 //! - [`remote_env`]: [`RemoteEnv`] (a remote env behind the synchronous `Env` trait) and
 //!   [`make_env`] for any address.
+//! - [`subprocess_env`]: [`SubprocessEnv`], one instance in a worker process on this machine (a
+//!   server's instances stepped in parallel, `gymwire-serve --num-envs N`).
 //! - [`zenoh_transport`]: the protocol over zenoh queries (workers, their liveliness tokens,
 //!   the client) and the gRPC⟷zenoh bridge.
 //! - [`dm_env_rpc`]: DeepMind's dm_env_rpc, served as a translation of the same handler, and
@@ -34,6 +36,7 @@ pub mod remote_env;
 pub mod service;
 pub mod session;
 pub mod spawn;
+pub mod subprocess_env;
 pub mod zenoh_transport;
 
 pub use address::Address;
@@ -46,3 +49,4 @@ pub use pool::{PoolConfig, WorkerPool, WorkerSource};
 pub use remote_env::{RemoteEnv, make_env};
 pub use service::{Service, StreamSession};
 pub use spawn::{SpawnOptions, SpawnedServer};
+pub use subprocess_env::SubprocessEnv;

@@ -9,7 +9,7 @@ use gymwire_proto::convert::{self, dict_to_pb, value_to_pb};
 use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
 use gymwire_proto::rollout::{self, RolloutSpec};
 use gymwire_proto::validate::{ActionBounds, check_action};
-use gymwire_proto::{Attr, Dict, Env, EnvSpec, Error, PROTOCOL_VERSION, Registry, Result, Value};
+use gymwire_proto::{Attr, Dict, Env, EnvSpec, Error, PROTOCOL_VERSION, Registry, Result, Step, Value};
 
 use crate::config::ServerConfig;
 
@@ -292,24 +292,39 @@ impl Session {
                 "instance {i} has no observation yet (never reset); include it in reset_mask"
             )));
         }
-        let mut infos = Vec::with_capacity(n);
-        for (i, inst) in self.instances.iter_mut().enumerate() {
-            if !mask(i) {
-                infos.push(pb::Dict::default());
-                continue;
-            }
-            let seed = if r.seeds.is_empty() {
+        let seed_of = |i: usize| {
+            if r.seeds.is_empty() {
                 r.seed.map(|s| s.wrapping_add(i as u64))
             } else if r.unseeded.get(i).copied().unwrap_or(false) {
                 None
             } else {
                 Some(r.seeds[i])
-            };
-            let (obs, info) = inst.env.reset(seed, &options)?;
-            inst.started = true;
-            inst.ended = false;
-            inst.last_obs = Some(obs);
-            infos.push(dict_to_pb(info));
+            }
+        };
+        // Every reset starts before any is waited for (see `in_parallel`).
+        let outcomes = in_parallel(
+            &mut self.instances,
+            |i, inst| if mask(i) { Some(inst.env.reset_async(seed_of(i), &options)) } else { None },
+            |_, inst| inst.env.reset_wait(),
+        );
+        let mut infos = Vec::with_capacity(n);
+        let mut first_error = None;
+        for (inst, outcome) in self.instances.iter_mut().zip(outcomes) {
+            match outcome {
+                Outcome::Skipped | Outcome::UnderWay => infos.push(pb::Dict::default()),
+                Outcome::Done((obs, info)) => {
+                    inst.started = true;
+                    inst.ended = false;
+                    inst.last_obs = Some(obs);
+                    infos.push(dict_to_pb(info));
+                }
+                Outcome::Failed(e) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        if let Some(e) = first_error {
+            return Err(e);
         }
         Ok(pb::ResetBatchResponse { observations: Some(self.batched_obs()?), infos })
     }
@@ -319,6 +334,12 @@ impl Session {
         let space = self.spec.clone();
         let actions = convert::required_value(r.actions, "step_batch actions")?;
         let actions = space.action_space.iterate(&actions, n)?;
+        if actions.len() != n {
+            return Err(Error::InvalidArgument(format!(
+                "step_batch has {} actions for {n} instances; give one per instance",
+                actions.len()
+            )));
+        }
         // Everything is checked before any instance moves.
         for (i, inst) in self.instances.iter().enumerate() {
             if !inst.started {
@@ -346,32 +367,75 @@ impl Session {
         };
         let same_step = self.autoreset == pb::AutoresetMode::SameStep;
         let next_step = matches!(self.autoreset, pb::AutoresetMode::NextStep | pb::AutoresetMode::Unspecified);
-        for (inst, (action, clipped)) in self.instances.iter_mut().zip(checked) {
-            let (obs, reward, term, trunc, mut info) = if next_step && inst.ended {
-                let (obs, info) = inst.env.reset(None, &Dict::new())?;
-                (obs, 0.0, false, false, info)
-            } else {
-                let s = inst.env.step(&action)?;
-                if same_step && (s.terminated || s.truncated) {
-                    let (obs, mut info) = inst.env.reset(None, &Dict::new())?;
-                    info.insert("final_obs", s.observation);
-                    info.insert("final_info", Value::Dict(s.info));
-                    (obs, s.reward, s.terminated, s.truncated, info)
+        let empty = Dict::new();
+        // Every instance's step starts before any is waited for (see `in_parallel`). An instance
+        // that ended under NEXT_STEP resets instead (its `Step` is the reset's, reward 0).
+        let was_ended: Vec<bool> = self.instances.iter().map(|i| i.ended).collect();
+        let resets_now = |i: usize| next_step && was_ended[i];
+        let mut outcomes = in_parallel(
+            &mut self.instances,
+            |i, inst| {
+                Some(if resets_now(i) {
+                    inst.env.reset_async(None, &empty).map(|r| r.map(reset_as_step))
                 } else {
-                    (s.observation, s.reward, s.terminated, s.truncated, s.info)
+                    inst.env.step_async(&checked[i].0)
+                })
+            },
+            |i, inst| if resets_now(i) { inst.env.reset_wait().map(reset_as_step) } else { inst.env.step_wait() },
+        );
+        // SAME_STEP: the instances whose episode just ended reset now, again all at once.
+        let mut finals: Vec<Option<(Value, Dict)>> = (0..n).map(|_| None).collect();
+        if same_step {
+            let ends: Vec<bool> =
+                outcomes.iter().map(|o| matches!(o, Outcome::Done(s) if s.terminated || s.truncated)).collect();
+            let resets = in_parallel(
+                &mut self.instances,
+                |i, inst| if ends[i] { Some(inst.env.reset_async(None, &empty)) } else { None },
+                |_, inst| inst.env.reset_wait(),
+            );
+            for (i, reset) in resets.into_iter().enumerate() {
+                match reset {
+                    Outcome::Skipped | Outcome::UnderWay => {}
+                    Outcome::Done((obs, info)) => {
+                        if let Outcome::Done(s) = &mut outcomes[i] {
+                            let final_obs = std::mem::replace(&mut s.observation, obs);
+                            let final_info = std::mem::replace(&mut s.info, info);
+                            finals[i] = Some((final_obs, final_info));
+                        }
+                    }
+                    Outcome::Failed(e) => outcomes[i] = Outcome::Failed(e),
                 }
+            }
+        }
+        let mut first_error = None;
+        for (i, (inst, outcome)) in self.instances.iter_mut().zip(outcomes).enumerate() {
+            let mut s = match outcome {
+                Outcome::Done(s) => s,
+                Outcome::Failed(e) => {
+                    first_error.get_or_insert(e);
+                    continue;
+                }
+                // Not started: an earlier instance failed to start.
+                Outcome::Skipped | Outcome::UnderWay => continue,
             };
-            if clipped {
-                info.insert("gymwire.clipped", Value::bool(true));
+            if let Some((final_obs, final_info)) = finals[i].take() {
+                s.info.insert("final_obs", final_obs);
+                s.info.insert("final_info", Value::Dict(final_info));
+            }
+            if checked[i].1 {
+                s.info.insert("gymwire.clipped", Value::bool(true));
             }
             // Under SAME_STEP the instance is already reset; otherwise it stays ended until the
             // next step (NEXT_STEP) or an explicit reset (DISABLED).
-            inst.ended = (term || trunc) && !same_step;
-            inst.last_obs = Some(obs);
-            out.rewards.push(reward);
-            out.terminated.push(term);
-            out.truncated.push(trunc);
-            out.infos.push(dict_to_pb(info));
+            inst.ended = (s.terminated || s.truncated) && !same_step;
+            inst.last_obs = Some(s.observation);
+            out.rewards.push(s.reward);
+            out.terminated.push(s.terminated);
+            out.truncated.push(s.truncated);
+            out.infos.push(dict_to_pb(s.info));
+        }
+        if let Some(e) = first_error {
+            return Err(e);
         }
         out.observations = Some(self.batched_obs()?);
         Ok(out)
@@ -463,4 +527,65 @@ impl Session {
             trajectories: results.into_iter().map(|(_, t)| convert::trajectory_to_pb(t)).collect(),
         })
     }
+}
+
+/// What became of one instance's call in [`in_parallel`].
+enum Outcome<T> {
+    /// Not asked for (masked out), or not started because an earlier instance failed to start.
+    Skipped,
+    /// Started and not yet waited for (only inside [`in_parallel`]).
+    UnderWay,
+    Done(T),
+    Failed(Error),
+}
+
+/// Runs one call on every instance: `start` on each in order (an instance in a worker process
+/// sends its request and returns `Ok(None)`; one in this process does the call there and then,
+/// `Ok(Some)`), then `wait` on those under way, so that instances in separate processes run at
+/// the same time, with the results one-after-the-other calls give (each instance's own). `start`
+/// returns `None` to skip an instance. After a failed start no later instance starts, as one
+/// after the other would stop there; calls already under way are still waited for, so that no
+/// reply is left behind on a connection.
+fn in_parallel<T>(
+    instances: &mut [Instance],
+    mut start: impl FnMut(usize, &mut Instance) -> Option<Result<Option<T>>>,
+    mut wait: impl FnMut(usize, &mut Instance) -> Result<T>,
+) -> Vec<Outcome<T>> {
+    let mut out: Vec<Outcome<T>> = Vec::with_capacity(instances.len());
+    let mut failed = false;
+    for (i, inst) in instances.iter_mut().enumerate() {
+        let o = if failed {
+            Outcome::Skipped
+        } else {
+            match start(i, inst) {
+                None => Outcome::Skipped,
+                Some(Ok(Some(t))) => Outcome::Done(t),
+                Some(Ok(None)) => Outcome::UnderWay,
+                Some(Err(e)) => {
+                    failed = true;
+                    Outcome::Failed(of_instance(i, e))
+                }
+            }
+        };
+        out.push(o);
+    }
+    for (i, (inst, o)) in instances.iter_mut().zip(out.iter_mut()).enumerate() {
+        if matches!(o, Outcome::UnderWay) {
+            *o = match wait(i, inst) {
+                Ok(t) => Outcome::Done(t),
+                Err(e) => Outcome::Failed(of_instance(i, e)),
+            };
+        }
+    }
+    out
+}
+
+/// `e` with the instance it came from (its code kept): of a batch, which one failed.
+fn of_instance(i: usize, e: Error) -> Error {
+    Error::Remote { code: e.code(), message: format!("instance {i}: {}", e.message()) }
+}
+
+/// A reset as the step of an instance that NEXT_STEP autoreset resets: reward 0, not ended.
+fn reset_as_step((observation, info): (Value, Dict)) -> Step {
+    Step { observation, reward: 0.0, terminated: false, truncated: false, info }
 }

@@ -72,6 +72,31 @@ pub trait Env: Send {
     /// Applies `action`.
     fn step(&mut self, action: &Value) -> Result<Step>;
 
+    /// Starts a step without waiting for its result where the env runs elsewhere, so that a
+    /// session can start every instance's step before it waits for any (Gymnasium's
+    /// `step_async`/`step_wait`): instances in worker processes then step at the same time.
+    /// `Ok(Some(step))`: the env stepped at once (the default, for envs in this process);
+    /// `Ok(None)`: the step is under way and [`Env::step_wait`] returns it. Nothing else may be
+    /// called in between.
+    fn step_async(&mut self, action: &Value) -> Result<Option<Step>> {
+        self.step(action).map(Some)
+    }
+
+    /// The step that [`Env::step_async`] left under way.
+    fn step_wait(&mut self) -> Result<Step> {
+        Err(Error::FailedPrecondition(format!("{}: step_wait without a step under way", self.spec().id)))
+    }
+
+    /// [`Env::reset`] as [`Env::step_async`] is to [`Env::step`].
+    fn reset_async(&mut self, seed: Option<u64>, options: &Dict) -> Result<Option<(Value, Dict)>> {
+        self.reset(seed, options).map(Some)
+    }
+
+    /// The reset that [`Env::reset_async`] left under way.
+    fn reset_wait(&mut self) -> Result<(Value, Dict)> {
+        Err(Error::FailedPrecondition(format!("{}: reset_wait without a reset under way", self.spec().id)))
+    }
+
     /// Renders an RGB frame, uint8 `[height, width, 3]`, when made with `render_mode
     /// "rgb_array"`.
     fn render(&mut self) -> Result<Tensor> {
@@ -177,6 +202,18 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn step(&mut self, action: &Value) -> Result<Step> {
         (**self).step(action)
+    }
+    fn step_async(&mut self, action: &Value) -> Result<Option<Step>> {
+        (**self).step_async(action)
+    }
+    fn step_wait(&mut self) -> Result<Step> {
+        (**self).step_wait()
+    }
+    fn reset_async(&mut self, seed: Option<u64>, options: &Dict) -> Result<Option<(Value, Dict)>> {
+        (**self).reset_async(seed, options)
+    }
+    fn reset_wait(&mut self) -> Result<(Value, Dict)> {
+        (**self).reset_wait()
     }
     fn render(&mut self) -> Result<Tensor> {
         (**self).render()

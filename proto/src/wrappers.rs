@@ -20,6 +20,15 @@ impl<E: Env> TimeLimit<E> {
     pub fn new(env: E, max_episode_steps: u32) -> Self {
         TimeLimit { env, max_episode_steps, elapsed: 0 }
     }
+
+    /// Counts a step taken, truncating at the limit.
+    fn count(&mut self, mut s: Step) -> Step {
+        self.elapsed += 1;
+        if self.elapsed >= self.max_episode_steps {
+            s.truncated = true;
+        }
+        s
+    }
 }
 
 impl<E: Env> Env for TimeLimit<E> {
@@ -32,12 +41,27 @@ impl<E: Env> Env for TimeLimit<E> {
         Ok(r)
     }
     fn step(&mut self, action: &Value) -> Result<Step> {
-        let mut s = self.env.step(action)?;
-        self.elapsed += 1;
-        if self.elapsed >= self.max_episode_steps {
-            s.truncated = true;
+        let s = self.env.step(action)?;
+        Ok(self.count(s))
+    }
+    fn step_async(&mut self, action: &Value) -> Result<Option<Step>> {
+        Ok(self.env.step_async(action)?.map(|s| self.count(s)))
+    }
+    fn step_wait(&mut self) -> Result<Step> {
+        let s = self.env.step_wait()?;
+        Ok(self.count(s))
+    }
+    fn reset_async(&mut self, seed: Option<u64>, options: &Dict) -> Result<Option<(Value, Dict)>> {
+        let r = self.env.reset_async(seed, options)?;
+        if r.is_some() {
+            self.elapsed = 0;
         }
-        Ok(s)
+        Ok(r)
+    }
+    fn reset_wait(&mut self) -> Result<(Value, Dict)> {
+        let r = self.env.reset_wait()?;
+        self.elapsed = 0;
+        Ok(r)
     }
     fn render(&mut self) -> Result<Tensor> {
         self.env.render()
@@ -149,6 +173,18 @@ impl<E: Env> OrderEnforcing<E> {
     pub fn new(env: E) -> Self {
         OrderEnforcing { env, has_reset: false, ended: false }
     }
+
+    fn check_step(&self) -> Result<()> {
+        if !self.has_reset {
+            return Err(Error::ResetNeeded("call reset before step".into()));
+        }
+        if self.ended {
+            return Err(Error::ResetNeeded(
+                "the episode has ended (terminated or truncated); call reset before stepping again".into(),
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl<E: Env> Env for OrderEnforcing<E> {
@@ -162,17 +198,37 @@ impl<E: Env> Env for OrderEnforcing<E> {
         Ok(r)
     }
     fn step(&mut self, action: &Value) -> Result<Step> {
-        if !self.has_reset {
-            return Err(Error::ResetNeeded("call reset before step".into()));
-        }
-        if self.ended {
-            return Err(Error::ResetNeeded(
-                "the episode has ended (terminated or truncated); call reset before stepping again".into(),
-            ));
-        }
+        self.check_step()?;
         let s = self.env.step(action)?;
         self.ended = s.terminated || s.truncated;
         Ok(s)
+    }
+    fn step_async(&mut self, action: &Value) -> Result<Option<Step>> {
+        self.check_step()?;
+        let r = self.env.step_async(action)?;
+        if let Some(s) = &r {
+            self.ended = s.terminated || s.truncated;
+        }
+        Ok(r)
+    }
+    fn step_wait(&mut self) -> Result<Step> {
+        let s = self.env.step_wait()?;
+        self.ended = s.terminated || s.truncated;
+        Ok(s)
+    }
+    fn reset_async(&mut self, seed: Option<u64>, options: &Dict) -> Result<Option<(Value, Dict)>> {
+        let r = self.env.reset_async(seed, options)?;
+        if r.is_some() {
+            self.has_reset = true;
+            self.ended = false;
+        }
+        Ok(r)
+    }
+    fn reset_wait(&mut self) -> Result<(Value, Dict)> {
+        let r = self.env.reset_wait()?;
+        self.has_reset = true;
+        self.ended = false;
+        Ok(r)
     }
     fn render(&mut self) -> Result<Tensor> {
         if !self.has_reset {

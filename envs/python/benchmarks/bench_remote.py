@@ -3,7 +3,8 @@
 For each env: in-process ``gymnasium.make`` stepping (the limit); per-step round trips to a
 ``gymwire-serve`` process from ``RemoteEnv`` and from the Rust client (``gymwire bench``);
 server-side T = 100 rollouts (one per request, and eight per request on one and two
-instances, for Box action spaces); batched steps of ``RemoteVectorEnv(8)``; and the peers on the
+instances, for Box action spaces); batched steps of ``RemoteVectorEnv(8)`` on a plain server and on
+a ``--num-envs 8`` one (worker processes, with eight rollouts on eight instances); and the peers on the
 same env: RLMesh (``rlmesh.EnvServer`` / ``rlmesh.numpy.RemoteEnv``) and Gymnasium's own
 ``AsyncVectorEnv`` with one and eight envs (a pipe to worker processes). Every server runs in its
 own process.
@@ -193,6 +194,32 @@ def bench_env(env_id: str, steps: int, rollouts: int) -> dict[str, Any]:
     finally:
         stop(proc)
 
+    # The parallel vector server: each instance in a worker process, as AsyncVectorEnv's are.
+    proc, address = spawn([str(Path(sys.executable).with_name("gymwire-serve")), env_id, "--listen", "127.0.0.1:0",
+                           "--num-envs", "8"])
+    try:
+        vec = gymwire.RemoteVectorEnv(address, num_envs=8)
+        rows["gymwire RemoteVectorEnv(8) batch step, --num-envs 8 (worker processes)"] = stats(
+            time_vector_steps(vec, steps // 2))
+        vec.close()
+        if is_box:
+            from gymwire.client import _Stream
+
+            stream = _Stream(address)
+            stream.call(open=env_pb2.OpenRequest(num_envs=8))
+            req = rollout_request(dx, du, low, high, 8)
+            d = []
+            for _ in range(max(rollouts // 8, 10)):
+                t0 = time.perf_counter()
+                reply = stream.call(rollout=req)
+                d.append(time.perf_counter() - t0)
+            s = stats(d)
+            s["steps_per_s"] = sum(t.length for t in reply.trajectories) / (s["p50"] * 1e-6)
+            rows["server-side rollouts, T = 100, 8 per request on 8 instances (worker processes)"] = s
+            stream.close()
+    finally:
+        stop(proc)
+
     try:
         import rlmesh.numpy  # noqa: F401
 
@@ -240,8 +267,10 @@ def main() -> int:
               f"AsyncVectorEnv(1) p50 / RemoteEnv p50 = {av1['p50'] / gw['p50']:.2f} (target > 1)")
         if "p50" in rl:
             print(f"RemoteEnv step p50 is {rl['p50'] / gw['p50']:.1f}× faster than RLMesh's (target ≥ 10×)")
-        av8, rv8 = rows["Gymnasium AsyncVectorEnv(8) batch step (peer)"], rows["gymwire RemoteVectorEnv(8) batch step"]
-        print(f"AsyncVectorEnv(8) batch p50 / RemoteVectorEnv(8) batch p50 = {av8['p50'] / rv8['p50']:.2f} (target > 1)")
+        av8 = rows["Gymnasium AsyncVectorEnv(8) batch step (peer)"]
+        rv8 = rows["gymwire RemoteVectorEnv(8) batch step, --num-envs 8 (worker processes)"]
+        print(f"AsyncVectorEnv(8) batch p50 / RemoteVectorEnv(8) batch p50 (--num-envs 8) = "
+              f"{av8['p50'] / rv8['p50']:.2f} (target > 1)")
         one = rows.get("server-side rollouts, T = 100, 1 per request on 1 instance(s)")
         if one is not None:
             print(f"server-side rollout throughput = {one['steps_per_s'] / episode['steps_per_s']:.2f}× in-process "

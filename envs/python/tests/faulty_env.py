@@ -1,8 +1,10 @@
 """An env whose own code fails on action 2, served as ``faulty_env:FaultyEnv``: the server must
-report an env failure (not a bad request), log the traceback, and keep serving."""
+report an env failure (not a bad request), log the traceback, and keep serving. ``CrashingEnv``
+ends its process instead."""
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -28,3 +30,13 @@ class FaultyEnv(gym.Env):
         if int(action) == 2:
             self._table["gain"]  # noqa: B018 - the bug under test
         return np.zeros(1, np.float32), 0.0, False, False, {}
+
+
+class CrashingEnv(FaultyEnv):
+    """As :class:`FaultyEnv`, but action 2 ends the process at once (a segfaulting simulator),
+    served only by worker processes."""
+
+    def step(self, action: Any):
+        if int(action) == 2:
+            os._exit(3)
+        return super().step(action)

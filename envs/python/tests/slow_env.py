@@ -3,6 +3,7 @@ rollout or a robot's trial, to see that a server answers other calls while one b
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -18,6 +19,8 @@ class SlowEnv(gym.Env):
 
     def __init__(self, delay: float = 1.0) -> None:
         self.delay = delay
+        # Which process hosts the instance (a parallel server's workers each host one).
+        self.pid = os.getpid()
         self.observation_space = spaces.Box(0.0, np.inf, (1,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self._steps = 0

@@ -11,6 +11,10 @@ use pyo3::intern;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyTuple};
 
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use gymwire_bridge::SubprocessEnv;
 use gymwire_proto::{Attr, Dict, Env, EnvFactory, EnvSpec, Error, Result, Step, Tensor, Value};
 
 use crate::convert::{
@@ -258,6 +262,23 @@ pub(crate) struct PyFactory {
     make: Py<PyAny>,
     spec: EnvSpec,
     supports_state: bool,
+    /// Where instances live when not in this process.
+    workers: Option<Workers>,
+}
+
+/// Worker processes that host a factory's instances, one each (`gymwire.workers.WorkerPool`):
+/// idle ones wait here for the next instance, and `spawn` starts another when none is idle.
+struct Workers {
+    spawn: Py<PyAny>,
+    idle: Arc<Mutex<Vec<PathBuf>>>,
+    max_message_bytes: usize,
+}
+
+fn unix_path(endpoint: &str) -> PyResult<PathBuf> {
+    match endpoint.strip_prefix("unix:") {
+        Some(p) if !p.is_empty() => Ok(PathBuf::from(p)),
+        _ => Err(pyo3::exceptions::PyValueError::new_err(format!("worker endpoint {endpoint:?}: expected unix:PATH"))),
+    }
 }
 
 #[pymethods]
@@ -291,7 +312,31 @@ impl PyFactory {
             reward_threshold: get("reward_threshold")?.extract()?,
             nondeterministic: get("nondeterministic")?.extract()?,
         };
-        Ok(PyFactory { make, spec, supports_state: get("supports_state")?.extract()? })
+        Ok(PyFactory { make, spec, supports_state: get("supports_state")?.extract()?, workers: None })
+    }
+
+    /// The same env with its instances hosted by worker processes, one each: `endpoints` are
+    /// the idle workers' `unix:PATH`s, `spawn()` starts one more and returns its endpoint.
+    fn with_workers(
+        &self,
+        py: Python<'_>,
+        spawn: Py<PyAny>,
+        endpoints: Vec<String>,
+        max_message_bytes: usize,
+    ) -> PyResult<PyFactory> {
+        let idle = endpoints.iter().map(|e| unix_path(e)).collect::<PyResult<Vec<_>>>()?;
+        Ok(PyFactory {
+            make: self.make.clone_ref(py),
+            spec: self.spec.clone(),
+            supports_state: self.supports_state,
+            workers: Some(Workers { spawn, idle: Arc::new(Mutex::new(idle)), max_message_bytes }),
+        })
+    }
+
+    /// Workers waiting for an instance (0 when instances live in this process).
+    #[getter]
+    fn idle_workers(&self) -> usize {
+        self.workers.as_ref().map_or(0, |w| w.idle.lock().map_or(0, |g| g.len()))
     }
 
     /// The served id.
@@ -314,6 +359,9 @@ impl EnvFactory for PyFactory {
     }
 
     fn make(&self, render_mode: Option<&str>) -> Result<Box<dyn Env>> {
+        if let Some(w) = &self.workers {
+            return self.make_on_worker(w, render_mode);
+        }
         Python::attach(|py| {
             let what = format!("making {}", self.spec.id);
             let env = self.make.call1(py, (render_mode,)).map_err(|e| env_error(py, e, &what))?;
@@ -324,6 +372,55 @@ impl EnvFactory for PyFactory {
 
     fn supports_state(&self) -> bool {
         self.supports_state
+    }
+}
+
+impl PyFactory {
+    /// An instance on an idle worker, or on a new one when none is idle.
+    fn make_on_worker(&self, w: &Workers, render_mode: Option<&str>) -> Result<Box<dyn Env>> {
+        loop {
+            let idle = w.idle.lock().ok().and_then(|mut g| g.pop());
+            let fresh = idle.is_none();
+            let path = match idle {
+                Some(p) => p,
+                None => Python::attach(|py| {
+                    let what = format!("starting a worker process for {}", self.spec.id);
+                    let endpoint = w.spawn.call0(py).map_err(|e| env_error(py, e, &what))?;
+                    let endpoint: String = endpoint.extract(py).map_err(|e: PyErr| env_error(py, e, &what))?;
+                    unix_path(&endpoint).map_err(|e| Error::Env(format!("{what}: {e}")))
+                })?,
+            };
+            match SubprocessEnv::connect(
+                &path,
+                self.spec.clone(),
+                self.supports_state,
+                render_mode,
+                w.max_message_bytes,
+            ) {
+                Ok(env) => {
+                    let idle = w.idle.clone();
+                    // A sound worker hosts the next instance; one whose connection failed is
+                    // left to the pool, which ends it with the server.
+                    return Ok(Box::new(env.on_close(move |sound| {
+                        if sound && let Ok(mut g) = idle.lock() {
+                            g.push(path);
+                        }
+                    })));
+                }
+                // An idle worker that has exited since: the next one, or a new one.
+                Err(e) if e.code() == gymwire_proto::Code::Unavailable && !fresh => {
+                    eprintln!("gymwire: skipping a worker process that is gone: {}", e.message());
+                }
+                Err(e) => {
+                    if e.code() != gymwire_proto::Code::Unavailable
+                        && let Ok(mut g) = w.idle.lock()
+                    {
+                        g.push(path);
+                    }
+                    return Err(e);
+                }
+            }
+        }
     }
 }
 

@@ -166,13 +166,18 @@ impl Service {
         &self.id
     }
 
-    /// Serves gRPC on `listen` (`HOST:PORT`; port 0 picks one) and the framed path on each of
-    /// `framed` (`tcp://HOST:PORT`, `tls://HOST:PORT`, `unix:PATH`). Returns at once.
+    /// Serves gRPC on `listen` (`HOST:PORT`; port 0 picks one; `None`: no gRPC port, as a
+    /// worker process has) and the framed path on each of `framed` (`tcp://HOST:PORT`,
+    /// `tls://HOST:PORT`, `unix:PATH`). Returns at once.
     #[pyo3(signature = (listen, framed = Vec::new()))]
-    fn serve(&self, py: Python<'_>, listen: &str, framed: Vec<String>) -> PyResult<Server> {
-        let addr: std::net::SocketAddr = listen.parse().map_err(|_| {
-            PyValueError::new_err(format!("listen address {listen:?}: expected HOST:PORT, e.g. 127.0.0.1:0"))
-        })?;
+    fn serve(&self, py: Python<'_>, listen: Option<&str>, framed: Vec<String>) -> PyResult<Server> {
+        let addr: Option<std::net::SocketAddr> = listen
+            .map(|l| {
+                l.parse().map_err(|_| {
+                    PyValueError::new_err(format!("listen address {l:?}: expected HOST:PORT, e.g. 127.0.0.1:0"))
+                })
+            })
+            .transpose()?;
         let endpoints = framed
             .iter()
             .map(|f| Endpoint::parse(f))
@@ -180,22 +185,31 @@ impl Service {
             .map_err(|e| PyValueError::new_err(e.to_string()))?;
         let service = self.service.clone();
         let config = service.config().clone();
-        gymwire_bridge::auth::check_listen(addr, config.tls.is_some(), config.insecure)
-            .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        if let Some(addr) = addr {
+            gymwire_bridge::auth::check_listen(addr, config.tls.is_some(), config.insecure)
+                .map_err(|e| PyValueError::new_err(e.to_string()))?;
+        }
         if let Some(tls) = &config.tls {
             tls.check().map_err(|e| {
-                PyOSError::new_err(format!(
-                    "cannot listen on {listen} with TLS: {e}; is the key the one the certificate was issued for?"
-                ))
+                PyOSError::new_err(format!("cannot serve TLS: {e}; is the key the one the certificate was issued for?"))
             })?;
         }
         let runtime = self.runtime.clone();
         py.detach(|| {
             runtime.block_on(async {
-                let listener = tokio::net::TcpListener::bind(addr)
-                    .await
-                    .map_err(|e| PyOSError::new_err(format!("cannot listen on {addr}: {e}")))?;
-                let bound = listener.local_addr().map_err(|e| PyOSError::new_err(e.to_string()))?;
+                let listener = match addr {
+                    Some(addr) => Some(
+                        tokio::net::TcpListener::bind(addr)
+                            .await
+                            .map_err(|e| PyOSError::new_err(format!("cannot listen on {addr}: {e}")))?,
+                    ),
+                    None => None,
+                };
+                let bound = listener
+                    .as_ref()
+                    .map(|l| l.local_addr())
+                    .transpose()
+                    .map_err(|e| PyOSError::new_err(e.to_string()))?;
                 let mut framed_servers: Vec<FramedServer> = Vec::new();
                 for ep in &endpoints {
                     match framed::spawn(service.clone(), ep).await {
@@ -211,23 +225,25 @@ impl Service {
                 }
                 let names = framed_servers.iter().map(|s| s.endpoint().to_string()).collect();
                 let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-                let svc = service.clone();
-                let task = tokio::spawn(async move {
-                    gymwire_bridge::grpc_server::serve_service(svc, listener, async move {
-                        let _ = rx.await;
+                let task = listener.map(|listener| {
+                    let svc = service.clone();
+                    tokio::spawn(async move {
+                        gymwire_bridge::grpc_server::serve_service(svc, listener, async move {
+                            let _ = rx.await;
+                        })
+                        .await
+                        .map_err(|e| e.to_string())
                     })
-                    .await
-                    .map_err(|e| e.to_string())
                 });
                 let scheme = if config.tls.is_some() { "grpcs" } else { "grpc" };
                 Ok(Server {
                     runtime: runtime.clone(),
                     service,
                     stop: Mutex::new(Some(tx)),
-                    task: Mutex::new(Some(task)),
+                    task: Mutex::new(task),
                     framed: Mutex::new(framed_servers),
-                    port: bound.port(),
-                    address: format!("{scheme}://{bound}"),
+                    port: bound.map_or(0, |b| b.port()),
+                    address: bound.map_or_else(String::new, |b| format!("{scheme}://{b}")),
                     endpoints: names,
                 })
             })

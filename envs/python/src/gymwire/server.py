@@ -6,6 +6,10 @@ registered Gymnasium id (``Reacher-v5``, ``gymwire/Reacher3Link-v0``), ``module:
 module is imported first so it can register its envs — Gymnasium 1.x has no plugin entry points),
 or ``module:Class`` (a ``gymnasium.Env`` subclass, made with the kwargs).
 
+``--num-envs N`` with N > 1 hosts every instance in a worker process of its own and steps them in
+parallel, as ``AsyncVectorEnv`` does (``--vectorization-mode sync`` keeps them in this process,
+one after the other; see :mod:`gymwire.workers`).
+
 ``--tls-cert``/``--tls-key`` serve TLS, ``--tls-client-ca`` requires client certificates,
 ``--token-file`` requires a bearer token (see :mod:`gymwire.auth`); a plaintext server on a
 non-loopback address is refused unless ``--insecure``.
@@ -31,7 +35,8 @@ from collections.abc import Sequence
 from gymwire import _core, auth, zenoh_worker
 from gymwire.adapter import EnvSource
 from gymwire.errors import GymwireError, InvalidArgument
-from gymwire.service import ServerOptions, make_service
+from gymwire.service import ServerOptions, make_service, start_workers
+from gymwire.workers import WorkerPool
 from gymwire.zenoh_worker import ZENOH_REFUSES_GRPC_SECURITY
 
 __all__ = ["SERVICE_NAME", "EnvSource", "Server", "ServerOptions", "main", "serve"]
@@ -48,11 +53,14 @@ class Server:
         address: ``grpc://HOST:PORT`` (``grpcs://`` with TLS).
         framed: the framed endpoints, bound (port 0 replaced by the real port).
         env_id: the served env.
+        workers: the worker processes hosting the instances (``vectorization_mode="async"``),
+            else ``None``.
     """
 
-    def __init__(self, core: _core.Server, service: _core.Service) -> None:
+    def __init__(self, core: _core.Server, service: _core.Service, workers: WorkerPool | None = None) -> None:
         self._core = core
         self.service = service
+        self.workers = workers
         self.port: int = core.port
         self.address: str = core.address
         self.framed: list[str] = list(core.framed)
@@ -62,6 +70,8 @@ class Server:
         """Stops: the listeners close, open session streams end with ``UNAVAILABLE`` (calls in
         flight finish), waiting at most ``grace`` seconds (plus one) (idempotent)."""
         self._core.stop(grace)
+        if self.workers is not None:
+            self.workers.close()
 
     def wait(self, timeout: float | None = None) -> bool:
         """Blocks until the server stops or ``timeout`` seconds pass; whether it stopped."""
@@ -95,6 +105,7 @@ def serve(
             address or framed endpoint, or a non-loopback address without TLS and without
             ``insecure``.
         NotFound: the env cannot be resolved.
+        EnvFailure: a worker process could not make the env (``vectorization_mode="async"``).
         OSError: the address cannot be bound.
     """
     opts = options or ServerOptions()
@@ -104,12 +115,20 @@ def serve(
     auth.check_listen(listen, tls is not None, opts.insecure)
     if opts.token is not None:
         opts = dataclasses.replace(opts, token=auth.check_token(opts.token, "the server's token"))
-    service = make_service(EnvSource(env, opts.env_kwargs), opts)
+    source = EnvSource(env, opts.env_kwargs)
+    workers = start_workers(env, opts)
     try:
+        service = make_service(source, opts, workers)
         core = service.serve(listen, list(framed))
     except ValueError as e:
+        if workers is not None:
+            workers.close()
         raise InvalidArgument(str(e)) from None
-    return Server(core, service)
+    except BaseException:
+        if workers is not None:
+            workers.close()
+        raise
+    return Server(core, service, workers)
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -118,7 +137,13 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--transport", choices=("grpc", "zenoh"), default="grpc",
                    help="serve gRPC (default), or be a zenoh worker (needs the 'zenoh' extra)")
     p.add_argument("--kwargs", default="{}", help="JSON object of keyword arguments for gymnasium.make")
-    p.add_argument("--num-envs", type=int, default=1, help="env instances per session by default")
+    p.add_argument("--num-envs", type=int, default=1,
+                   help="env instances per session by default; with N > 1 they step in parallel, each in a worker "
+                        "process of its own (see --vectorization-mode)")
+    p.add_argument("--vectorization-mode", choices=("async", "sync"),
+                   help="async: every instance in a worker process, stepped in parallel, as AsyncVectorEnv does "
+                        "(default with --num-envs > 1); sync: all in this process, one after the other (default "
+                        "otherwise)")
     p.add_argument("--max-num-envs", type=int, default=256, help="most instances one session may ask for")
     p.add_argument("--listen", action="append", metavar="ADDRESS",
                    help="gRPC: HOST:PORT (default 127.0.0.1:50051; port 0 picks a free one); zenoh: an endpoint to "
@@ -288,8 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.transport == "zenoh":
         return _main_zenoh(args, ServerOptions(
             num_envs=max(1, args.num_envs), max_num_envs=max(args.max_num_envs, args.num_envs),
-            action_bounds=args.action_bounds, max_message_bytes=args.max_message_bytes,
-            max_sessions=args.max_sessions, env_kwargs=kwargs))
+            vectorization_mode=args.vectorization_mode, action_bounds=args.action_bounds,
+            max_message_bytes=args.max_message_bytes, max_sessions=args.max_sessions, env_kwargs=kwargs))
     # Files, token and the listen rule are checked here, by file name, with the usage-error code;
     # serve() checks the same again for in-process callers.
     try:
@@ -300,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     opts = ServerOptions(num_envs=max(1, args.num_envs), max_num_envs=max(args.max_num_envs, args.num_envs),
-                         action_bounds=args.action_bounds, max_message_bytes=args.max_message_bytes,
+                         vectorization_mode=args.vectorization_mode, action_bounds=args.action_bounds, max_message_bytes=args.max_message_bytes,
                          max_sessions=args.max_sessions, env_kwargs=kwargs,
                          tls_cert=tls.cert if tls else None, tls_key=tls.key if tls else None,
                          tls_client_ca=tls.client_ca if tls else None, token=token, insecure=args.insecure)

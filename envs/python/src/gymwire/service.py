@@ -16,8 +16,9 @@ from typing import Any
 from gymwire import _core
 from gymwire.adapter import EnvSource
 from gymwire.errors import InvalidArgument
+from gymwire.workers import WorkerPool
 
-__all__ = ["ServerOptions", "make_service"]
+__all__ = ["ServerOptions", "make_service", "start_workers"]
 
 
 @dataclass
@@ -26,6 +27,10 @@ class ServerOptions:
 
     num_envs: int = 1
     max_num_envs: int = 256
+    # "async": every instance in a worker process of its own, stepped in parallel
+    # (gymwire.workers); "sync": all in this process, one after the other. None: "async" when
+    # num_envs > 1, else "sync" (Gymnasium's make_vec names the modes so).
+    vectorization_mode: str | None = None
     action_bounds: str = "reject"  # or "clip"
     max_message_bytes: int = 64 << 20
     max_sessions: int = 64
@@ -42,8 +47,36 @@ class ServerOptions:
     insecure: bool = False
 
 
-def make_service(source: EnvSource, options: ServerOptions) -> _core.Service:
-    """The core's service for ``source`` with ``options``.
+def vectorization_mode(options: ServerOptions) -> str:
+    """``options.vectorization_mode`` resolved (see :class:`ServerOptions`).
+
+    Raises:
+        InvalidArgument: a mode other than ``"async"`` and ``"sync"``.
+    """
+    mode = options.vectorization_mode
+    if mode is None:
+        return "async" if options.num_envs > 1 else "sync"
+    if mode not in ("async", "sync"):
+        raise InvalidArgument(f"vectorization_mode {mode!r}: expected 'async' (worker processes) or 'sync'")
+    return mode
+
+
+def start_workers(env: str, options: ServerOptions) -> WorkerPool | None:
+    """The worker processes of an ``async`` server, ``num_envs`` of them started (``None`` for
+    a ``sync`` one); the caller closes the pool after the server.
+
+    Raises:
+        InvalidArgument: a bad mode, or env kwargs JSON cannot carry.
+        EnvFailure: a worker could not make the env or start serving.
+    """
+    if vectorization_mode(options) == "sync":
+        return None
+    return WorkerPool(env, options.env_kwargs, options.max_message_bytes, options.num_envs)
+
+
+def make_service(source: EnvSource, options: ServerOptions, workers: WorkerPool | None = None) -> _core.Service:
+    """The core's service for ``source`` with ``options``; its instances live in ``workers``
+    when given (:func:`start_workers`), else in this process.
 
     Raises:
         InvalidArgument: an option the core refuses (an unknown ``action_bounds``, a negative
@@ -53,9 +86,12 @@ def make_service(source: EnvSource, options: ServerOptions) -> _core.Service:
         raise InvalidArgument(
             f"num_envs = {options.num_envs}, max_num_envs = {options.max_num_envs}: expected 1 <= num_envs <= max_num_envs"
         )
+    factory = source.factory
+    if workers is not None:
+        factory = factory.with_workers(workers.spawn, workers.endpoints, options.max_message_bytes)
     try:
         return _core.Service(
-            source.factory,
+            factory,
             num_envs=options.num_envs,
             max_num_envs=options.max_num_envs,
             action_bounds=options.action_bounds,

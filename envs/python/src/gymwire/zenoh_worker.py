@@ -37,7 +37,8 @@ from typing import Any
 from gymwire import _core
 from gymwire.adapter import EnvSource
 from gymwire.errors import GymwireError, InvalidArgument, Unavailable, from_status
-from gymwire.service import ServerOptions, make_service
+from gymwire.service import ServerOptions, make_service, start_workers
+from gymwire.workers import WorkerPool
 from gymwire.v1 import service_pb2
 
 #: The first chunk of every gymwire key.
@@ -229,6 +230,8 @@ class ZenohWorker:
         max_workers: int | None = None,
     ) -> None:
         self.service = service
+        # The worker processes hosting the instances (closed after the service), if any.
+        self.workers: WorkerPool | None = None
         self.worker = worker or default_worker_id()
         # Checked before zenoh is imported or a session opened: a bad name is a usage error.
         self.keys = [worker_key(namespace, service.id, self.worker)]
@@ -316,6 +319,8 @@ class ZenohWorker:
         futures.wait(inflight, timeout=grace)
         self._pool.shutdown(wait=False, cancel_futures=True)
         self._session.close()
+        if self.workers is not None:
+            self.workers.close()
 
     def __enter__(self) -> ZenohWorker:
         return self
@@ -357,5 +362,14 @@ def serve_zenoh(
     worker = worker or default_worker_id()
     worker_key(namespace, "env", worker)
     (zenoh_options or ZenohOptions()).to_config()
-    service = make_service(EnvSource(env, opts.env_kwargs), opts)
-    return ZenohWorker(service, namespace, worker, zenoh_options, max_workers=opts.max_sessions + 8)
+    source = EnvSource(env, opts.env_kwargs)
+    workers = start_workers(env, opts)
+    try:
+        service = make_service(source, opts, workers)
+        zworker = ZenohWorker(service, namespace, worker, zenoh_options, max_workers=opts.max_sessions + 8)
+    except BaseException:
+        if workers is not None:
+            workers.close()
+        raise
+    zworker.workers = workers
+    return zworker
