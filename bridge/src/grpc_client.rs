@@ -460,7 +460,13 @@ impl Session {
     /// `env.reset(seed, options)` on instance `index`.
     pub async fn reset(&mut self, index: u32, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
         let r = expect_resp!(
-            self.call(Req::Reset(pb::ResetRequest { index, seed, options: Some(dict_to_pb(options.clone())) })).await?,
+            self.call(Req::Reset(pb::ResetRequest {
+                index,
+                seed,
+                options: Some(dict_to_pb(options.clone())),
+                wide_seed: Vec::new()
+            }))
+            .await?,
             Reset,
             "reset"
         );
@@ -487,6 +493,8 @@ impl Session {
             options: Some(dict_to_pb(options.clone())),
             reset_mask,
             unseeded: Vec::new(),
+            wide_seed: Vec::new(),
+            wide_seeds: Vec::new(),
         };
         let r = expect_resp!(self.call(Req::ResetBatch(req)).await?, ResetBatch, "reset_batch");
         let infos = r.infos.into_iter().map(convert::dict_from_pb).collect::<Result<_>>()?;

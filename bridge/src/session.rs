@@ -8,6 +8,7 @@ use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::convert::{self, dict_to_pb, value_to_pb};
 use gymwire_proto::pb::{self, session_request::Kind as Req, session_response::Kind as Resp};
 use gymwire_proto::rollout::{self, RolloutSpec};
+use gymwire_proto::seed::Seed;
 use gymwire_proto::validate::{ActionBounds, check_action};
 use gymwire_proto::{Attr, Dict, Env, EnvSpec, Error, PROTOCOL_VERSION, Registry, Result, Step, Value};
 
@@ -221,8 +222,9 @@ impl Session {
 
     fn reset(&mut self, r: pb::ResetRequest) -> Result<pb::ResetResponse> {
         let options = convert::opt_dict_from_pb(r.options)?;
+        let seed = Seed::from_fields(r.seed, &r.wide_seed, "the reset request")?;
         let inst = self.instance(r.index)?;
-        let (obs, info) = inst.env.reset(r.seed, &options)?;
+        let (obs, info) = reset_seeded(inst.env.as_mut(), seed.as_ref(), &options)?;
         inst.started = true;
         inst.ended = false;
         keep_obs(&mut inst.last_obs, &obs);
@@ -286,6 +288,14 @@ impl Session {
                 r.reset_mask.len()
             )));
         }
+        if !r.wide_seeds.is_empty() && r.wide_seeds.len() != r.seeds.len() {
+            return Err(Error::InvalidArgument(format!(
+                "wide_seeds has {} entries for {} seeds; it holds the seeds of 2**64 or more among them",
+                r.wide_seeds.len(),
+                r.seeds.len()
+            )));
+        }
+        let base = Seed::from_fields(r.seed, &r.wide_seed, "the reset_batch request")?;
         let mask = |i: usize| r.reset_mask.is_empty() || r.reset_mask[i];
         if let Some(i) = (0..n).find(|&i| !mask(i) && self.instances[i].last_obs.is_none()) {
             return Err(Error::FailedPrecondition(format!(
@@ -294,17 +304,31 @@ impl Session {
         }
         let seed_of = |i: usize| {
             if r.seeds.is_empty() {
-                r.seed.map(|s| s.wrapping_add(i as u64))
+                // Gymnasium's rule, exactly: a seed near 2**64 goes past it, not round.
+                base.as_ref().map(|s| s.plus(i as u64))
             } else if r.unseeded.get(i).copied().unwrap_or(false) {
                 None
             } else {
-                Some(r.seeds[i])
+                match r.wide_seeds.get(i) {
+                    Some(w) if !w.is_empty() => Some(Seed::from_le_bytes(w)),
+                    _ => Some(Seed::U64(r.seeds[i])),
+                }
             }
         };
-        // Every reset starts before any is waited for (see `in_parallel`).
+        // Every reset starts before any is waited for (see `in_parallel`); a seed past 2**64
+        // resets at once (a rare call, left out of the split-phase protocol).
         let outcomes = in_parallel(
             &mut self.instances,
-            |i, inst| if mask(i) { Some(inst.env.reset_async(seed_of(i), &options)) } else { None },
+            |i, inst| {
+                if !mask(i) {
+                    return None;
+                }
+                Some(match seed_of(i) {
+                    Some(Seed::Wide(w)) => inst.env.reset_wide_seed(&w, &options).map(Some),
+                    Some(Seed::U64(s)) => inst.env.reset_async(Some(s), &options),
+                    None => inst.env.reset_async(None, &options),
+                })
+            },
             |_, inst| inst.env.reset_wait(),
         );
         let mut infos = Vec::with_capacity(n);
@@ -578,6 +602,15 @@ fn in_parallel<T>(
         }
     }
     out
+}
+
+/// `env.reset` with any seed.
+fn reset_seeded(env: &mut dyn Env, seed: Option<&Seed>, options: &Dict) -> Result<(Value, Dict)> {
+    match seed {
+        Some(Seed::Wide(w)) => env.reset_wide_seed(w, options),
+        Some(Seed::U64(s)) => env.reset(Some(*s), options),
+        None => env.reset(None, options),
+    }
 }
 
 /// `e` with the instance it came from (its code kept): of a batch, which one failed.

@@ -233,7 +233,7 @@ impl SubprocessEnv {
 }
 
 fn reset_request(seed: Option<u64>, options: &Dict) -> Req {
-    Req::Reset(pb::ResetRequest { index: 0, seed, options: Some(dict_to_pb(options.clone())) })
+    Req::Reset(pb::ResetRequest { index: 0, seed, options: Some(dict_to_pb(options.clone())), wide_seed: Vec::new() })
 }
 
 fn reset_from_pb(r: pb::ResetResponse) -> Result<(Value, Dict)> {
@@ -247,6 +247,16 @@ impl Env for SubprocessEnv {
 
     fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
         reset_from_pb(expect!(self.call(reset_request(seed, options))?, Reset, "reset"))
+    }
+
+    fn reset_wide_seed(&mut self, seed: &[u8], options: &Dict) -> Result<(Value, Dict)> {
+        let req = pb::ResetRequest {
+            index: 0,
+            seed: None,
+            options: Some(dict_to_pb(options.clone())),
+            wide_seed: seed.to_vec(),
+        };
+        reset_from_pb(expect!(self.call(Req::Reset(req))?, Reset, "reset"))
     }
 
     fn step(&mut self, action: &Value) -> Result<Step> {

@@ -43,7 +43,7 @@ fn seeds() -> Vec<pb::SessionRequest> {
     let options =
         pb::Dict { items: vec![pb::DictItem { key: "condition".into(), value: Some(value(tensor(&[], &[1.0]))) }] };
     let kinds = vec![
-        Req::Reset(pb::ResetRequest { index: 0, seed: Some(3), options: Some(options.clone()) }),
+        Req::Reset(pb::ResetRequest { index: 0, seed: Some(3), options: Some(options.clone()), wide_seed: Vec::new() }),
         Req::Step(pb::StepRequest { index: 0, action: Some(value(tensor(&[2], &[0.3, -0.2]))) }),
         Req::ResetBatch(pb::ResetBatchRequest {
             seed: None,
@@ -51,6 +51,8 @@ fn seeds() -> Vec<pb::SessionRequest> {
             options: None,
             reset_mask: vec![],
             unseeded: vec![],
+            wide_seed: Vec::new(),
+            wide_seeds: Vec::new(),
         }),
         Req::StepBatch(pb::StepBatchRequest { actions: Some(value(tensor(&[1, 2], &[0.1, 0.2]))) }),
         Req::Rollout(pb::RolloutRequest {
@@ -149,7 +151,7 @@ fn mutated_session_requests_never_panic_the_server() {
         // The session is still healthy after the onslaught.
         session.handle(seed.kind.clone().unwrap()).map(|_| ()).unwrap_or(());
         session
-            .handle(Req::Reset(pb::ResetRequest { index: 0, seed: Some(1), options: None }))
+            .handle(Req::Reset(pb::ResetRequest { index: 0, seed: Some(1), options: None, wide_seed: Vec::new() }))
             .expect("a valid reset still works");
     }
     assert!(
@@ -214,7 +216,9 @@ fn every_accepted_message_type_survives_random_and_mutated_bytes() {
 #[test]
 fn shape_and_length_fields_cannot_make_the_server_allocate() {
     let mut session = open_session();
-    session.handle(Req::Reset(pb::ResetRequest { index: 0, seed: Some(1), options: None })).unwrap();
+    session
+        .handle(Req::Reset(pb::ResetRequest { index: 0, seed: Some(1), options: None, wide_seed: Vec::new() }))
+        .unwrap();
     // A tensor claiming 2^62 elements with 16 bytes of data: refused by arithmetic, not by
     // trying to allocate it.
     for shape in [vec![1u64 << 62], vec![1 << 31, 1 << 31, 1 << 31], vec![u64::MAX, 2], vec![0, u64::MAX]] {

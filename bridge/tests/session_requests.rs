@@ -43,6 +43,8 @@ fn reset_batch(s: &mut Session, seeds: Vec<u64>, unseeded: Vec<bool>) -> Result<
         options: None,
         reset_mask: vec![],
         unseeded,
+        wide_seed: Vec::new(),
+        wide_seeds: Vec::new(),
     }))?;
     let Resp::ResetBatch(r) = r else { panic!("not a reset_batch reply") };
     let obs = value_from_pb(r.observations.unwrap()).unwrap();
@@ -73,4 +75,31 @@ fn python_scalars_lists_and_none_survive_the_wire() {
     t.python_scalar = true;
     let e = tensor_from_pb(t).unwrap_err();
     assert!(e.message().contains("a Python scalar is a 0-d"), "{e}");
+}
+
+fn reset(seed: Option<u64>, wide_seed: Vec<u8>) -> Req {
+    Req::Reset(pb::ResetRequest { index: 0, seed, options: None, wide_seed })
+}
+
+#[test]
+fn wide_seeds_reach_the_env_and_a_rust_env_refuses_them_by_name() {
+    let mut s = open(2);
+    // A wide_seed below 2**64 is that u64 seed.
+    let narrow = s.handle(reset(Some(7), vec![])).unwrap();
+    assert_eq!(s.handle(reset(None, vec![7, 0, 0, 0, 0, 0, 0, 0, 0, 0])).unwrap(), narrow);
+    let e = s.handle(reset(None, vec![0, 0, 0, 0, 0, 0, 0, 0, 1])).unwrap_err();
+    assert_eq!(e.code(), Code::Unimplemented, "{e}");
+    assert!(e.message().contains("takes seeds below 2**64") && e.message().contains("72 bits"), "{e}");
+    let e = s.handle(reset(Some(1), vec![1])).unwrap_err();
+    assert!(e.code() == Code::InvalidArgument && e.message().contains("both seed and wide_seed"), "{e}");
+    // Vector seeds: seed + i is exact, so u64::MAX + 1 is past 2**64 (it used to wrap to 0).
+    let batch = |seed: Option<u64>, seeds: Vec<u64>, wide_seeds: Vec<Vec<u8>>| {
+        Req::ResetBatch(pb::ResetBatchRequest { seed, seeds, wide_seeds, ..Default::default() })
+    };
+    let e = s.handle(batch(Some(u64::MAX), vec![], vec![])).unwrap_err();
+    assert!(e.message().contains("instance 1") && e.message().contains("below 2**64"), "{e}");
+    let e = s.handle(batch(None, vec![1, 2], vec![vec![]])).unwrap_err();
+    assert!(e.code() == Code::InvalidArgument && e.message().contains("wide_seeds has 1 entries for 2 seeds"), "{e}");
+    let e = s.handle(batch(None, vec![1, 0], vec![vec![], vec![1; 9]])).unwrap_err();
+    assert!(e.message().contains("instance 1") && e.message().contains("below 2**64"), "{e}");
 }

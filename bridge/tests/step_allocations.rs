@@ -37,7 +37,7 @@ fn a_step_allocates_only_what_its_reply_holds() {
             pb::OpenRequest { env_id: String::new(), num_envs: 1, autoreset_mode: 0, render_mode: String::new() };
         let r = stream.handle(pb::SessionRequest { id: 0, kind: Some(Req::Open(open)) });
         assert!(matches!(r.kind, Some(Resp::Open(_))), "{r:?}");
-        let reset = pb::ResetRequest { index: 0, seed: Some(0), options: None };
+        let reset = pb::ResetRequest { index: 0, seed: Some(0), options: None, wide_seed: Vec::new() };
         stream.handle(pb::SessionRequest { id: 1, kind: Some(Req::Reset(reset)) });
         let action = Value::vector(&[0.1f64, -0.1]);
         let requests: Vec<pb::SessionRequest> =

@@ -299,7 +299,7 @@ async fn use_worker(client: &ZenohClient) {
     let open = client.open(pb::OpenRequest { env_id: ENV.into(), num_envs: 1, ..Default::default() }).await.unwrap();
     let reset = pb::SessionRequest {
         id: 1,
-        kind: Some(Req::Reset(pb::ResetRequest { index: 0, seed: Some(3), options: None })),
+        kind: Some(Req::Reset(pb::ResetRequest { index: 0, seed: Some(3), options: None, wide_seed: Vec::new() })),
     };
     let r = client.call(pb::CallRequest { session_id: open.session_id.clone(), request: Some(reset) }).await.unwrap();
     assert!(matches!(r.kind, Some(Resp::Reset(_))), "{r:?}");
@@ -428,7 +428,7 @@ async fn many_sessions_through_the_acl() {
             }
         };
         for id in 0..3 {
-            let reset = pb::ResetRequest { index: 0, seed: Some(3), options: None };
+            let reset = pb::ResetRequest { index: 0, seed: Some(3), options: None, wide_seed: Vec::new() };
             let call = pb::CallRequest {
                 session_id: open.session_id.clone(),
                 request: Some(pb::SessionRequest { id, kind: Some(Req::Reset(reset)) }),

@@ -72,6 +72,17 @@ pub trait Env: Send {
     /// Applies `action`.
     fn step(&mut self, action: &Value) -> Result<Step>;
 
+    /// [`Env::reset`] with a seed of 2**64 or more, as its unsigned little-endian bytes (see
+    /// [`crate::seed`]): Python envs take any non-negative int. The default, for envs whose RNGs
+    /// take 64-bit seeds: [`Error::Unsupported`].
+    fn reset_wide_seed(&mut self, seed: &[u8], _options: &Dict) -> Result<(Value, Dict)> {
+        Err(Error::Unsupported(format!(
+            "{} takes seeds below 2**64; got one of {} bits",
+            self.spec().id,
+            seed.len() * 8
+        )))
+    }
+
     /// Starts a step without waiting for its result where the env runs elsewhere, so that a
     /// session can start every instance's step before it waits for any (Gymnasium's
     /// `step_async`/`step_wait`): instances in worker processes then step at the same time.
@@ -202,6 +213,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn step(&mut self, action: &Value) -> Result<Step> {
         (**self).step(action)
+    }
+    fn reset_wide_seed(&mut self, seed: &[u8], options: &Dict) -> Result<(Value, Dict)> {
+        (**self).reset_wide_seed(seed, options)
     }
     fn step_async(&mut self, action: &Value) -> Result<Option<Step>> {
         (**self).step_async(action)

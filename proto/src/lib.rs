@@ -6,6 +6,7 @@
 //! - [`dtype`], [`tensor`], [`value`]: element types, raw little-endian tensors, nested values.
 //! - [`space`]: Gymnasium spaces — `contains`, seeded `sample`, `flatten`, batching.
 //! - [`env`]: the [`Env`] trait (Gymnasium's contract), [`EnvSpec`], factories and the registry.
+//! - [`seed`]: reset seeds of any size, as Gymnasium takes them.
 //! - [`wrappers`]: `TimeLimit` and `OrderEnforcing`, applied by the registry as `gymnasium.make`
 //!   applies them.
 //! - [`validate`]: action validation at the boundary (shape, dtype, NaN/Inf, bounds policy).
@@ -23,6 +24,7 @@ pub mod dtype;
 pub mod env;
 pub mod error;
 pub mod rollout;
+pub mod seed;
 pub mod space;
 pub mod tensor;
 pub mod validate;

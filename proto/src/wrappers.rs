@@ -40,6 +40,11 @@ impl<E: Env> Env for TimeLimit<E> {
         self.elapsed = 0;
         Ok(r)
     }
+    fn reset_wide_seed(&mut self, seed: &[u8], options: &Dict) -> Result<(Value, Dict)> {
+        let r = self.env.reset_wide_seed(seed, options)?;
+        self.elapsed = 0;
+        Ok(r)
+    }
     fn step(&mut self, action: &Value) -> Result<Step> {
         let s = self.env.step(action)?;
         Ok(self.count(s))
@@ -132,6 +137,9 @@ impl<E: Env> Env for StepDelay<E> {
     fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
         self.env.reset(seed, options)
     }
+    fn reset_wide_seed(&mut self, seed: &[u8], options: &Dict) -> Result<(Value, Dict)> {
+        self.env.reset_wide_seed(seed, options)
+    }
     fn step(&mut self, action: &Value) -> Result<Step> {
         std::thread::sleep(self.delay);
         self.env.step(action)
@@ -193,6 +201,12 @@ impl<E: Env> Env for OrderEnforcing<E> {
     }
     fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
         let r = self.env.reset(seed, options)?;
+        self.has_reset = true;
+        self.ended = false;
+        Ok(r)
+    }
+    fn reset_wide_seed(&mut self, seed: &[u8], options: &Dict) -> Result<(Value, Dict)> {
+        let r = self.env.reset_wide_seed(seed, options)?;
         self.has_reset = true;
         self.ended = false;
         Ok(r)

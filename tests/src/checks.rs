@@ -534,7 +534,12 @@ async fn pipelining(c: &Ctx) -> R {
     tx.send(pb::SessionRequest { id: 100, kind: Some(Req::Open(open)) }).await.map_err(|e| e.to_string())?;
     tx.send(pb::SessionRequest {
         id: 101,
-        kind: Some(Req::Reset(pb::ResetRequest { index: 0, seed: Some(c.opts.seed), options: None })),
+        kind: Some(Req::Reset(pb::ResetRequest {
+            index: 0,
+            seed: Some(c.opts.seed),
+            options: None,
+            wide_seed: Vec::new(),
+        })),
     })
     .await
     .map_err(|e| e.to_string())?;

@@ -408,7 +408,14 @@ async fn time_zenoh(env_id: &str, action: &Value, n: usize, config: Option<&std:
         session_id: open.session_id.clone(),
         request: Some(pb::SessionRequest { id: 0, kind: Some(kind) }),
     };
-    let reset = || pb::session_request::Kind::Reset(pb::ResetRequest { index: 0, seed: Some(0), options: None });
+    let reset = || {
+        pb::session_request::Kind::Reset(pb::ResetRequest {
+            index: 0,
+            seed: Some(0),
+            options: None,
+            wide_seed: Vec::new(),
+        })
+    };
     client.call(call(reset())).await?;
     let step = gymwire_bridge::grpc_client::step_request(0, action);
     let mut d = Vec::with_capacity(n);

@@ -274,7 +274,7 @@ impl Connection {
         let (observation, reward, state) = if st.needs_start {
             // The first step of a sequence ignores its actions (dm_env_rpc's rule).
             let seed = st.seed.take();
-            let reset = pb::ResetRequest { index: 0, seed, options: None };
+            let reset = pb::ResetRequest { index: 0, seed, options: None, wide_seed: Vec::new() };
             let Resp::Reset(r) = self.service.call(&world.name, Req::Reset(reset)).await? else {
                 return Err(unexpected("reset"));
             };

@@ -295,15 +295,34 @@ def test_constructor_arguments_are_checked_before_anything_is_opened() -> None:
             gymwire.RemoteEnv(other)
 
 
-def test_seeds_beyond_the_wire_are_refused_by_name() -> None:
-    with running("CartPole-v1") as address:
-        env = gymwire.RemoteEnv(address)
-        env.reset(seed=2**64 - 1)
+@pytest.mark.parametrize("vectorization_mode", ["sync", "async"])
+def test_seeds_of_any_size_reset_as_the_local_env_resets(vectorization_mode: str) -> None:
+    big = [2**64 - 1, 2**64, 2**64 + 12345, 3**200]
+    with running("CartPole-v1", vectorization_mode=vectorization_mode) as address:
+        env, local = gymwire.RemoteEnv(address), gym.make("CartPole-v1")
+        for seed in big:
+            remote_obs, _ = env.reset(seed=seed)
+            local_obs, _ = local.reset(seed=seed)
+            np.testing.assert_array_equal(remote_obs, local_obs, err_msg=f"seed {seed}")
+            # The local RNG is seeded as Gymnasium seeds it (check_env's rule).
+            fresh, _ = gym.utils.seeding.np_random(seed)
+            assert env.np_random.bit_generator.state == fresh.bit_generator.state
         before = env.np_random.bit_generator.state
-        with pytest.raises(errors.InvalidArgument, match=r"seed 18446744073709551616 is out of range"):
-            env.reset(seed=2**64)
+        for bad in (-1, 1.5, True):
+            with pytest.raises(errors.InvalidArgument, match="seed must be a non-negative int"):
+                env.reset(seed=bad)  # type: ignore[arg-type]
         assert env.np_random.bit_generator.state == before, "a refused reset changes nothing"
         env.close()
+        # Vector seeds: seed + i across 2**64, and lists mixing sizes and None.
+        vec = gymwire.RemoteVectorEnv(address, num_envs=3)
+        sync = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 3)
+        for seed in (2**64 - 2, [2**70, None, 5]):
+            a, _ = vec.reset(seed=seed)
+            b, _ = sync.reset(seed=seed)
+            if isinstance(seed, list):
+                a, b = np.delete(a, 1, axis=0), np.delete(b, 1, axis=0)  # the unseeded instance
+            np.testing.assert_array_equal(a, b, err_msg=f"seed {seed}")
+        vec.close()
 
 
 def test_spec_carries_the_served_limits_without_a_second_time_limit() -> None:

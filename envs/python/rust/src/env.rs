@@ -55,6 +55,24 @@ pub(crate) struct PyEnv {
 }
 
 impl PyEnv {
+    /// `env.reset(seed=seed, options=options)` with `seed` a Python int or `None`.
+    fn reset_with(&mut self, py: Python<'_>, seed: Bound<'_, PyAny>, options: &Dict) -> Result<(Value, Dict)> {
+        let kwargs = PyDict::new(py);
+        let set = |k: &str, v: Bound<'_, PyAny>| kwargs.set_item(k, v).map_err(|e| Error::Env(e.to_string()));
+        set("seed", seed)?;
+        if !options.is_empty() {
+            set("options", dict_to_py(py, options).map_err(|e| Error::Env(e.to_string()))?.into_any())?;
+        }
+        let out = self.call(py, intern!(py, "reset"), (), Some(&kwargs))?;
+        let id = &self.spec.id;
+        let (obs, info) = out
+            .extract::<(Bound<'_, PyAny>, Bound<'_, PyAny>)>()
+            .map_err(|_| bad_reply(id, "reset returned", format!("{out}; expected (observation, info)")))?;
+        let obs = value_from_py(&obs).map_err(|e| bad_reply(id, "reset's observation:", detail(&e)))?;
+        let info = dict_from_py(&info).map_err(|e| bad_reply(id, "reset's info:", detail(&e)))?;
+        Ok((obs, info))
+    }
+
     fn call<'py>(
         &self,
         py: Python<'py>,
@@ -76,20 +94,19 @@ impl Env for PyEnv {
 
     fn reset(&mut self, seed: Option<u64>, options: &Dict) -> Result<(Value, Dict)> {
         Python::attach(|py| {
-            let kwargs = PyDict::new(py);
-            let set = |k: &str, v: Bound<'_, PyAny>| kwargs.set_item(k, v).map_err(|e| Error::Env(e.to_string()));
-            set("seed", seed.into_pyobject(py).map_err(|e| Error::Env(e.to_string()))?.into_any())?;
-            if !options.is_empty() {
-                set("options", dict_to_py(py, options).map_err(|e| Error::Env(e.to_string()))?.into_any())?;
-            }
-            let out = self.call(py, intern!(py, "reset"), (), Some(&kwargs))?;
-            let id = &self.spec.id;
-            let (obs, info) = out
-                .extract::<(Bound<'_, PyAny>, Bound<'_, PyAny>)>()
-                .map_err(|_| bad_reply(id, "reset returned", format!("{out}; expected (observation, info)")))?;
-            let obs = value_from_py(&obs).map_err(|e| bad_reply(id, "reset's observation:", detail(&e)))?;
-            let info = dict_from_py(&info).map_err(|e| bad_reply(id, "reset's info:", detail(&e)))?;
-            Ok((obs, info))
+            let seed = seed.into_pyobject(py).map_err(|e| Error::Env(e.to_string()))?.into_any();
+            self.reset_with(py, seed, options)
+        })
+    }
+
+    fn reset_wide_seed(&mut self, seed: &[u8], options: &Dict) -> Result<(Value, Dict)> {
+        Python::attach(|py| {
+            // A Python int of any size, as Gymnasium takes it.
+            let seed = py
+                .get_type::<pyo3::types::PyInt>()
+                .call_method1(intern!(py, "from_bytes"), (PyBytes::new(py, seed), "little"))
+                .map_err(|e| Error::Env(e.to_string()))?;
+            self.reset_with(py, seed, options)
         })
     }
 

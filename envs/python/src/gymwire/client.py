@@ -157,14 +157,16 @@ class _Stream:
             self._core.close()
 
 
-def _wire_seed(seed: Any) -> int:
-    """A seed as the wire carries it (uint64). Gymnasium takes any non-negative int; the
-    protocol does not carry larger ones yet, so they are refused by name rather than by
-    protobuf's range check."""
+def _wire_seed(seed: Any) -> tuple[int | None, bytes]:
+    """A seed as the wire carries it: ``(n, b"")`` below 2**64 (``uint64``), ``(None, bytes)``
+    from 2**64 on (``wide_seed``, unsigned little-endian), as Gymnasium takes any non-negative
+    int. Checked here, before anything changes."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or int(seed) < 0:
+        raise InvalidArgument(f"seed must be a non-negative int, got {seed!r}")
     n = int(seed)
-    if not 0 <= n < 1 << 64:
-        raise InvalidArgument(f"seed {n} is out of range: a remote env takes seeds in [0, 2**64)")
-    return n
+    if n < 1 << 64:
+        return n, b""
+    return None, n.to_bytes((n.bit_length() + 7) // 8, "little")
 
 
 def _check_render_mode(render_mode: str | None) -> None:
@@ -296,7 +298,11 @@ class RemoteEnv(gym.Env):
         # The request is checked before anything changes, the local RNG included.
         req = env_pb2.ResetRequest(index=0, options=codec.dict_to_pb(options or {}))
         if seed is not None:
-            req.seed = _wire_seed(seed)
+            narrow, wide = _wire_seed(seed)
+            if wide:
+                req.wide_seed = wide
+            else:
+                req.seed = narrow
         super().reset(seed=seed)
         r = self._stream.call(reset=req)
         return codec.from_wire(self.observation_space, r.observation), codec.dict_from_pb(r.info)
@@ -479,8 +485,12 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         opts = dict(options or {})
         mask = opts.pop("reset_mask", None)
         req = env_pb2.ResetBatchRequest(options=codec.dict_to_pb(opts))
-        if isinstance(seed, int):
-            req.seed = _wire_seed(seed)
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            narrow, wide = _wire_seed(seed)
+            if wide:
+                req.wide_seed = wide
+            else:
+                req.seed = narrow
         elif seed is not None:
             if not isinstance(seed, (list, tuple)) or len(seed) != self.num_envs or not all(
                 s is None or (isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0) for s in seed
@@ -490,13 +500,16 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
                     f"got {seed!r}"
                 )
             # A None entry resets that instance without a seed, as SyncVectorEnv does.
-            req.seeds.extend(0 if s is None else _wire_seed(s) for s in seed)
+            wire = [(0, b"") if s is None else _wire_seed(s) for s in seed]
+            req.seeds.extend(n or 0 for n, _ in wire)
+            if any(w for _, w in wire):
+                req.wide_seeds.extend(w for _, w in wire)
             if any(s is None for s in seed):
                 req.unseeded.extend(s is None for s in seed)
         if mask is not None:
             req.reset_mask.extend(bool(m) for m in np.asarray(mask).reshape(-1))
         # Checked above before anything changes, the local RNG included.
-        super().reset(seed=seed if isinstance(seed, int) else None)
+        super().reset(seed=int(seed) if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) else None)
         r = self._stream.call(reset_batch=req)
         return codec.from_wire(self.observation_space, r.observations), self._infos(r.infos)
 

@@ -26,19 +26,19 @@ from gymwire.v1 import space_pb2 as gymwire_dot_v1_dot_space__pb2
 from gymwire.v1 import tensor_pb2 as gymwire_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14gymwire/v1/env.proto\x12\ngymwire.v1\x1a\x16gymwire/v1/space.proto\x1a\x17gymwire/v1/tensor.proto\"\xbd\x02\n\x07\x45nvSpec\x12\n\n\x02id\x18\x01 \x01(\t\x12,\n\x11observation_space\x18\x02 \x01(\x0b\x32\x11.gymwire.v1.Space\x12\'\n\x0c\x61\x63tion_space\x18\x03 \x01(\x0b\x32\x11.gymwire.v1.Space\x12\n\n\x02\x64t\x18\x04 \x01(\x01\x12\x1e\n\x11max_episode_steps\x18\x05 \x01(\rH\x00\x88\x01\x01\x12\x14\n\x0crender_modes\x18\x06 \x03(\t\x12\x12\n\nrender_fps\x18\x07 \x01(\x01\x12\x15\n\rmetadata_json\x18\x08 \x01(\t\x12\x1d\n\x10reward_threshold\x18\t \x01(\x01H\x01\x88\x01\x01\x12\x18\n\x10nondeterministic\x18\n \x01(\x08\x42\x14\n\x12_max_episode_stepsB\x13\n\x11_reward_threshold\"<\n\x10HandshakeRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12\x0e\n\x06\x65nv_id\x18\x02 \x01(\t\"\x81\x02\n\x11HandshakeResponse\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12\x14\n\x0c\x63\x61pabilities\x18\x02 \x03(\t\x12!\n\x04spec\x18\x03 \x01(\x0b\x32\x13.gymwire.v1.EnvSpec\x12\x10\n\x08num_envs\x18\x04 \x01(\r\x12\x14\n\x0cmax_num_envs\x18\x05 \x01(\r\x12\x35\n\raction_bounds\x18\x06 \x01(\x0e\x32\x1e.gymwire.v1.ActionBoundsPolicy\x12\x0f\n\x07\x65nv_ids\x18\x07 \x03(\t\x12\x0e\n\x06server\x18\x08 \x01(\t\x12\x19\n\x11max_message_bytes\x18\t \x01(\x04\"w\n\x0bOpenRequest\x12\x0e\n\x06\x65nv_id\x18\x01 \x01(\t\x12\x10\n\x08num_envs\x18\x02 \x01(\r\x12\x31\n\x0e\x61utoreset_mode\x18\x03 \x01(\x0e\x32\x19.gymwire.v1.AutoresetMode\x12\x13\n\x0brender_mode\x18\x04 \x01(\t\"T\n\x0cOpenResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x30\n\thandshake\x18\x02 \x01(\x0b\x32\x1d.gymwire.v1.HandshakeResponse\"\\\n\x0cResetRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x00\x88\x01\x01\x12!\n\x07options\x18\x03 \x01(\x0b\x32\x10.gymwire.v1.DictB\x07\n\x05_seed\"W\n\rResetResponse\x12&\n\x0bobservation\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x1e\n\x04info\x18\x02 \x01(\x0b\x32\x10.gymwire.v1.Dict\"?\n\x0bStepRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12!\n\x06\x61\x63tion\x18\x02 \x01(\x0b\x32\x11.gymwire.v1.Value\"\x8d\x01\n\x0cStepResponse\x12&\n\x0bobservation\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x0e\n\x06reward\x18\x02 \x01(\x01\x12\x12\n\nterminated\x18\x03 \x01(\x08\x12\x11\n\ttruncated\x18\x04 \x01(\x08\x12\x1e\n\x04info\x18\x05 \x01(\x0b\x32\x10.gymwire.v1.Dict\"\x87\x01\n\x11ResetBatchRequest\x12\x11\n\x04seed\x18\x01 \x01(\x04H\x00\x88\x01\x01\x12\r\n\x05seeds\x18\x02 \x03(\x04\x12!\n\x07options\x18\x03 \x01(\x0b\x32\x10.gymwire.v1.Dict\x12\x12\n\nreset_mask\x18\x04 \x03(\x08\x12\x10\n\x08unseeded\x18\x05 \x03(\x08\x42\x07\n\x05_seed\"^\n\x12ResetBatchResponse\x12\'\n\x0cobservations\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x1f\n\x05infos\x18\x02 \x03(\x0b\x32\x10.gymwire.v1.Dict\"6\n\x10StepBatchRequest\x12\"\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\"\x95\x01\n\x11StepBatchResponse\x12\'\n\x0cobservations\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x0f\n\x07rewards\x18\x02 \x03(\x01\x12\x12\n\nterminated\x18\x03 \x03(\x08\x12\x11\n\ttruncated\x18\x04 \x03(\x08\x12\x1f\n\x05infos\x18\x05 \x03(\x0b\x32\x10.gymwire.v1.Dict\"\x1e\n\rRenderRequest\x12\r\n\x05index\x18\x01 \x01(\r\"3\n\x0eRenderResponse\x12!\n\x05\x66rame\x18\x01 \x01(\x0b\x32\x12.gymwire.v1.Tensor\" \n\x0fGetStateRequest\x12\r\n\x05index\x18\x01 \x01(\r\"!\n\x10GetStateResponse\x12\r\n\x05state\x18\x01 \x01(\x0c\"/\n\x0fSetStateRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12\r\n\x05state\x18\x02 \x01(\x0c\"\x12\n\x10SetStateResponse\"\xb7\x01\n\x0e\x45nvAttrRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x1e\n\x02op\x18\x03 \x01(\x0e\x32\x12.gymwire.v1.AttrOp\x12$\n\x04\x61rgs\x18\x04 \x01(\x0b\x32\x16.gymwire.v1.TupleValue\x12 \n\x06kwargs\x18\x05 \x01(\x0b\x32\x10.gymwire.v1.Dict\x12 \n\x05value\x18\x06 \x01(\x0b\x32\x11.gymwire.v1.Value\"3\n\x0f\x45nvAttrResponse\x12 \n\x05value\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\"\x0e\n\x0c\x43loseRequest\"\x0f\n\rCloseResponse*e\n\x12\x41\x63tionBoundsPolicy\x12\x1d\n\x19\x41\x43TION_BOUNDS_UNSPECIFIED\x10\x00\x12\x18\n\x14\x41\x43TION_BOUNDS_REJECT\x10\x01\x12\x16\n\x12\x41\x43TION_BOUNDS_CLIP\x10\x02*\x88\x01\n\rAutoresetMode\x12\x1e\n\x1a\x41UTORESET_MODE_UNSPECIFIED\x10\x00\x12\x1c\n\x18\x41UTORESET_MODE_NEXT_STEP\x10\x01\x12\x1c\n\x18\x41UTORESET_MODE_SAME_STEP\x10\x02\x12\x1b\n\x17\x41UTORESET_MODE_DISABLED\x10\x03*U\n\x06\x41ttrOp\x12\x17\n\x13\x41TTR_OP_UNSPECIFIED\x10\x00\x12\x10\n\x0c\x41TTR_OP_CALL\x10\x01\x12\x0f\n\x0b\x41TTR_OP_GET\x10\x02\x12\x0f\n\x0b\x41TTR_OP_SET\x10\x03\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14gymwire/v1/env.proto\x12\ngymwire.v1\x1a\x16gymwire/v1/space.proto\x1a\x17gymwire/v1/tensor.proto\"\xbd\x02\n\x07\x45nvSpec\x12\n\n\x02id\x18\x01 \x01(\t\x12,\n\x11observation_space\x18\x02 \x01(\x0b\x32\x11.gymwire.v1.Space\x12\'\n\x0c\x61\x63tion_space\x18\x03 \x01(\x0b\x32\x11.gymwire.v1.Space\x12\n\n\x02\x64t\x18\x04 \x01(\x01\x12\x1e\n\x11max_episode_steps\x18\x05 \x01(\rH\x00\x88\x01\x01\x12\x14\n\x0crender_modes\x18\x06 \x03(\t\x12\x12\n\nrender_fps\x18\x07 \x01(\x01\x12\x15\n\rmetadata_json\x18\x08 \x01(\t\x12\x1d\n\x10reward_threshold\x18\t \x01(\x01H\x01\x88\x01\x01\x12\x18\n\x10nondeterministic\x18\n \x01(\x08\x42\x14\n\x12_max_episode_stepsB\x13\n\x11_reward_threshold\"<\n\x10HandshakeRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12\x0e\n\x06\x65nv_id\x18\x02 \x01(\t\"\x81\x02\n\x11HandshakeResponse\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12\x14\n\x0c\x63\x61pabilities\x18\x02 \x03(\t\x12!\n\x04spec\x18\x03 \x01(\x0b\x32\x13.gymwire.v1.EnvSpec\x12\x10\n\x08num_envs\x18\x04 \x01(\r\x12\x14\n\x0cmax_num_envs\x18\x05 \x01(\r\x12\x35\n\raction_bounds\x18\x06 \x01(\x0e\x32\x1e.gymwire.v1.ActionBoundsPolicy\x12\x0f\n\x07\x65nv_ids\x18\x07 \x03(\t\x12\x0e\n\x06server\x18\x08 \x01(\t\x12\x19\n\x11max_message_bytes\x18\t \x01(\x04\"w\n\x0bOpenRequest\x12\x0e\n\x06\x65nv_id\x18\x01 \x01(\t\x12\x10\n\x08num_envs\x18\x02 \x01(\r\x12\x31\n\x0e\x61utoreset_mode\x18\x03 \x01(\x0e\x32\x19.gymwire.v1.AutoresetMode\x12\x13\n\x0brender_mode\x18\x04 \x01(\t\"T\n\x0cOpenResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x30\n\thandshake\x18\x02 \x01(\x0b\x32\x1d.gymwire.v1.HandshakeResponse\"o\n\x0cResetRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12\x11\n\x04seed\x18\x02 \x01(\x04H\x00\x88\x01\x01\x12!\n\x07options\x18\x03 \x01(\x0b\x32\x10.gymwire.v1.Dict\x12\x11\n\twide_seed\x18\x04 \x01(\x0c\x42\x07\n\x05_seed\"W\n\rResetResponse\x12&\n\x0bobservation\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x1e\n\x04info\x18\x02 \x01(\x0b\x32\x10.gymwire.v1.Dict\"?\n\x0bStepRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12!\n\x06\x61\x63tion\x18\x02 \x01(\x0b\x32\x11.gymwire.v1.Value\"\x8d\x01\n\x0cStepResponse\x12&\n\x0bobservation\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x0e\n\x06reward\x18\x02 \x01(\x01\x12\x12\n\nterminated\x18\x03 \x01(\x08\x12\x11\n\ttruncated\x18\x04 \x01(\x08\x12\x1e\n\x04info\x18\x05 \x01(\x0b\x32\x10.gymwire.v1.Dict\"\xae\x01\n\x11ResetBatchRequest\x12\x11\n\x04seed\x18\x01 \x01(\x04H\x00\x88\x01\x01\x12\r\n\x05seeds\x18\x02 \x03(\x04\x12!\n\x07options\x18\x03 \x01(\x0b\x32\x10.gymwire.v1.Dict\x12\x12\n\nreset_mask\x18\x04 \x03(\x08\x12\x10\n\x08unseeded\x18\x05 \x03(\x08\x12\x11\n\twide_seed\x18\x06 \x01(\x0c\x12\x12\n\nwide_seeds\x18\x07 \x03(\x0c\x42\x07\n\x05_seed\"^\n\x12ResetBatchResponse\x12\'\n\x0cobservations\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x1f\n\x05infos\x18\x02 \x03(\x0b\x32\x10.gymwire.v1.Dict\"6\n\x10StepBatchRequest\x12\"\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\"\x95\x01\n\x11StepBatchResponse\x12\'\n\x0cobservations\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\x12\x0f\n\x07rewards\x18\x02 \x03(\x01\x12\x12\n\nterminated\x18\x03 \x03(\x08\x12\x11\n\ttruncated\x18\x04 \x03(\x08\x12\x1f\n\x05infos\x18\x05 \x03(\x0b\x32\x10.gymwire.v1.Dict\"\x1e\n\rRenderRequest\x12\r\n\x05index\x18\x01 \x01(\r\"3\n\x0eRenderResponse\x12!\n\x05\x66rame\x18\x01 \x01(\x0b\x32\x12.gymwire.v1.Tensor\" \n\x0fGetStateRequest\x12\r\n\x05index\x18\x01 \x01(\r\"!\n\x10GetStateResponse\x12\r\n\x05state\x18\x01 \x01(\x0c\"/\n\x0fSetStateRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12\r\n\x05state\x18\x02 \x01(\x0c\"\x12\n\x10SetStateResponse\"\xb7\x01\n\x0e\x45nvAttrRequest\x12\r\n\x05index\x18\x01 \x01(\r\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x1e\n\x02op\x18\x03 \x01(\x0e\x32\x12.gymwire.v1.AttrOp\x12$\n\x04\x61rgs\x18\x04 \x01(\x0b\x32\x16.gymwire.v1.TupleValue\x12 \n\x06kwargs\x18\x05 \x01(\x0b\x32\x10.gymwire.v1.Dict\x12 \n\x05value\x18\x06 \x01(\x0b\x32\x11.gymwire.v1.Value\"3\n\x0f\x45nvAttrResponse\x12 \n\x05value\x18\x01 \x01(\x0b\x32\x11.gymwire.v1.Value\"\x0e\n\x0c\x43loseRequest\"\x0f\n\rCloseResponse*e\n\x12\x41\x63tionBoundsPolicy\x12\x1d\n\x19\x41\x43TION_BOUNDS_UNSPECIFIED\x10\x00\x12\x18\n\x14\x41\x43TION_BOUNDS_REJECT\x10\x01\x12\x16\n\x12\x41\x43TION_BOUNDS_CLIP\x10\x02*\x88\x01\n\rAutoresetMode\x12\x1e\n\x1a\x41UTORESET_MODE_UNSPECIFIED\x10\x00\x12\x1c\n\x18\x41UTORESET_MODE_NEXT_STEP\x10\x01\x12\x1c\n\x18\x41UTORESET_MODE_SAME_STEP\x10\x02\x12\x1b\n\x17\x41UTORESET_MODE_DISABLED\x10\x03*U\n\x06\x41ttrOp\x12\x17\n\x13\x41TTR_OP_UNSPECIFIED\x10\x00\x12\x10\n\x0c\x41TTR_OP_CALL\x10\x01\x12\x0f\n\x0b\x41TTR_OP_GET\x10\x02\x12\x0f\n\x0b\x41TTR_OP_SET\x10\x03\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'gymwire.v1.env_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_ACTIONBOUNDSPOLICY']._serialized_start=2263
-  _globals['_ACTIONBOUNDSPOLICY']._serialized_end=2364
-  _globals['_AUTORESETMODE']._serialized_start=2367
-  _globals['_AUTORESETMODE']._serialized_end=2503
-  _globals['_ATTROP']._serialized_start=2505
-  _globals['_ATTROP']._serialized_end=2590
+  _globals['_ACTIONBOUNDSPOLICY']._serialized_start=2321
+  _globals['_ACTIONBOUNDSPOLICY']._serialized_end=2422
+  _globals['_AUTORESETMODE']._serialized_start=2425
+  _globals['_AUTORESETMODE']._serialized_end=2561
+  _globals['_ATTROP']._serialized_start=2563
+  _globals['_ATTROP']._serialized_end=2648
   _globals['_ENVSPEC']._serialized_start=86
   _globals['_ENVSPEC']._serialized_end=403
   _globals['_HANDSHAKEREQUEST']._serialized_start=405
@@ -50,39 +50,39 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_OPENRESPONSE']._serialized_start=848
   _globals['_OPENRESPONSE']._serialized_end=932
   _globals['_RESETREQUEST']._serialized_start=934
-  _globals['_RESETREQUEST']._serialized_end=1026
-  _globals['_RESETRESPONSE']._serialized_start=1028
-  _globals['_RESETRESPONSE']._serialized_end=1115
-  _globals['_STEPREQUEST']._serialized_start=1117
-  _globals['_STEPREQUEST']._serialized_end=1180
-  _globals['_STEPRESPONSE']._serialized_start=1183
-  _globals['_STEPRESPONSE']._serialized_end=1324
-  _globals['_RESETBATCHREQUEST']._serialized_start=1327
-  _globals['_RESETBATCHREQUEST']._serialized_end=1462
-  _globals['_RESETBATCHRESPONSE']._serialized_start=1464
-  _globals['_RESETBATCHRESPONSE']._serialized_end=1558
-  _globals['_STEPBATCHREQUEST']._serialized_start=1560
-  _globals['_STEPBATCHREQUEST']._serialized_end=1614
-  _globals['_STEPBATCHRESPONSE']._serialized_start=1617
-  _globals['_STEPBATCHRESPONSE']._serialized_end=1766
-  _globals['_RENDERREQUEST']._serialized_start=1768
-  _globals['_RENDERREQUEST']._serialized_end=1798
-  _globals['_RENDERRESPONSE']._serialized_start=1800
-  _globals['_RENDERRESPONSE']._serialized_end=1851
-  _globals['_GETSTATEREQUEST']._serialized_start=1853
-  _globals['_GETSTATEREQUEST']._serialized_end=1885
-  _globals['_GETSTATERESPONSE']._serialized_start=1887
-  _globals['_GETSTATERESPONSE']._serialized_end=1920
-  _globals['_SETSTATEREQUEST']._serialized_start=1922
-  _globals['_SETSTATEREQUEST']._serialized_end=1969
-  _globals['_SETSTATERESPONSE']._serialized_start=1971
-  _globals['_SETSTATERESPONSE']._serialized_end=1989
-  _globals['_ENVATTRREQUEST']._serialized_start=1992
-  _globals['_ENVATTRREQUEST']._serialized_end=2175
-  _globals['_ENVATTRRESPONSE']._serialized_start=2177
-  _globals['_ENVATTRRESPONSE']._serialized_end=2228
-  _globals['_CLOSEREQUEST']._serialized_start=2230
-  _globals['_CLOSEREQUEST']._serialized_end=2244
-  _globals['_CLOSERESPONSE']._serialized_start=2246
-  _globals['_CLOSERESPONSE']._serialized_end=2261
+  _globals['_RESETREQUEST']._serialized_end=1045
+  _globals['_RESETRESPONSE']._serialized_start=1047
+  _globals['_RESETRESPONSE']._serialized_end=1134
+  _globals['_STEPREQUEST']._serialized_start=1136
+  _globals['_STEPREQUEST']._serialized_end=1199
+  _globals['_STEPRESPONSE']._serialized_start=1202
+  _globals['_STEPRESPONSE']._serialized_end=1343
+  _globals['_RESETBATCHREQUEST']._serialized_start=1346
+  _globals['_RESETBATCHREQUEST']._serialized_end=1520
+  _globals['_RESETBATCHRESPONSE']._serialized_start=1522
+  _globals['_RESETBATCHRESPONSE']._serialized_end=1616
+  _globals['_STEPBATCHREQUEST']._serialized_start=1618
+  _globals['_STEPBATCHREQUEST']._serialized_end=1672
+  _globals['_STEPBATCHRESPONSE']._serialized_start=1675
+  _globals['_STEPBATCHRESPONSE']._serialized_end=1824
+  _globals['_RENDERREQUEST']._serialized_start=1826
+  _globals['_RENDERREQUEST']._serialized_end=1856
+  _globals['_RENDERRESPONSE']._serialized_start=1858
+  _globals['_RENDERRESPONSE']._serialized_end=1909
+  _globals['_GETSTATEREQUEST']._serialized_start=1911
+  _globals['_GETSTATEREQUEST']._serialized_end=1943
+  _globals['_GETSTATERESPONSE']._serialized_start=1945
+  _globals['_GETSTATERESPONSE']._serialized_end=1978
+  _globals['_SETSTATEREQUEST']._serialized_start=1980
+  _globals['_SETSTATEREQUEST']._serialized_end=2027
+  _globals['_SETSTATERESPONSE']._serialized_start=2029
+  _globals['_SETSTATERESPONSE']._serialized_end=2047
+  _globals['_ENVATTRREQUEST']._serialized_start=2050
+  _globals['_ENVATTRREQUEST']._serialized_end=2233
+  _globals['_ENVATTRRESPONSE']._serialized_start=2235
+  _globals['_ENVATTRRESPONSE']._serialized_end=2286
+  _globals['_CLOSEREQUEST']._serialized_start=2288
+  _globals['_CLOSEREQUEST']._serialized_end=2302
+  _globals['_CLOSERESPONSE']._serialized_start=2304
+  _globals['_CLOSERESPONSE']._serialized_end=2319
 # @@protoc_insertion_point(module_scope)

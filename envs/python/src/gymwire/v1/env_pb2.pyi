@@ -115,14 +115,16 @@ class OpenResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., handshake: _Optional[_Union[HandshakeResponse, _Mapping]] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
-    __slots__ = ("index", "seed", "options")
+    __slots__ = ("index", "seed", "options", "wide_seed")
     INDEX_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
+    WIDE_SEED_FIELD_NUMBER: _ClassVar[int]
     index: int
     seed: int
     options: _tensor_pb2.Dict
-    def __init__(self, index: _Optional[int] = ..., seed: _Optional[int] = ..., options: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ...) -> None: ...
+    wide_seed: bytes
+    def __init__(self, index: _Optional[int] = ..., seed: _Optional[int] = ..., options: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ..., wide_seed: _Optional[bytes] = ...) -> None: ...
 
 class ResetResponse(_message.Message):
     __slots__ = ("observation", "info")
@@ -155,18 +157,22 @@ class StepResponse(_message.Message):
     def __init__(self, observation: _Optional[_Union[_tensor_pb2.Value, _Mapping]] = ..., reward: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., info: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ...) -> None: ...
 
 class ResetBatchRequest(_message.Message):
-    __slots__ = ("seed", "seeds", "options", "reset_mask", "unseeded")
+    __slots__ = ("seed", "seeds", "options", "reset_mask", "unseeded", "wide_seed", "wide_seeds")
     SEED_FIELD_NUMBER: _ClassVar[int]
     SEEDS_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     RESET_MASK_FIELD_NUMBER: _ClassVar[int]
     UNSEEDED_FIELD_NUMBER: _ClassVar[int]
+    WIDE_SEED_FIELD_NUMBER: _ClassVar[int]
+    WIDE_SEEDS_FIELD_NUMBER: _ClassVar[int]
     seed: int
     seeds: _containers.RepeatedScalarFieldContainer[int]
     options: _tensor_pb2.Dict
     reset_mask: _containers.RepeatedScalarFieldContainer[bool]
     unseeded: _containers.RepeatedScalarFieldContainer[bool]
-    def __init__(self, seed: _Optional[int] = ..., seeds: _Optional[_Iterable[int]] = ..., options: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ..., reset_mask: _Optional[_Iterable[bool]] = ..., unseeded: _Optional[_Iterable[bool]] = ...) -> None: ...
+    wide_seed: bytes
+    wide_seeds: _containers.RepeatedScalarFieldContainer[bytes]
+    def __init__(self, seed: _Optional[int] = ..., seeds: _Optional[_Iterable[int]] = ..., options: _Optional[_Union[_tensor_pb2.Dict, _Mapping]] = ..., reset_mask: _Optional[_Iterable[bool]] = ..., unseeded: _Optional[_Iterable[bool]] = ..., wide_seed: _Optional[bytes] = ..., wide_seeds: _Optional[_Iterable[bytes]] = ...) -> None: ...
 
 class ResetBatchResponse(_message.Message):
     __slots__ = ("observations", "infos")
