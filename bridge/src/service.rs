@@ -249,15 +249,15 @@ const SLOW_CALL: Duration = Duration::from_millis(1);
 
 /// Answers `req`. Long calls of a session whose env has proven slow leave the async worker
 /// (`block_in_place`, about 30 µs here); for fast envs that hand-off would cost more than the
-/// call itself, so they run inline until one takes longer than [`SLOW_CALL`].
+/// call itself, so they run inline while the last long call took at most [`SLOW_CALL`].
 fn respond(session: &mut Session, req: Req, slow: &mut bool) -> Result<Resp> {
-    if *slow && is_long(&req) {
-        return run_env(|| session.handle(req));
-    }
+    let long = is_long(&req);
     let t0 = Instant::now();
-    let r = session.handle(req);
-    if t0.elapsed() > SLOW_CALL {
-        *slow = true;
+    let r = if *slow && long { run_env(|| session.handle(req)) } else { session.handle(req) };
+    // Judged again by every long call: one slow call (a cold first reset of many instances)
+    // does not send every later batch through the hand-off.
+    if long || !*slow {
+        *slow = t0.elapsed() > SLOW_CALL;
     }
     r
 }
