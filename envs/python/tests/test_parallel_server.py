@@ -11,7 +11,6 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
@@ -37,19 +36,12 @@ def replay(address: str, n: int, steps: int, mode: AutoresetMode, seed: int = 5)
     env = gymwire.RemoteVectorEnv(address, num_envs=n, autoreset_mode=mode)
     try:
         out: list[object] = list(env.reset(seed=seed))
-        rng = np.random.default_rng(0)
+        env.action_space.seed(0)
         for _ in range(steps):
-            out.extend(env.step(np.stack([_action(env, rng) for _ in range(n)])))
+            out.extend(env.step(env.action_space.sample()))
         return out
     finally:
         env.close()
-
-
-def _action(env: gymwire.RemoteVectorEnv, rng: np.random.Generator) -> np.ndarray:
-    space = env.single_action_space
-    if isinstance(space, gym.spaces.Discrete):
-        return np.int64(rng.integers(space.n))
-    return rng.uniform(space.low, space.high).astype(space.dtype)
 
 
 def assert_same(a: object, b: object, where: str = "") -> None:
@@ -72,14 +64,15 @@ def assert_same(a: object, b: object, where: str = "") -> None:
         assert a == b and type(a) is type(b), f"{where}: {a!r} != {b!r}"
 
 
-@pytest.mark.parametrize("env_id,steps", [("CartPole-v1", 120), ("Reacher-v5", 60)])
+@pytest.mark.parametrize("env_id,steps", [("CartPole-v1", 120), ("Reacher-v5", 60), ("nested_env:NestedEnv", 60)])
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
 def test_parallel_stepping_replays_sequential_stepping_bit_for_bit(env_id: str, steps: int,
                                                                    mode: AutoresetMode) -> None:
     with serving(env_id, num_envs=3) as par, serving(env_id, num_envs=3, vectorization_mode="sync") as seq:
         assert par.workers is not None and len(par.workers.pids) == 3
         assert seq.workers is None
-        # CartPole's episodes end within 120 random steps: the autoreset paths run too.
+        # CartPole's and the nested env's episodes end within these steps: the autoreset paths
+        # run too; the nested env's infos carry Python scalars, None, lists and nested dicts.
         assert_same(replay(par.address, 3, steps, mode), replay(seq.address, 3, steps, mode))
 
 
@@ -99,6 +92,19 @@ def test_instances_step_at_the_same_time_each_in_its_own_process() -> None:
             assert per_batch < 0.6, f"a batch of 4 took {per_batch:.2f} s; each step sleeps 0.25 s"
         finally:
             env.close()
+
+
+def test_render_modes_reach_the_workers() -> None:
+    with serving("nested_env:NestedEnv", num_envs=2) as par, \
+            serving("nested_env:NestedEnv", vectorization_mode="sync") as seq:
+        frames = []
+        for address in (par.address, seq.address):
+            env = gymwire.RemoteVectorEnv(address, num_envs=2, render_mode="rgb_array")
+            env.reset(seed=9)
+            frames.append(env.render())
+            env.close()
+        assert_same(frames[0], frames[1], "frames")
+        assert frames[0][0].dtype == np.uint8 and frames[0][0].ndim == 3
 
 
 def test_single_env_rollouts_and_state_match_a_sync_server() -> None:
@@ -161,6 +167,22 @@ def test_bad_configurations_are_refused_before_anything_starts() -> None:
         serve("CartPole-v1", options=ServerOptions(num_envs=2, vectorization_mode="threads"))
     with pytest.raises(InvalidArgument, match="not JSON.*vectorization_mode='sync'"):
         serve("slow_env:SlowEnv", options=ServerOptions(num_envs=2, env_kwargs={"delay": object()}))
+
+
+def test_a_worker_that_cannot_start_is_an_env_failure_and_leaves_nothing_behind() -> None:
+    import glob
+    import tempfile
+
+    from gymwire.errors import EnvFailure
+    from gymwire.workers import WorkerPool
+
+    dirs = lambda: set(glob.glob(os.path.join(tempfile.gettempdir(), "gymwire-workers-*")))  # noqa: E731
+    before = dirs()
+    with pytest.raises(EnvFailure, match=r"exited with status 1 before it served; its error is in the log above"):
+        WorkerPool("no_such_module_anywhere:Env", {}, 1 << 20, size=2)
+    with pytest.raises(EnvFailure, match=r"did not start serving within 0 s"):
+        WorkerPool("CartPole-v1", {}, 1 << 20, size=1, start_timeout=0.01)
+    assert dirs() == before, "the sockets' directories are removed"
 
 
 def test_gymwire_serve_num_envs_runs_workers_and_stops_them() -> None:

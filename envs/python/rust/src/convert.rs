@@ -307,19 +307,23 @@ pub(crate) fn dict_to_py<'py>(py: Python<'py>, d: &Dict) -> PyResult<Bound<'py, 
     Ok(out)
 }
 
-/// A value of `space` as what a Gymnasium env of that space takes: arrays for Box,
+/// A value of `space` as what a Gymnasium env of that space takes or returns: arrays for Box,
 /// MultiDiscrete and MultiBinary (0-d too), NumPy integer scalars for Discrete, dicts in the
-/// space's key order, tuples, strings. The value is already checked against the space.
+/// value's key order, tuples, strings; Python scalars stay Python scalars.
 pub(crate) fn value_to_py_in<'py>(py: Python<'py>, space: &Space, v: &Value) -> PyResult<Bound<'py, PyAny>> {
     match (space, v) {
         (_, Value::Tensor(t)) if t.python_scalar() => python_scalar(py, t),
         (Space::Discrete { .. }, Value::Tensor(t)) => tensor_to_array(py, t)?.get_item(PyTuple::empty(py)),
         (Space::Dict(entries), Value::Dict(d)) => {
+            // In the value's own order, as it was sent; a key the space lacks (an env's
+            // observation out of its space) decodes without one.
             let out = PyDict::new(py);
-            for (k, s) in entries {
-                if let Some(x) = d.get(k) {
-                    out.set_item(k, value_to_py_in(py, s, x)?)?;
-                }
+            for (k, x) in d.iter() {
+                let v = match entries.iter().find(|(name, _)| name == k) {
+                    Some((_, s)) => value_to_py_in(py, s, x)?,
+                    None => value_to_py(py, x)?,
+                };
+                out.set_item(k, v)?;
             }
             Ok(out.into_any())
         }

@@ -22,5 +22,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<server::Service>()?;
     m.add_class::<server::Server>()?;
     m.add("TransportError", m.py().get_type::<stream::TransportError>())?;
+    m.add("RemoteError", m.py().get_type::<stream::RemoteError>())?;
     Ok(())
 }

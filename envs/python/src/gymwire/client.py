@@ -129,12 +129,11 @@ class _Stream:
         return self.send(service_pb2.SessionRequest(**kind))
 
     def send(self, req: service_pb2.SessionRequest) -> Any:
-        """Sends a prepared request (its id is set here) and returns the reply's payload."""
+        """Sends a prepared request (the Rust stream numbers it) and returns the reply's payload."""
         with self._lock:
             if self.closed:
                 raise Unavailable("the session is closed")
-            req.id = self._next_id
-            self._next_id += 1
+            self._next_id += 1  # the calls made: the first one's failure gets the TLS hints
             try:
                 data = self._core.send(req.SerializeToString())
             except _core.TransportError as e:
@@ -145,6 +144,21 @@ class _Stream:
         if which == "error":
             raise from_status(resp.error.code, resp.error.message)
         return getattr(resp, which)
+
+    def typed(self, method: str, *args: Any) -> Any:
+        """A call the Rust stream converts itself (``step``, ``step_batch``): the request is built
+        and the reply decoded in Rust, as a local env's values; an error reply raises."""
+        with self._lock:
+            if self.closed:
+                raise Unavailable("the session is closed")
+            self._next_id += 1
+            try:
+                return getattr(self._core, method)(*args)
+            except _core.RemoteError as e:
+                raise from_status(*e.args) from None
+            except _core.TransportError as e:
+                self.closed = True
+                raise self._transport_error(*e.args) from None
 
     def close(self) -> None:
         if not self.closed:
@@ -248,6 +262,7 @@ class RemoteEnv(gym.Env):
         spec = hs.spec
         self.observation_space = codec.space_from_pb(spec.observation_space)
         self.action_space = codec.space_from_pb(spec.action_space)
+        self._stream._core.set_observation_space(self.observation_space)
         self.remote_spec = {
             "id": spec.id,
             "max_episode_steps": spec.max_episode_steps if spec.HasField("max_episode_steps") else None,
@@ -310,12 +325,7 @@ class RemoteEnv(gym.Env):
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """``env.step``: the action is checked as a local env of the action space checks it and
         converted to the space's dtype before it is sent (:func:`gymwire.codec.to_action`)."""
-        req = service_pb2.SessionRequest()
-        # Filled in place: a submessage passed to a constructor is copied.
-        codec.fill_value(req.step.action, codec.to_action(self.action_space, action))
-        r = self._stream.send(req)
-        obs = codec.from_wire(self.observation_space, r.observation)
-        return obs, float(r.reward), bool(r.terminated), bool(r.truncated), codec.dict_from_pb(r.info)
+        return self._stream.typed("step", 0, codec.to_action(self.action_space, action))
 
     def render(self) -> np.ndarray | None:
         """The remote frame, or ``None`` without a render mode (as Gymnasium envs do)."""
@@ -461,6 +471,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         self.single_observation_space = codec.space_from_pb(spec.observation_space)
         self.single_action_space = codec.space_from_pb(spec.action_space)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self._stream._core.set_observation_space(self.observation_space)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self.metadata = {
             **json.loads(spec.metadata_json or "{}"),
@@ -472,9 +483,10 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
         self._closed = False
 
     def _infos(self, infos: list[Any]) -> dict[str, Any]:
+        """Gymnasium's vector infos from one info per instance (dicts, or wire dicts)."""
         out: dict[str, Any] = {}
         for i, d in enumerate(infos):
-            info = codec.dict_from_pb(d)
+            info = d if isinstance(d, dict) else codec.dict_from_pb(d)
             if info:
                 out = self._add_info(out, info, i)
         return out
@@ -515,15 +527,9 @@ class RemoteVectorEnv(gym.vector.VectorEnv):
 
     def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """``VectorEnv.step`` with batched actions."""
-        a = codec.to_action(self.action_space, actions)
-        r = self._stream.call(step_batch=env_pb2.StepBatchRequest(actions=codec.value_to_pb(a)))
-        return (
-            codec.from_wire(self.observation_space, r.observations),
-            np.asarray(r.rewards, dtype=np.float64),
-            np.asarray(r.terminated, dtype=np.bool_),
-            np.asarray(r.truncated, dtype=np.bool_),
-            self._infos(r.infos),
-        )
+        obs, rewards, terminated, truncated, infos = self._stream.typed(
+            "step_batch", codec.to_action(self.action_space, actions))
+        return obs, rewards, terminated, truncated, self._infos(infos)
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         """One frame per instance (as ``SyncVectorEnv.render``), or ``None`` without a render mode."""
