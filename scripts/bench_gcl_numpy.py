@@ -27,7 +27,6 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-
 # ----------------------------------------------------------------------------- inputs
 
 def load(d):
@@ -65,7 +64,7 @@ class Policy:
 
 def compute_costs(prev, Cm, cv, eta, nu):
     """GPS Algorithm.compute_costs: (C - eta log p_prev) / (eta + nu), quadratized."""
-    T, dU, dX = prev.T, prev.dU, prev.dX
+    T, dU = prev.T, prev.dU
     fCm = np.zeros(Cm.shape)
     fcv = np.zeros(cv.shape)
     eye = np.eye(dU)
@@ -452,7 +451,8 @@ def main():
     order = ["backward", "forward", "kl", "update", "prior_update", "em_iteration", "fit_dynamics"]
     print(f"NumPy {np.__version__}, 1 thread (OMP/OPENBLAS/MKL_NUM_THREADS=1); Rust 1 thread")
     print(f"core: {m['cpu_model']}, {m['isa']}, nominal {m['ghz']:.2f} GHz → peak {m['peak_gflops']:.1f} GFLOP/s "
-          f"({m['flop_per_cycle']:.0f} FLOP/cycle); GEMM 256³: Rust {m['gemm_gflops']:.1f}, NumPy {np_gemm:.1f} GFLOP/s")
+          f"({m['flop_per_cycle']:.0f} FLOP/cycle); GEMM 256³: Rust {m['gemm_gflops']:.1f}, "
+          f"NumPy {np_gemm:.1f} GFLOP/s")
     print(f"η search: Rust {res['iterations']} iterations, NumPy {uit}; prior update: Rust {res['prior_iterations']} "
           f"EM iterations, NumPy {len(plls)}; GMM {data.shape[0]} points × {data.shape[1]}, K = {K}")
     print()

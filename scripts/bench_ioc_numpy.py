@@ -42,7 +42,7 @@ def load(d):
 
 def blocks(h):
     """(name, shape) of each block of theta, in its flat layout; checks the header is consistent."""
-    layers, out = [tuple(l) for l in h["layers"]], []
+    layers, out = [tuple(layer) for layer in h["layers"]], []
     prev = h["dx"]
     for i, (o, n) in enumerate(layers, 1):
         if n != prev:
@@ -74,10 +74,10 @@ def loss_and_grad(theta, spec, X, B, T, action_cost, log_q, nd, lcr_w, mono_w, m
     # Forward; keep each layer's input (for dW) and pre-activation (for the ReLU mask).
     inputs, pre = [X], []
     h = X
-    for l in range(L):
-        a = h @ Ws[l].T
-        a += bs[l]
-        if l < L - 1:
+    for k in range(L):
+        a = h @ Ws[k].T
+        a += bs[k]
+        if k < L - 1:
             pre.append(a)
             h = np.maximum(a, 0.0)
             inputs.append(h)
@@ -118,12 +118,12 @@ def loss_and_grad(theta, spec, X, B, T, action_cost, log_q, nd, lcr_w, mono_w, m
     grads = [None] * len(spec)
     grads[-2], grads[-1] = dr.T @ y, dr.sum(axis=0)
     dh = dr @ A
-    for l in range(L - 1, -1, -1):
-        if l < L - 1:
-            dh *= pre[l] > 0.0  # relu'(0) = 0
-        grads[2 * l], grads[2 * l + 1] = dh.T @ inputs[l], dh.sum(axis=0)
-        if l > 0:
-            dh = dh @ Ws[l]
+    for k in range(L - 1, -1, -1):
+        if k < L - 1:
+            dh *= pre[k] > 0.0  # relu'(0) = 0
+        grads[2 * k], grads[2 * k + 1] = dh.T @ inputs[k], dh.sum(axis=0)
+        if k > 0:
+            dh = dh @ Ws[k]
     grad = np.concatenate([gr.ravel() for gr in grads])
     return loss, dict(demo_cost=demo_cost, log_partition=log_partition, lcr=lcr, mono=mono), grad
 
@@ -143,9 +143,9 @@ def main():
         sys.exit(f"states has shape {states.shape}, header says {(B, T, dx)}")
     X = np.ascontiguousarray(states.reshape(B * T, dx))
     theta = arr["theta"].reshape(-1)
-    call = (lambda: loss_and_grad(theta, spec, X, B, T, arr["action_cost"].reshape(-1),
-                                  arr["log_q"].reshape(-1), nd, h["lcr_weight"], h["mono_weight"],
-                                  h["mono_margin"]))
+    def call():
+        return loss_and_grad(theta, spec, X, B, T, arr["action_cost"].reshape(-1), arr["log_q"].reshape(-1), nd,
+                             h["lcr_weight"], h["mono_weight"], h["mono_margin"])
 
     loss, parts, grad = call()
     res = h.get("results", {})

@@ -48,7 +48,8 @@ server.wait()
 def stats(d: list[float]) -> dict[str, float]:
     """p50, p99 and mean in µs, the first tenth (warm-up) dropped."""
     a = np.sort(np.asarray(d[len(d) // 10 :])) * 1e6
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean()), "n": len(a)}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean()),
+            "n": len(a)}
 
 
 def time_steps(env: gym.Env, n: int, seed: int = 0) -> list[float]:
@@ -83,11 +84,13 @@ def stop(proc: subprocess.Popen[str]) -> None:
         proc.kill()
 
 
-def rollout_request(dx: int, du: int, low: np.ndarray, high: np.ndarray, k: int, horizon: int = 100) -> rollout_pb2.RolloutRequest:
+def rollout_request(dx: int, du: int, low: np.ndarray, high: np.ndarray, k: int,
+                    horizon: int = 100) -> rollout_pb2.RolloutRequest:
     mid = np.where(np.isfinite(low) & np.isfinite(high), (low + high) / 2, 0.0)
     f = lambda a: codec.tensor_to_pb(np.ascontiguousarray(a, dtype=np.float64))  # noqa: E731
     ctrl = rollout_pb2.LinearGaussianController(
-        gain=f(np.zeros((horizon, du, dx))), bias=f(np.tile(mid, (horizon, 1))), chol=f(np.tile(0.1 * np.eye(du), (horizon, 1, 1)))
+        gain=f(np.zeros((horizon, du, dx))), bias=f(np.tile(mid, (horizon, 1))),
+        chol=f(np.tile(0.1 * np.eye(du), (horizon, 1, 1))),
     )
     specs = [rollout_pb2.RolloutSpec(reset_seed=j, noise_seed=j) for j in range(k)]
     return rollout_pb2.RolloutRequest(controller=ctrl, rollouts=specs, horizon=horizon)
@@ -127,7 +130,7 @@ def bench_env(env_id: str, steps: int, rollouts: int) -> dict[str, Any]:
     for e in range(max(rollouts // 2, 10)):
         t0 = time.perf_counter()
         local.reset(seed=e)
-        for i, a in enumerate(acts):
+        for i, a in enumerate(acts):  # noqa: B007 - i counts the steps run, read after the loop
             _, _, term, trunc, _ = local.step(a)
             if term or trunc:
                 break
@@ -185,12 +188,13 @@ def bench_env(env_id: str, steps: int, rollouts: int) -> dict[str, Any]:
         remote.close()
         gw = REPO / "target" / "release" / "gymwire"
         if gw.exists():
-            out = subprocess.run([str(gw), "bench", address, "--steps", str(steps), "--rollouts", str(rollouts), "--batch", "1", "--json"],
-                                 capture_output=True, text=True, timeout=600)
+            out = subprocess.run([str(gw), "bench", address, "--steps", str(steps), "--rollouts", str(rollouts),
+                                  "--batch", "1", "--json"], capture_output=True, text=True, timeout=600)
             j = json.loads(out.stdout.strip().splitlines()[-1])
             for r in j["rows"]:
-                if r["name"] in ("gRPC session stream step", "server-side rollout, T = 100", "raw TCP ping-pong"[:0] or "gRPC unary step"):
-                    rows[f"Rust client: {r['name']}"] = {"p50": r["p50_us"], "p99": r["p99_us"], "mean": r["mean_us"], "n": r["n"]}
+                if r["name"] in ("gRPC session stream step", "server-side rollout, T = 100", "gRPC unary step"):
+                    rows[f"Rust client: {r['name']}"] = {"p50": r["p50_us"], "p99": r["p99_us"], "mean": r["mean_us"],
+                                                         "n": r["n"]}
     finally:
         stop(proc)
 
@@ -245,14 +249,16 @@ def main() -> int:
                    default=["CartPole-v1", "Reacher-v5", "gymwire/Reacher3Link-v0", "gymwire/PegInsertion-v0"])
     p.add_argument("--json", type=Path)
     a = p.parse_args()
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+               f"Python {platform.python_version()}")
     results = {}
     for env_id in a.envs:
         rows = bench_env(env_id, a.steps, a.rollouts)
         results[env_id] = rows
         inproc = rows["in-process step"]
         episode = next(v for k, v in rows.items() if k.startswith("in-process episode"))
-        print(f"\n### {env_id}\n\n| measurement | p50 µs | p99 µs | mean µs | vs in-process |\n|---|---:|---:|---:|---:|")
+        print(f"\n### {env_id}\n\n| measurement | p50 µs | p99 µs | mean µs | vs in-process |\n"
+              "|---|---:|---:|---:|---:|")
         for name, s in rows.items():
             if "error" in s:
                 print(f"| {name} | failed: {s['error']} | | | |")

@@ -170,10 +170,13 @@ def _address(request: pytest.FixtureRequest, servers: dict[str, str]) -> None:
 for _server in ("native", "mujoco"):
     for _base in (_CreateDestroyWorld, _JoinLeaveWorld, _Reset, _ResetWorld, _Step):
         _name = f"Test{_base.__name__.lstrip('_')}_{_server}"
-        globals()[_name] = pytest.mark.usefixtures("_address")(type(_name, (_base,), {"server": _server, "__test__": True}))
+        # No module-level name but this one: pytest collects any class marked __test__.
+        globals()[_name] = pytest.mark.usefixtures("_address")(
+            type(_name, (_base,), {"server": _server, "__test__": True}))
 
 
-def open_world(address: str, **settings: object) -> tuple[dm_connection.Connection, dm_env_rpc_pb2.ActionObservationSpecs]:
+def open_world(address: str,
+               **settings: object) -> tuple[dm_connection.Connection, dm_env_rpc_pb2.ActionObservationSpecs]:
     conn = dm_connection.create_secure_channel_and_connect(address, grpc.local_channel_credentials())
     packed = {k: tensor_utils.pack_tensor(v) for k, v in settings.items()}
     world = conn.send(dm_env_rpc_pb2.CreateWorldRequest(settings=packed)).world_name
@@ -274,10 +277,9 @@ def test_rollout_extension_runs_a_server_side_rollout(servers: dict[str, str]) -
 def test_the_vendored_proto_is_the_wheels() -> None:
     """proto/dm_env_rpc/v1/dm_env_rpc.proto compiles to the descriptor the wheel was built from
     (json names aside, which protoc derives)."""
+    import grpc_tools
     from dm_env_rpc.v1 import dm_env_rpc_pb2 as wheel_pb2
     from grpc_tools import protoc
-
-    import grpc_tools
 
     wheel = descriptor_pb2.FileDescriptorProto()
     wheel_pb2.DESCRIPTOR.CopyToProto(wheel)
@@ -327,6 +329,6 @@ def test_remote_env_over_the_framed_path_equals_grpc(_processes: list[subprocess
         env.close()
     for obs, steps in runs[1:]:
         np.testing.assert_array_equal(obs, runs[0][0])
-        for (o, r, te, tr), (o0, r0, te0, tr0) in zip(steps, runs[0][1]):
+        for (o, r, te, tr), (o0, r0, te0, tr0) in zip(steps, runs[0][1], strict=True):
             np.testing.assert_array_equal(o, o0)
             assert (r, te, tr) == (r0, te0, tr0)

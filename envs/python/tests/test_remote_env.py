@@ -203,7 +203,7 @@ def test_rollouts_spread_over_instances_equal_rollouts_on_one() -> None:
             runs.append(reply.trajectories)
             assert [t.index for t in reply.trajectories] == [j % n for j in range(8)]
             stream.close()
-        for one, two in zip(*runs):
+        for one, two in zip(*runs, strict=True):
             assert one.states == two.states and list(one.rewards) == list(two.rewards)
 
 

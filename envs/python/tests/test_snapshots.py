@@ -3,16 +3,14 @@ matters), and a refused snapshot changes nothing."""
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
-import gymnasium as gym
-
 from gymwire import adapter
+from gymwire.envs.peg_insertion import PegInsertionEnv
 from gymwire.errors import InvalidArgument
 from test_tasks import _descend  # the scripted descent of the task tests
-
-from gymwire.envs.peg_insertion import PegInsertionEnv
 
 
 def test_snapshot_in_contact_replays_bit_for_bit() -> None:
@@ -34,7 +32,8 @@ def test_snapshot_in_contact_replays_bit_for_bit() -> None:
     env = served.unwrapped
     served.reset(options={"condition": 6})
     t = 0
-    while env.data.ncon == 0 or not any(env.model.geom("peg").id in (c.geom1, c.geom2) for c in env.data.contact[: env.data.ncon]):
+    peg = env.model.geom("peg").id
+    while env.data.ncon == 0 or not any(peg in (c.geom1, c.geom2) for c in env.data.contact[: env.data.ncon]):
         served.step(actions[t])
         t += 1
         assert t < len(actions) - 10, "the scripted descent never touched the hole"

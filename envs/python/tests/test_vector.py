@@ -25,7 +25,7 @@ def test_matches_sync_vector_env(mode: AutoresetMode) -> None:
         for _ in range(120):
             a = rng.integers(0, 2, size=n)
             s1, s2 = sync.step(a), remote.step(a)
-            for x, y in zip(s1[:4], s2[:4]):
+            for x, y in zip(s1[:4], s2[:4], strict=True):
                 assert np.array_equal(x, y)
             if mode == AutoresetMode.SAME_STEP and s1[2].any():
                 i = int(np.flatnonzero(s1[2])[0])

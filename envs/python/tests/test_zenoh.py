@@ -23,8 +23,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import zenoh
-from conftest import running
 
+from conftest import running
 from gymwire import codec
 from gymwire.errors import InvalidArgument
 from gymwire.service import ServerOptions

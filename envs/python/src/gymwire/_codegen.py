@@ -31,8 +31,9 @@ def generate(out_dir: pathlib.Path, proto_root: pathlib.Path | None = None) -> l
     Raises:
         RuntimeError: protoc failed; its message says why.
     """
-    from grpc_tools import protoc  # imported here: only needed to regenerate
     import importlib.resources
+
+    from grpc_tools import protoc  # imported here: only needed to regenerate
 
     root = proto_root or repo_root() / "proto"
     well_known = str(importlib.resources.files("grpc_tools") / "_proto")

@@ -85,7 +85,9 @@ class EnvSource:
             raise
         except Exception as e:  # noqa: BLE001 - a failing constructor becomes a status naming it
             name = self.target if isinstance(self.target, str) else self.target.id
-            raise EnvFailure(f"making {name} with {self.kwargs or 'no kwargs'} failed: {type(e).__name__}: {e}") from None
+            raise EnvFailure(
+                f"making {name} with {self.kwargs or 'no kwargs'} failed: {type(e).__name__}: {e}"
+            ) from None
 
 
 def _jsonable(x: Any) -> Any:

@@ -21,11 +21,11 @@ import os
 import ssl
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any
 
 from gymwire.errors import InvalidArgument
 
-PathLike = Union[str, os.PathLike]
+PathLike = str | os.PathLike
 
 # The Rust server's refusals (bridge/src/auth.rs), which clients and tests match on.
 MISSING_TOKEN = (
@@ -129,7 +129,9 @@ def read_pem(path: PathLike, what: str, kinds: Sequence[str]) -> bytes:
 
 def _no_password() -> bytes:
     # Without a callback OpenSSL would prompt on the terminal and hang a non-interactive server.
-    raise InvalidArgument("the key is encrypted; expected an unencrypted PEM private key (the transports cannot decrypt keys)")
+    raise InvalidArgument(
+        "the key is encrypted; expected an unencrypted PEM private key (the transports cannot decrypt keys)"
+    )
 
 
 def check_key_pair(cert_path: PathLike, key_path: PathLike, what: str) -> None:
@@ -282,7 +284,7 @@ def parse_address(address: str) -> tuple[str, bool]:
     """
     if not isinstance(address, str):
         raise InvalidArgument(f"address must be a str such as grpc://HOST:PORT, got {type(address).__name__}")
-    for scheme, tls in (("grpcs://", True), ("grpc://", False)):
+    for scheme, tls in (("grpcs://", True), ("grpc://", False)):  # noqa: B007 - tls is read after the break
         if address.startswith(scheme):
             authority = address[len(scheme):].rstrip("/")
             break

@@ -253,7 +253,8 @@ class RemoteEnv(gym.Env):
         self._stream = _Stream(address, **security, timeout=timeout)
         try:
             # A mode the env does not offer is refused by the server at open.
-            opened = self._stream.call(open=env_pb2.OpenRequest(env_id=env_id, num_envs=1, render_mode=render_mode or ""))
+            opened = self._stream.call(
+                open=env_pb2.OpenRequest(env_id=env_id, num_envs=1, render_mode=render_mode or ""))
         except BaseException:
             self._stream.close()
             raise

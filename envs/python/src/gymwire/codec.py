@@ -214,7 +214,9 @@ def value_from_pb(v: tensor_pb2.Value) -> Any:
 
 def _python_scalar(arr: np.ndarray) -> bool | int | float:
     if arr.ndim != 0 or arr.dtype.kind not in "biuf":
-        raise InvalidArgument(f"a python_scalar tensor must be a 0-d number, got dtype {arr.dtype} and shape {arr.shape}")
+        raise InvalidArgument(
+            f"a python_scalar tensor must be a 0-d number, got dtype {arr.dtype} and shape {arr.shape}"
+        )
     return arr.item()
 
 
@@ -247,7 +249,7 @@ def from_wire(space: spaces.Space, v: tensor_pb2.Value) -> Any:
     if isinstance(space, spaces.Tuple) and kind == "tuple":
         vals = list(v.tuple.items)
         if len(vals) == len(space.spaces):
-            return tuple(from_wire(s, x) for s, x in zip(space.spaces, vals))
+            return tuple(from_wire(s, x) for s, x in zip(space.spaces, vals, strict=True))
         return tuple(value_from_pb(x) for x in vals)
     if kind == "tensor":
         arr = tensor_from_pb(v.tensor)
@@ -354,14 +356,15 @@ def to_action(space: spaces.Space, x: Any, where: str = "") -> Any:
         extra = [k for k in x if k not in space.spaces]
         missing = [k for k in space.spaces if k not in x]
         if extra or missing:
-            parts = ([f"unexpected key(s) {extra}"] if extra else []) + ([f"missing key(s) {missing}"] if missing else [])
+            parts = [f"unexpected key(s) {extra}"] if extra else []
+            parts += [f"missing key(s) {missing}"] if missing else []
             raise refuse(", ".join(parts))
         return {k: to_action(s, x[k], f"{where}[{k!r}]") for k, s in space.spaces.items()}
     if isinstance(space, spaces.Tuple):
         if not isinstance(x, (tuple, list)) or len(x) != len(space.spaces):
             got = f"a {type(x).__name__} of {len(x)}" if isinstance(x, (tuple, list)) else f"a {type(x).__name__}"
             raise refuse(f"got {got}, expected a tuple of {len(space.spaces)}")
-        return tuple(to_action(s, v, f"{where}[{i}]") for i, (s, v) in enumerate(zip(space.spaces, x)))
+        return tuple(to_action(s, v, f"{where}[{i}]") for i, (s, v) in enumerate(zip(space.spaces, x, strict=True)))
     if isinstance(space, spaces.Text):
         if not isinstance(x, str):
             raise refuse(f"got a {type(x).__name__}, expected a str")

@@ -149,8 +149,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="gRPC: HOST:PORT (default 127.0.0.1:50051; port 0 picks a free one); zenoh: an endpoint to "
                         "listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--framed", action="append", metavar="ENDPOINT",
-                   help="also serve the framed fast path on tcp://HOST:PORT, tls://HOST:PORT (with --tls-cert/--tls-key) "
-                        "or unix:PATH (repeatable; gRPC transport only)")
+                   help="also serve the framed fast path on tcp://HOST:PORT, tls://HOST:PORT (with "
+                        "--tls-cert/--tls-key) or unix:PATH (repeatable; gRPC transport only)")
     p.add_argument("--action-bounds", choices=("reject", "clip"), default="reject",
                    help="what per-step calls do with out-of-bounds actions")
     p.add_argument("--max-message-bytes", type=int, default=64 << 20, help="largest message accepted")
@@ -325,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     opts = ServerOptions(num_envs=max(1, args.num_envs), max_num_envs=max(args.max_num_envs, args.num_envs),
-                         vectorization_mode=args.vectorization_mode, action_bounds=args.action_bounds, max_message_bytes=args.max_message_bytes,
+                         vectorization_mode=args.vectorization_mode, action_bounds=args.action_bounds,
+                         max_message_bytes=args.max_message_bytes,
                          max_sessions=args.max_sessions, env_kwargs=kwargs,
                          tls_cert=tls.cert if tls else None, tls_key=tls.key if tls else None,
                          tls_client_ca=tls.client_ca if tls else None, token=token, insecure=args.insecure)

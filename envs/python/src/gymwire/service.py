@@ -84,7 +84,8 @@ def make_service(source: EnvSource, options: ServerOptions, workers: WorkerPool 
     """
     if options.num_envs < 1 or options.max_num_envs < options.num_envs:
         raise InvalidArgument(
-            f"num_envs = {options.num_envs}, max_num_envs = {options.max_num_envs}: expected 1 <= num_envs <= max_num_envs"
+            f"num_envs = {options.num_envs}, max_num_envs = {options.max_num_envs}: "
+            "expected 1 <= num_envs <= max_num_envs"
         )
     factory = source.factory
     if workers is not None:

@@ -38,8 +38,8 @@ from gymwire import _core
 from gymwire.adapter import EnvSource
 from gymwire.errors import GymwireError, InvalidArgument, Unavailable, from_status
 from gymwire.service import ServerOptions, make_service, start_workers
-from gymwire.workers import WorkerPool
 from gymwire.v1 import service_pb2
+from gymwire.workers import WorkerPool
 
 #: The first chunk of every gymwire key.
 KEY_ROOT = "gymwire"
