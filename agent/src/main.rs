@@ -30,6 +30,7 @@ use gcl::cost::{DistanceHessian, true_cost_with};
 use gcl::demos::Demos;
 use gcl::optimize::{self, ActionModel, Init, IterationSummary, OptimizeConfig, TaskInfo};
 use gcl::sampler::{Sampler, SamplerOptions};
+use gymwire_bridge::zenoh_transport::ZenohOptions;
 
 #[derive(Parser)]
 #[command(name = "gcl", version, about = "Guided cost learning: policy optimization under unknown dynamics")]
@@ -339,20 +340,20 @@ impl RunArgs {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    // One zenoh network per process: every sampler of this run joins it.
-    gcl::sampler::set_zenoh_options(gymwire_bridge::zenoh_transport::ZenohOptions {
+    // One zenoh network per invocation: every sampler of this run joins it.
+    let zenoh = ZenohOptions {
         config_file: cli.zenoh_config.clone(),
         connect: cli.connect.clone(),
         listen: Vec::new(),
         mode: cli.zenoh_mode.clone(),
-    });
+    };
     let r = match cli.command {
-        Command::Optimize { run, json } => run_optimize(&run, json).map(|_| ()),
-        Command::Demos { run, out, demos_per_condition } => run_demos(&run, &out, demos_per_condition),
+        Command::Optimize { run, json } => run_optimize(&run, json, &zenoh).map(|_| ()),
+        Command::Demos { run, out, demos_per_condition } => run_demos(&run, &out, demos_per_condition, &zenoh),
         Command::Train { config, resume, run_dir, iterations, json } => {
-            cli::train::run_train(config.as_deref(), resume.as_deref(), run_dir.as_deref(), iterations, json)
+            cli::train::run_train(config.as_deref(), resume.as_deref(), run_dir.as_deref(), iterations, json, &zenoh)
         }
-        Command::Eval { run_dir, samples, json } => cli::train::run_eval(&run_dir, samples, json),
+        Command::Eval { run_dir, samples, json } => cli::train::run_eval(&run_dir, samples, json, &zenoh),
         Command::Demo { run_dir, expert_iterations, iterations, ioc_steps, conditions, json } => {
             cli::demo::run_demo(&cli::demo::DemoArgs {
                 run_dir: &run_dir,
@@ -370,6 +371,7 @@ fn main() -> ExitCode {
                 markdown: markdown.as_deref(),
                 tiny,
                 json,
+                zenoh: &zenoh,
             })
         }
         Command::Consistency {
@@ -420,13 +422,18 @@ struct Outcome {
     elapsed: Duration,
 }
 
-fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
+fn run_optimize(args: &RunArgs, json: bool, zenoh: &ZenohOptions) -> Result<Outcome> {
     let config = args.config();
     if config.iterations == 0 {
         bail!("--iterations must be ≥ 1");
     }
     let started = Instant::now();
-    let opts = SamplerOptions { env_id: args.env_id.clone(), parallel: args.parallel, ..Default::default() };
+    let opts = SamplerOptions {
+        env_id: args.env_id.clone(),
+        parallel: args.parallel,
+        zenoh: zenoh.clone(),
+        ..Default::default()
+    };
     let mut sampler = Sampler::connect(&args.env, &opts)?;
     let (dx, du) = sampler.dims();
     let task = TaskInfo::new(sampler.spec(), dx, du, &config)?;
@@ -524,7 +531,7 @@ fn run_optimize(args: &RunArgs, json: bool) -> Result<Outcome> {
     Ok(Outcome { sampler, task, algorithm, cost, elapsed })
 }
 
-fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Result<()> {
+fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize, zenoh: &ZenohOptions) -> Result<()> {
     if per_condition == 0 {
         bail!("--demos-per-condition must be ≥ 1");
     }
@@ -533,7 +540,7 @@ fn run_demos(args: &RunArgs, out: &std::path::Path, per_condition: usize) -> Res
     {
         bail!("{}: the directory {} does not exist", out.display(), parent.display());
     }
-    let mut o = run_optimize(args, false)?;
+    let mut o = run_optimize(args, false, zenoh)?;
     let policies = o.algorithm.policies();
     let (_, metrics, trajs) = optimize::evaluate(
         &mut o.sampler,

@@ -13,8 +13,8 @@
 //! - `zenoh:KEYEXPR`, or several addresses separated by commas (`grpc://a:50051,grpc://b:50051`,
 //!   `zenoh:gymwire/lab/**,grpc://robot:50061`): a [`WorkerPool`] over every worker matching,
 //!   one rollout per job, re-dispatched when a worker fails, workers joining as they appear
-//!   (zenoh options from [`set_zenoh_options`], the `gcl` flags `--connect`, `--zenoh-config`,
-//!   `--zenoh-mode`, over `GYMWIRE_ZENOH_CONNECT`/`_CONFIG`/`_MODE`).
+//!   (zenoh options from [`SamplerOptions::zenoh`], the `gcl` flags `--connect`,
+//!   `--zenoh-config`, `--zenoh-mode`, over `GYMWIRE_ZENOH_CONNECT`/`_CONFIG`/`_MODE`).
 //!
 //! The sampler checks once, at connect time, that the env has flat Box spaces (the state is
 //! the flattened observation, the action a vector), so the hot path only moves numbers.
@@ -43,6 +43,9 @@ pub struct SamplerOptions {
     /// Dispatch of a worker pool (`zenoh:` and comma-separated addresses); its client settings
     /// and, where `parallel` > 0, its rollouts in flight per worker come from the fields above.
     pub pool: PoolConfig,
+    /// The zenoh network of `zenoh:` addresses (the `gcl` flags `--connect`, `--zenoh-config`,
+    /// `--zenoh-mode`); each field left empty falls back to `GYMWIRE_ZENOH_*`.
+    pub zenoh: ZenohOptions,
 }
 
 /// A source of trajectories: see the module docs.
@@ -292,29 +295,9 @@ fn client_runtime(
     )
 }
 
-static ZENOH_OPTIONS: std::sync::OnceLock<ZenohOptions> = std::sync::OnceLock::new();
-
-/// Sets the zenoh options of this process's `zenoh:` samplers (the `gcl` command's flags),
-/// once; a field left empty falls back to `GYMWIRE_ZENOH_*`. Later calls are ignored.
-pub fn set_zenoh_options(flags: ZenohOptions) {
-    let _ = ZENOH_OPTIONS.set(flags);
-}
-
-/// The flags set by [`set_zenoh_options`] over `GYMWIRE_ZENOH_*`.
-fn zenoh_options() -> ZenohOptions {
-    let env = ZenohOptions::from_env();
-    let Some(flags) = ZENOH_OPTIONS.get() else { return env };
-    ZenohOptions {
-        config_file: flags.config_file.clone().or(env.config_file),
-        connect: if flags.connect.is_empty() { env.connect } else { flags.connect.clone() },
-        listen: flags.listen.clone(),
-        mode: flags.mode.clone().or(env.mode),
-    }
-}
-
 /// A worker pool over `address` (a `zenoh:` key expression and/or comma-separated addresses).
 fn connect_pool(address: &str, opts: &SamplerOptions) -> std::result::Result<(EnvSpec, Backend), BridgeError> {
-    let sources = sources_from_addresses(address, &zenoh_options())?;
+    let sources = sources_from_addresses(address, &opts.zenoh.clone().or_env())?;
     let runtime = client_runtime(2, "gcl-pool", address)?;
     let mut config = opts.pool.clone();
     config.client = opts.client.clone().with_env_auth()?;

@@ -81,7 +81,7 @@ pub(crate) fn run_bench(repeats: usize, iterations: usize, write_inputs: Option<
         ..TrainConfig::default()
     };
     let started = Instant::now();
-    let nav = train(&config, &dir.join("run"), true)?;
+    let nav = train(&config, &dir.join("run"), true, &Default::default())?;
     let nav_run = started.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&dir);
     let (nav_t, nav_sps) = mean_timings(&nav.history);

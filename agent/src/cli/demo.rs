@@ -52,7 +52,8 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
         demo_density: gcl::train::DemoDensity::PerConditionPrior,
         ..TrainConfig::default()
     };
-    let t = train(&train_config, &a.run_dir.join("run"), false)?;
+    // Nav2D in process: no zenoh network.
+    let t = train(&train_config, &a.run_dir.join("run"), false, &Default::default())?;
     let mut session = t.session;
     let evals = evaluate(&mut session, &t.gcl, 5)?;
     let demos = Demos::load(&demos_path)?;

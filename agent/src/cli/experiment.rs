@@ -35,6 +35,7 @@ use gcl::sampler::{Sampler, SamplerOptions};
 use gcl::stats::{Summary, paired_difference, paired_ratio};
 use gcl::train::config::TrainConfig;
 use gcl::train::{Gcl, PolicyInit};
+use gymwire_bridge::zenoh_transport::ZenohOptions;
 use gymwire_bridge::{Address, SpawnOptions, SpawnedServer};
 use gymwire_proto::rollout::Trajectory;
 
@@ -48,6 +49,8 @@ pub(crate) struct ExperimentArgs<'a> {
     /// Every budget shrunk to seconds (the test suite's version of the command).
     pub(crate) tiny: bool,
     pub(crate) json: bool,
+    /// The zenoh network of a `zenoh:` env address (the `gcl` flags).
+    pub(crate) zenoh: &'a ZenohOptions,
 }
 
 /// The task metric (and success rate) of one set of controllers.
@@ -135,6 +138,7 @@ struct Experiment {
     started: Instant,
     /// Sum of the units' times (see [`Usage`]).
     compute_seconds: f64,
+    zenoh: ZenohOptions,
 }
 
 pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
@@ -186,6 +190,7 @@ pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
         units_done: 0,
         started,
         compute_seconds: 0.0,
+        zenoh: a.zenoh.clone(),
     };
 
     let demo_score = x.demos()?;
@@ -261,7 +266,7 @@ impl Experiment {
     }
 
     fn sampler(&self) -> Result<Sampler> {
-        let opts = SamplerOptions { parallel: self.cfg.parallel, ..Default::default() };
+        let opts = SamplerOptions { parallel: self.cfg.parallel, zenoh: self.zenoh.clone(), ..Default::default() };
         Ok(Sampler::connect(&self.address, &opts)?)
     }
 
@@ -397,14 +402,14 @@ impl Experiment {
             self.compute_seconds += r.seconds;
             if seed == 0 && sub == "main" && !dir.join("frame.png").exists() {
                 // A unit finished before frames were rendered: its checkpoint has the controllers.
-                let t = train(&self.train_config(init, seed, variant), &dir.join("run"), true)?;
+                let t = train(&self.train_config(init, seed, variant), &dir.join("run"), true, &self.zenoh)?;
                 self.save_frame(&dir, &t.session.task, &t.gcl.algorithm.policies())?;
             }
             return Ok(r);
         }
         self.progress(&format!("{sub}/{label}"));
         let started = Instant::now();
-        let t = train(&self.train_config(init, seed, variant), &dir.join("run"), false)?;
+        let t = train(&self.train_config(init, seed, variant), &dir.join("run"), false, &self.zenoh)?;
         let mut session = t.session;
         let per_itr = (session.task.conditions.len() * session.config.run.samples_per_condition) as f64;
         let history = std::fs::read_to_string(dir.join("run/metrics.jsonl")).context("the run's metrics.jsonl")?;
@@ -453,7 +458,7 @@ impl Experiment {
         self.progress(&format!("main/{label}"));
         let started = Instant::now();
         let train_cfg = self.train_config(PolicyInit::Zero, seed, Variant::Full);
-        let mut session = Session::open(&train_cfg)?;
+        let mut session = Session::open(&train_cfg, &self.zenoh)?;
         let mut gcl = Gcl::new(&mut session.sampler, &session.task, &session.config, &session.demos)?;
         let per_itr = (session.task.conditions.len() * session.config.run.samples_per_condition) as f64;
         let mut budgets = self.cfg.main.baseline_budgets.clone();

@@ -21,6 +21,7 @@ use gcl::sample::SampleSet;
 use gcl::sampler::{Sampler, SamplerOptions};
 use gcl::train::config::TrainConfig;
 use gcl::train::{DemoData, Gcl, GclConfig, GclSummary, checkpoint, mean_cost};
+use gymwire_bridge::zenoh_transport::ZenohOptions;
 
 /// Settings that may differ between a run and its resume: the address (a restarted server gets
 /// a new port) and the number of iterations (to extend a run).
@@ -38,10 +39,10 @@ pub(crate) struct Session {
 
 impl Session {
     /// Connects to the env, reads the demos, resolves every setting.
-    pub(crate) fn open(train: &TrainConfig) -> Result<Session> {
+    pub(crate) fn open(train: &TrainConfig, zenoh: &ZenohOptions) -> Result<Session> {
         let raw = Demos::load(&train.demos).with_context(|| format!("reading the demos {}", train.demos.display()))?;
         let env_id = (!train.env_id.is_empty()).then(|| train.env_id.clone());
-        let opts = SamplerOptions { env_id, parallel: train.parallel, ..Default::default() };
+        let opts = SamplerOptions { env_id, parallel: train.parallel, zenoh: zenoh.clone(), ..Default::default() };
         let sampler = Sampler::connect(&train.env, &opts)?;
         let (dx, du) = sampler.dims();
         let true_cost = gcl::cost::true_cost(sampler.spec(), dx, du).ok();
@@ -285,10 +286,11 @@ pub(crate) struct Trained {
     pub(crate) seconds: f64,
 }
 
-/// Runs (or resumes) GCL into `dir`; `quiet` hides the progress bar and the per-iteration lines.
-pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool) -> Result<Trained> {
+/// Runs (or resumes) GCL into `dir`; `quiet` hides the progress bar and the per-iteration lines;
+/// `zenoh` is the network of a `zenoh:` env address.
+pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohOptions) -> Result<Trained> {
     let started = Instant::now();
-    let mut session = Session::open(train)?;
+    let mut session = Session::open(train, zenoh)?;
     let (mut folder, resumed) = RunFolder::open(dir, &session)?;
     let mut gcl = match resumed {
         Some(g) => {
@@ -420,6 +422,7 @@ pub(crate) fn run_train(
     run_dir: Option<&Path>,
     iterations: Option<usize>,
     json_out: bool,
+    zenoh: &ZenohOptions,
 ) -> Result<()> {
     let (mut train_config, dir) = match (config, resume) {
         (Some(file), None) => {
@@ -449,7 +452,7 @@ pub(crate) fn run_train(
     if let Some(n) = iterations {
         train_config.iterations = n;
     }
-    let t = train(&train_config, &dir, false)?;
+    let t = train(&train_config, &dir, false, zenoh)?;
     let mut session = t.session;
     let n = session.config.run.samples_per_condition;
     let evals = evaluate(&mut session, &t.gcl, n)?;
@@ -467,10 +470,10 @@ pub(crate) fn run_train(
 }
 
 /// `gcl eval RUN_DIR`: the final metric per condition of a run's controllers.
-pub(crate) fn run_eval(dir: &Path, samples: usize, json_out: bool) -> Result<()> {
+pub(crate) fn run_eval(dir: &Path, samples: usize, json_out: bool, zenoh: &ZenohOptions) -> Result<()> {
     let c = TrainConfig::load(&dir.join("config.toml"))
         .with_context(|| format!("{} is not a run folder (its config.toml cannot be read)", dir.display()))?;
-    let mut session = Session::open(&c)?;
+    let mut session = Session::open(&c, zenoh)?;
     let ckpt = dir.join("checkpoint.safetensors");
     let (gcl, _) = checkpoint::load(&ckpt, session.config.run.algorithm, &session.config.cost, session.task.dx)?;
     check_conditions(&ckpt, &gcl, &session.task)?;

@@ -33,13 +33,13 @@ pub(crate) struct ZenohArgs {
 impl ZenohArgs {
     /// The options; where no flag is given, `GYMWIRE_ZENOH_*` as the library tools read them.
     pub(crate) fn options(&self) -> ZenohOptions {
-        let env = ZenohOptions::from_env();
         ZenohOptions {
-            config_file: self.zenoh_config.clone().or(env.config_file),
-            connect: if self.connect.is_empty() { env.connect } else { self.connect.clone() },
+            config_file: self.zenoh_config.clone(),
+            connect: self.connect.clone(),
             listen: self.zenoh_listen.clone(),
-            mode: self.zenoh_mode.clone().or(env.mode),
+            mode: self.zenoh_mode.clone(),
         }
+        .or_env()
     }
 }
 

@@ -54,6 +54,19 @@ impl ZenohOptions {
 }
 
 impl ZenohOptions {
+    /// These options (a tool's flags) over `GYMWIRE_ZENOH_*`: each field left empty here (no
+    /// config file, no endpoints, no mode) takes the environment's value; `listen` is a flag's
+    /// only. What `gymwire` and `gcl` both resolve their zenoh flags with.
+    pub fn or_env(self) -> ZenohOptions {
+        let env = ZenohOptions::from_env();
+        ZenohOptions {
+            config_file: self.config_file.or(env.config_file),
+            connect: if self.connect.is_empty() { env.connect } else { self.connect },
+            listen: self.listen,
+            mode: self.mode.or(env.mode),
+        }
+    }
+
     /// Options from `GYMWIRE_ZENOH_CONFIG` (a file), `GYMWIRE_ZENOH_CONNECT` (comma-separated
     /// endpoints) and `GYMWIRE_ZENOH_MODE`: what tools without zenoh flags (`gcl`) use.
     pub fn from_env() -> ZenohOptions {
