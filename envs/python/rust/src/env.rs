@@ -7,12 +7,12 @@
 //! status. A `gymwire.errors.GymwireError` raised by env code (a task refusing its reset
 //! options) keeps its own status code.
 
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
 use pyo3::intern;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyTuple};
-
-use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
 
 use gymwire_bridge::SubprocessEnv;
 use gymwire_proto::{Attr, Dict, Env, EnvFactory, EnvSpec, Error, Result, Step, Tensor, Value};
