@@ -78,6 +78,27 @@ pub enum Error {
         /// What is wrong and what is expected.
         reason: String,
     },
+    /// A run folder holds a run started with other settings than the ones given.
+    #[error("{dir} holds {what} with other settings ({keys}); use another run folder, or delete it to start over")]
+    OtherSettings {
+        /// The run folder.
+        dir: String,
+        /// "a run", "an experiment".
+        what: &'static str,
+        /// The settings that differ, as dotted paths.
+        keys: String,
+    },
+    /// An error with what was being done when it happened, e.g. "reading the demos d.safetensors".
+    #[error("{context}: {inner}")]
+    Context {
+        /// What was being done.
+        context: String,
+        /// What went wrong.
+        inner: Box<Error>,
+    },
+    /// An operating-system error outside any one file (a thread, a pipe, the clock).
+    #[error("{0}")]
+    Io(String),
     /// Reading or writing a file failed.
     #[error("{path}: {reason}")]
     File {
@@ -87,6 +108,52 @@ pub enum Error {
         reason: String,
     },
 }
+
+impl From<std::io::Error> for Error {
+    fn from(e: std::io::Error) -> Self {
+        Error::Io(e.to_string())
+    }
+}
+
+impl From<serde_json::Error> for Error {
+    fn from(e: serde_json::Error) -> Self {
+        Error::InvalidArgument(format!("JSON: {e}"))
+    }
+}
+
+impl From<gymwire_bridge::BridgeError> for Error {
+    fn from(e: gymwire_bridge::BridgeError) -> Self {
+        Error::Env { address: "the env server".into(), reason: e.to_string() }
+    }
+}
+
+/// Adds what was being done to an error, as `anyhow::Context` does, keeping the crate's one
+/// error type.
+pub trait Context<T> {
+    /// Wraps the error in [`Error::Context`] with `context`.
+    fn context(self, context: impl Into<String>) -> Result<T>;
+    /// As [`Context::context`], the text made only on error.
+    fn with_context(self, context: impl FnOnce() -> String) -> Result<T>;
+}
+
+impl<T, E: Into<Error>> Context<T> for std::result::Result<T, E> {
+    fn context(self, context: impl Into<String>) -> Result<T> {
+        self.map_err(|e| Error::Context { context: context.into(), inner: Box::new(e.into()) })
+    }
+
+    fn with_context(self, context: impl FnOnce() -> String) -> Result<T> {
+        self.map_err(|e| Error::Context { context: context(), inner: Box::new(e.into()) })
+    }
+}
+
+/// Returns an [`Error::InvalidArgument`] made like `format!`: a refused command-line value or
+/// setting.
+macro_rules! bail {
+    ($($arg:tt)*) => {
+        return Err($crate::error::Error::InvalidArgument(format!($($arg)*)))
+    };
+}
+pub(crate) use bail;
 
 /// `Result` with the crate's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;

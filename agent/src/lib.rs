@@ -39,25 +39,21 @@
 
 pub mod algorithm;
 pub mod bench;
-pub mod bench_ioc;
-pub mod checkpoint;
+pub mod commands;
 pub mod consistency;
 pub mod cost;
-pub mod demos;
 pub mod dynamics;
 pub mod error;
-pub mod experiment;
+pub mod io;
 pub mod ioc;
 mod linalg;
-pub mod optimize;
 pub mod plot;
 pub mod plot_png;
 pub mod policy;
+pub mod run;
 pub mod sample;
 pub mod sampler;
 pub mod stats;
-pub mod tensor_file;
-pub mod train;
 pub mod traj_opt;
 
 pub use error::{Error, Result};

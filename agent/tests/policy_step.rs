@@ -3,10 +3,10 @@
 
 use std::process::Command;
 
+use gcl::algorithm::optimize::{self, OptimizeConfig, TaskInfo};
 use gcl::algorithm::{AlgorithmConfig, TrajOptAlgorithm};
 use gcl::cost::true_cost;
-use gcl::demos::Demos;
-use gcl::optimize::{self, OptimizeConfig, TaskInfo};
+use gcl::io::demos::Demos;
 use gcl::policy::LinearGaussianPolicy;
 use gcl::sampler::{Sampler, SamplerOptions};
 use gymwire_proto::{Dict, Value};
@@ -211,7 +211,7 @@ fn gcl_demos_writes_a_file_that_loads_and_bad_runs_write_nothing() {
     assert!(d.task.contains_key("cost"));
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("run/config.json")).unwrap()).unwrap();
-    assert_eq!(config["traj_opt"]["kl_step"], 0.2);
+    assert_eq!(config["config"]["algorithm"]["traj_opt"]["kl_step"], 0.2);
     assert_eq!(std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap().lines().count(), 2);
 
     // An env that does not exist, an unknown condition, a missing directory: errors, no file.
@@ -291,7 +291,7 @@ fn a_run_directory_resumes_to_the_same_controllers_and_refuses_other_settings() 
     };
     let load = |d: &std::path::Path, shared: bool| {
         let c = AlgorithmConfig { shared_prior: shared, ..Default::default() };
-        gcl::checkpoint::load(&d.join("checkpoint.safetensors"), c).unwrap().0
+        gcl::io::checkpoint::load(&d.join("checkpoint.safetensors"), c).unwrap().0
     };
     for shared in [false, true] {
         let flags: &[&str] = if shared { &["--shared-prior"] } else { &[] };
@@ -323,7 +323,7 @@ fn a_run_directory_resumes_to_the_same_controllers_and_refuses_other_settings() 
     let out = run(&resumed, "4", &["--seed", "9"]);
     assert!(!out.status.success());
     assert!(
-        String::from_utf8_lossy(&out.stderr).contains("other settings (seed)"),
+        String::from_utf8_lossy(&out.stderr).contains("other settings (config.seed)"),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );

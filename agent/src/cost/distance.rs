@@ -7,7 +7,8 @@ use super::{Cost, StepMut};
 use crate::error::{Error, Result, check_finite};
 
 /// Which Hessian [`DistanceCost`] reports.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum DistanceHessian {
     /// The exact Hessian, `Aᵀ [(2w + 2v/(d²+α)) I − 4v/(d²+α)² r rᵀ] A` with `r = A x − y*`.
     /// The second term is negative semidefinite, so near the target (`d² > α`, `v > 8αw`) the

@@ -194,7 +194,7 @@ impl NeuralCostParams {
     /// Makes the cost read `(x − shift) ⊙ scale` instead of `x`: `c'(x) = c((x − shift) ⊙ scale)`,
     /// folded into the first layer (`W₁ ← W₁ diag(scale)`, `b₁ ← b₁ − W₁ diag(scale) shift`), so
     /// the layout, the Jacobians and the checkpoints stay as they are. Used at initialization,
-    /// to start the identity cost on standardized states (see `gcl::train::CostInput`).
+    /// to start the identity cost on standardized states (see `gcl::algorithm::gcl::CostInput`).
     pub fn fold_input_affine(&mut self, shift: &[f64], scale: &[f64]) -> Result<()> {
         let dx = self.dx;
         if shift.len() != dx || scale.len() != dx {

@@ -139,7 +139,8 @@ fn logsumexp_sparse(v: &[f64]) -> f64 {
 }
 
 /// EM settings. Defaults are GPS's where GPS has one.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct GmmConfig {
     /// Most EM iterations (GPS `max_iterations`, 100).
     pub max_iterations: usize,

@@ -12,7 +12,8 @@ use crate::linalg::{cholesky_partial_strided, clear_upper_state, fblock, fm, fm_
 use crate::sample::SampleSet;
 
 /// Settings of the dynamics fit. Defaults are GPS's.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DynamicsFitConfig {
     /// Added to the diagonal of the `(x, u)` block of the joint covariance before conditioning
     /// (GPS `DYN_LR_PRIOR.regularization`, 1e-6).

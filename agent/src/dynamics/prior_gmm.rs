@@ -9,7 +9,8 @@ use crate::error::{Error, Result};
 use crate::sample::SampleSet;
 
 /// Settings of the prior. Defaults are GPS's `DYN_PRIOR_GMM`.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DynamicsPriorGmmConfig {
     /// Fewest points per cluster: K = max(2, min(max_clusters, ⌊points / this⌋)) (GPS: 20).
     pub min_samples_per_cluster: usize,

@@ -20,7 +20,8 @@ pub use step_size::{StepAdjust, StepSizeConfig, estimate_cost, expected_cost_of_
 
 /// Settings of the policy step. Defaults are GPS's (`TRAJ_OPT_LQR`, `DGD_MAX_ITER`, ALG
 /// `kl_step`).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrajOptConfig {
     /// Entropy weight ν (GPS `max_ent_traj`): 1 for MaxEnt (GCL), 0 for the ablation.
     pub nu: f64,

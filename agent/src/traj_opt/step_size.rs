@@ -8,7 +8,8 @@ use crate::error::{Error, Result};
 use crate::policy::LinearGaussianPolicy;
 
 /// Bounds of the step-size multiplier (GPS `min_step_mult`, `max_step_mult`).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct StepSizeConfig {
     /// Smallest multiplier (GPS: 0.01).
     pub min_step_mult: f64,

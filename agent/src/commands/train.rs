@@ -9,23 +9,21 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use crate::error::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value as Json, json};
 
-use gcl::cost::{BoxedCost, Cost, task_description};
-use gcl::demos::Demos;
-use gcl::optimize::{self, TaskInfo};
-use gcl::plot_png::{self, Overlay};
-use gcl::sample::SampleSet;
-use gcl::sampler::{Sampler, SamplerOptions};
-use gcl::train::config::TrainConfig;
-use gcl::train::{DemoData, Gcl, GclConfig, GclSummary, checkpoint, mean_cost};
+use crate::algorithm::gcl::config::{TrainConfig, TrainSettings};
+use crate::algorithm::gcl::{DemoData, Gcl, GclConfig, GclSummary, mean_cost};
+use crate::algorithm::optimize::{self, TaskInfo};
+use crate::cost::{BoxedCost, Cost, task_description};
+use crate::io::demos::Demos;
+use crate::io::gcl_checkpoint as checkpoint;
+use crate::plot_png::{self, Overlay};
+use crate::run::RunFolder;
+use crate::sample::SampleSet;
+use crate::sampler::{Sampler, SamplerOptions};
 use gymwire_bridge::zenoh_transport::ZenohOptions;
-
-/// Settings that may differ between a run and its resume: the address (a restarted server gets
-/// a new port) and the number of iterations (to extend a run).
-const RESUMABLE_CHANGES: [&str; 2] = ["env", "iterations"];
 
 /// A connected run: env, task, demos, config.
 pub(crate) struct Session {
@@ -45,7 +43,7 @@ impl Session {
         let opts = SamplerOptions { env_id, parallel: train.parallel, zenoh: zenoh.clone(), ..Default::default() };
         let sampler = Sampler::connect(&train.env, &opts)?;
         let (dx, du) = sampler.dims();
-        let true_cost = gcl::cost::true_cost(sampler.spec(), dx, du).ok();
+        let true_cost = crate::cost::true_cost(sampler.spec(), dx, du).ok();
         let true_wu = task_description(sampler.spec())
             .get("cost")
             .and_then(|c| c.get("action_weight").or_else(|| c.get("w_action")))
@@ -85,84 +83,58 @@ impl Session {
     }
 }
 
-/// A run folder being written.
-pub(crate) struct RunFolder {
-    dir: PathBuf,
-    config_toml: String,
-    history: Vec<Json>,
+/// A `gcl train` run folder being written.
+pub(crate) struct TrainFolder {
+    folder: RunFolder,
+    /// The settings as JSON, saved in every checkpoint.
+    settings: String,
 }
 
-impl RunFolder {
+impl TrainFolder {
     /// Opens `dir` for `session`; resumes the checkpoint there when its settings match (but for
-    /// [`RESUMABLE_CHANGES`]), refusing it, with the settings that differ, when they do not.
-    pub(crate) fn open(dir: &Path, session: &Session) -> Result<(RunFolder, Option<Gcl>)> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let config_toml = toml::to_string(&session.resolved).context("writing the resolved config")?;
-        let ckpt = dir.join("checkpoint.safetensors");
+    /// the address and the iterations), refusing it, with the settings that differ, when they
+    /// do not.
+    pub(crate) fn open(dir: &Path, session: &Session) -> Result<(TrainFolder, Option<Gcl>)> {
+        let mut folder = RunFolder::create(dir)?;
+        let settings = TrainSettings { config: session.resolved.clone(), resolved: session.config.clone() };
+        let ckpt = folder.path("checkpoint.safetensors");
         let resumed =
             checkpoint::load_if_present(&ckpt, session.config.run.algorithm, &session.config.cost, session.task.dx)?;
-        let mut history = Vec::new();
         let gcl = match resumed {
             Some((gcl, saved)) => {
-                let differ = differing_keys(&saved, &config_toml)?;
-                if !differ.is_empty() {
-                    bail!(
-                        "{} holds a run with other settings ({}); use another run folder, or delete it to start over",
-                        dir.display(),
-                        differ.join(", ")
-                    );
-                }
+                folder.check_settings(&saved, &settings)?;
                 check_conditions(&ckpt, &gcl, &session.task)?;
-                // Metrics of checkpointed iterations only: a kill may fall between the metrics
-                // line and the checkpoint.
-                let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
-                for line in text.lines().take(gcl.iteration_count()) {
-                    history.push(serde_json::from_str(line).context("metrics.jsonl")?);
-                }
                 Some(gcl)
             }
             None => None,
         };
-        let r = RunFolder { dir: dir.to_path_buf(), config_toml, history };
-        r.write("config.toml", r.config_toml.as_bytes())?;
-        r.write_metrics()?;
-        Ok((r, gcl))
-    }
-
-    fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
-        super::write_atomic(&self.dir, name, bytes)
-    }
-
-    fn write_metrics(&self) -> Result<()> {
-        let text: String = self.history.iter().map(|v| format!("{v}\n")).collect();
-        self.write("metrics.jsonl", text.as_bytes())
+        folder.keep_metrics(gcl.as_ref().map_or(0, Gcl::iteration_count))?;
+        folder.write_settings("config.toml", &session.resolved)?;
+        Ok((TrainFolder { folder, settings: serde_json::to_string(&settings)? }, gcl))
     }
 
     /// After an iteration: the metrics line, the checkpoint, the plots.
     fn record(&mut self, s: &GclSummary, gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Result<()> {
-        self.history.push(summary_json(s));
-        self.write_metrics()?;
-        checkpoint::save(&self.dir.join("checkpoint.safetensors"), gcl, &self.config_toml)?;
-        let col = |f: &dyn Fn(&Json) -> Option<f64>| -> Vec<f64> {
-            self.history.iter().map(|h| f(h).unwrap_or(f64::NAN)).collect()
-        };
+        self.folder.push_metrics(&summary_json(s))?;
+        checkpoint::save(&self.folder.path("checkpoint.safetensors"), gcl, &self.settings)?;
+        let f = &self.folder;
         let mut series: Vec<(String, Vec<f64>)> = vec![
-            ("IOC loss (last minibatch)".into(), col(&|h| h["ioc"]["last"]["total"].as_f64())),
+            ("IOC loss (last minibatch)".into(), f.column(|h| h["ioc"]["last"]["total"].as_f64())),
             (
                 "effective sample size of the partition estimate (demos + samples)".into(),
-                col(&|h| h["partition"]["ess"].as_f64()),
+                f.column(|h| h["partition"]["ess"].as_f64()),
             ),
-            ("true cost of the samples".into(), col(&|h| h["true_cost"].as_f64())),
-            ("learned cost of the samples".into(), col(&|h| h["learned_cost"].as_f64())),
+            ("true cost of the samples".into(), f.column(|h| h["true_cost"].as_f64())),
+            ("learned cost of the samples".into(), f.column(|h| h["learned_cost"].as_f64())),
         ];
         for (name, _) in &s.metrics {
-            series.push((format!("{name} (last step, mean over samples)"), col(&|h| h["metrics"][name].as_f64())));
+            series.push((format!("{name} (last step, mean over samples)"), f.column(|h| h["metrics"][name].as_f64())));
         }
         let refs: Vec<(&str, &[f64])> = series.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
         let png = |c: &plot_png::Canvas| c.to_png().context("encoding a PNG");
-        self.write("progress.png", &png(&plot_png::line_charts("gcl train", &refs))?)?;
+        f.write("progress.png", &png(&plot_png::line_charts("gcl train", &refs))?)?;
         if let Some(map) = cost_map(gcl, task, demos) {
-            self.write("cost_map.png", &png(&map)?)?;
+            f.write("cost_map.png", &png(&map)?)?;
         }
         Ok(())
     }
@@ -181,20 +153,7 @@ fn check_conditions(ckpt: &Path, gcl: &Gcl, task: &TaskInfo) -> Result<()> {
     Ok(())
 }
 
-/// The top-level keys whose values differ between two resolved configs, ignoring
-/// [`RESUMABLE_CHANGES`].
-fn differing_keys(saved: &str, now: &str) -> Result<Vec<String>> {
-    let a: toml::Table = toml::from_str(saved).context("the checkpoint's config")?;
-    let b: toml::Table = toml::from_str(now).context("the resolved config")?;
-    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-    Ok(keys
-        .into_iter()
-        .filter(|k| !RESUMABLE_CHANGES.contains(&k.as_str()) && a.get(*k) != b.get(*k))
-        .cloned()
-        .collect())
-}
-
-fn terms_json(t: &gcl::ioc::objective::LossTerms) -> Json {
+fn terms_json(t: &crate::ioc::objective::LossTerms) -> Json {
     json!({"total": t.total, "demo_cost": t.demo_cost, "log_partition": t.log_partition, "lcr": t.lcr, "mono": t.mono})
 }
 
@@ -291,7 +250,7 @@ pub(crate) struct Trained {
 pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohOptions) -> Result<Trained> {
     let started = Instant::now();
     let mut session = Session::open(train, zenoh)?;
-    let (mut folder, resumed) = RunFolder::open(dir, &session)?;
+    let (mut folder, resumed) = TrainFolder::open(dir, &session)?;
     let mut gcl = match resumed {
         Some(g) => {
             eprintln!("gcl train: resuming {} after iteration {}", dir.display(), g.iteration_count());
@@ -339,7 +298,7 @@ pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohO
             bar.inc(1);
             folder
                 .record(s, g, task, demos)
-                .map_err(|e| gcl::Error::File { path: dir.display().to_string(), reason: format!("{e:#}") })
+                .map_err(|e| crate::Error::File { path: dir.display().to_string(), reason: format!("{e:#}") })
         });
         bar.finish_and_clear();
         r?
@@ -369,7 +328,7 @@ pub(crate) fn evaluate(session: &mut Session, gcl: &Gcl, n: usize) -> Result<Vec
     let learned = gcl.cost();
     let mut out = Vec::new();
     for (m, (mt, nt)) in means.iter().zip(&noisy).enumerate() {
-        let sets = gcl::train::sample_sets(std::slice::from_ref(nt), session.config.run.action_model)?;
+        let sets = crate::algorithm::gcl::sample_sets(std::slice::from_ref(nt), session.config.run.action_model)?;
         let one = |t: &[gymwire_proto::rollout::Trajectory]| optimize::metric_means(&session.task, &[t.to_vec()]);
         out.push(ConditionEval {
             condition: session.task.conditions[m],
@@ -416,7 +375,7 @@ fn eval_json(evals: &[ConditionEval]) -> Json {
 }
 
 /// `gcl train`: `--config FILE` into `run_dir`, or `--resume DIR`.
-pub(crate) fn run_train(
+pub fn run_train(
     config: Option<&Path>,
     resume: Option<&Path>,
     run_dir: Option<&Path>,
@@ -470,7 +429,7 @@ pub(crate) fn run_train(
 }
 
 /// `gcl eval RUN_DIR`: the final metric per condition of a run's controllers.
-pub(crate) fn run_eval(dir: &Path, samples: usize, json_out: bool, zenoh: &ZenohOptions) -> Result<()> {
+pub fn run_eval(dir: &Path, samples: usize, json_out: bool, zenoh: &ZenohOptions) -> Result<()> {
     let c = TrainConfig::load(&dir.join("config.toml"))
         .with_context(|| format!("{} is not a run folder (its config.toml cannot be read)", dir.display()))?;
     let mut session = Session::open(&c, zenoh)?;

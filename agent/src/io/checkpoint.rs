@@ -1,6 +1,6 @@
 //! Checkpoints of the policy-step loop, so that a killed run resumes where it stopped.
 //!
-//! A checkpoint is a safetensors file ([`crate::tensor_file`]) holding, per condition `m`
+//! A checkpoint is a safetensors file ([`crate::io::tensor_file`]) holding, per condition `m`
 //! (tensor names prefixed `c{m}.`), everything [`ConditionState`] carries: the controller, η,
 //! `step_mult`, the last iteration's controller, fitted dynamics and cost model, the dynamics
 //! prior's trajectory buffer and its GMM. Matrices are stored row-major. Because sampling
@@ -15,9 +15,9 @@ use crate::algorithm::{AlgorithmConfig, ConditionState, TrajOptAlgorithm};
 use crate::cost::TrajCost;
 use crate::dynamics::{DynamicsPriorGmm, Gmm, LinearGaussianDynamics};
 use crate::error::{Error, Result};
+use crate::io::tensor_file::{TensorReader, TensorWriter};
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
-use crate::tensor_file::{TensorReader, TensorWriter};
 
 /// The `format` metadata of a checkpoint.
 pub const FORMAT: &str = "gymwire-gcl-checkpoint";

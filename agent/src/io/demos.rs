@@ -29,9 +29,9 @@ use std::path::Path;
 use serde_json::Value as Json;
 
 use crate::error::{Error, Result};
+use crate::io::tensor_file::{TensorReader, TensorWriter};
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
-use crate::tensor_file::{TensorReader, TensorWriter};
 
 /// The `format` field.
 pub const FORMAT: &str = "gymwire-demos";
@@ -235,7 +235,7 @@ impl Demos {
     /// paper's way of making them: noisy rollouts of controllers optimized under the true
     /// cost); `metadata` is the env's.
     pub fn from_rollouts(
-        task: &crate::optimize::TaskInfo,
+        task: &crate::algorithm::optimize::TaskInfo,
         metadata: &serde_json::Map<String, Json>,
         policies: &[&LinearGaussianPolicy],
         trajs: &[Vec<gymwire_proto::rollout::Trajectory>],

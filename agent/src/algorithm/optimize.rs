@@ -19,7 +19,7 @@ use crate::sample::SampleSet;
 use crate::sampler::Sampler;
 
 /// How the first controller of each condition is made.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Init {
     /// GPS `init_lqr`: LQR holding the start state under guessed position-velocity dynamics.
@@ -42,7 +42,8 @@ pub enum ActionModel {
 }
 
 /// Settings of a run.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct OptimizeConfig {
     /// The env's condition numbers to optimize; empty for all it declares.
     pub conditions: Vec<usize>,
@@ -157,13 +158,13 @@ pub struct IterationSummary {
     pub kl_target: f64,
     /// Mean over conditions of `step_mult`.
     pub step_mult: f64,
-    /// Mean over samples of each metric at the last step, `(name, value)`.
+    /// Mean over samples of each metric at the last step, `(name, value)` (a JSON object).
+    #[serde(serialize_with = "crate::run::named_values")]
     pub metrics: Vec<(String, f64)>,
     /// Fraction of commanded action entries the env's action Box clipped: where it is large the
     /// fitted linear dynamics cannot predict what the controller asks for.
     pub clipped: f64,
     /// Per condition.
-    #[serde(skip)]
     pub conditions: Vec<ConditionReport>,
 }
 

@@ -43,11 +43,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::algorithm::gcl::{CostInput, DemoDensity, DensityModel, GclConfig, InitFit, PolicyInit, default_algorithm};
+use crate::algorithm::optimize::{ActionModel, OptimizeConfig};
 use crate::cost::neural::{CostInit, NeuralCostConfig};
 use crate::error::{Error, Result};
 use crate::ioc::IocConfig;
-use crate::optimize::{ActionModel, OptimizeConfig};
-use crate::train::{CostInput, DemoDensity, DensityModel, GclConfig, InitFit, PolicyInit, default_algorithm};
 
 /// The file's top level.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -237,7 +237,7 @@ impl TrainConfig {
                 samples_per_condition: self.samples_per_condition,
                 horizon: self.horizon,
                 seed: self.seed,
-                init: crate::optimize::Init::Zero,
+                init: crate::algorithm::optimize::Init::Zero,
                 action_model: self.action_model,
                 init_var: self.init_var,
                 algorithm,
@@ -252,6 +252,50 @@ impl TrainConfig {
             ..GclConfig::default()
         })
     }
+}
+
+/// What a `gcl train` run is checked against on resume (and saved in its checkpoints): the
+/// resolved file and the loop's whole config resolved from it, so that a default changed in the
+/// code between a run and its resume is noticed too. As JSON: the file's keys at the top level,
+/// the loop's config under `resolved`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TrainSettings {
+    /// The resolved file (every default filled in, the demos path absolute).
+    pub config: TrainConfig,
+    /// The loop's config made from it.
+    pub resolved: GclConfig,
+}
+
+impl Serialize for TrainSettings {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        use serde::ser::Error as _;
+        let mut tree = serde_json::to_value(&self.config).map_err(S::Error::custom)?;
+        let resolved = serde_json::to_value(&self.resolved).map_err(S::Error::custom)?;
+        match tree.as_object_mut() {
+            Some(o) => o.insert("resolved".into(), resolved),
+            None => return Err(S::Error::custom("the train config is not a table")),
+        };
+        tree.serialize(s)
+    }
+}
+
+impl<'de> Deserialize<'de> for TrainSettings {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::Error as _;
+        let mut tree = serde_json::Value::deserialize(d)?;
+        let resolved = tree.as_object_mut().and_then(|o| o.remove("resolved"));
+        let config = TrainConfig::deserialize(tree).map_err(D::Error::custom)?;
+        let resolved = match resolved {
+            Some(r) => GclConfig::deserialize(r).map_err(D::Error::custom)?,
+            None => GclConfig::default(),
+        };
+        Ok(TrainSettings { config, resolved })
+    }
+}
+
+impl crate::run::RunSettings for TrainSettings {
+    const RESUMABLE: &'static [&'static str] = &["env", "iterations", "resolved.run.iterations"];
+    const DERIVED: &'static [&'static str] = &["resolved"];
 }
 
 /// A TOML error with, for an unknown key, the nearest valid one.
@@ -328,6 +372,19 @@ pub(crate) mod tests {
         assert!(c.gcl_config("Nav2D-v0", 4, None).unwrap_err().to_string().contains("kl_step"));
         let c = TrainConfig::parse("[cost]\nhidden = [3]\n", "f").unwrap();
         assert!(c.gcl_config("Nav2D-v0", 4, None).unwrap_err().to_string().contains("2·dX"));
+    }
+
+    #[test]
+    fn train_settings_round_trip_through_json() {
+        let config = TrainConfig::default();
+        let s = TrainSettings { resolved: config.gcl_config("Nav2D-v0", 4, None).unwrap(), config };
+        let json = serde_json::to_string(&s).unwrap();
+        assert!(json.contains("\"resolved\":{") && json.contains("\"min_eta\""), "{json}");
+        assert_eq!(serde_json::from_str::<TrainSettings>(&json).unwrap(), s);
+        // Settings saved as the file alone (TOML, before the loop's config was saved with them).
+        let file_only: TrainSettings = toml::from_str(&toml::to_string(&s.config).unwrap()).unwrap();
+        assert_eq!((file_only.config, file_only.resolved), (s.config.clone(), GclConfig::default()));
+        assert!(serde_json::from_str::<TrainSettings>(r#"{"resolved": {"nope": 1}}"#).is_err());
     }
 
     #[test]

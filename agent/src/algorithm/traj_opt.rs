@@ -10,6 +10,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::algorithm::optimize::derive_seed;
 use crate::cost::{Cost, TrajCost};
 use crate::dynamics::synthetic::VAR_LIMIT as SYNTHETIC_VAR_LIMIT;
 use crate::dynamics::{
@@ -17,13 +18,13 @@ use crate::dynamics::{
     synthetic_samples,
 };
 use crate::error::{Error, Result};
-use crate::optimize::derive_seed;
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
 use crate::traj_opt::{StepSizeConfig, TrajOptConfig, TrajOptLqr, estimate_cost, step_adjust};
 
 /// Settings of the loop; defaults are GPS's.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AlgorithmConfig {
     /// The LQR and its η search (ν, kl_step, η bracket).
     pub traj_opt: TrajOptConfig,
@@ -69,7 +70,7 @@ impl Default for AlgorithmConfig {
 }
 
 /// What one iteration did for one condition.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct ConditionReport {
     /// Mean over this iteration's samples of `Σ_t c(x_t, u_t)` under the cost.
     pub sample_cost: f64,

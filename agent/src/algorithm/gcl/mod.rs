@@ -13,9 +13,8 @@
 //! Either a whole iteration happens or none does: on an error the state is as before.
 //!
 //! - [`config`]: the `gcl train` TOML file.
-//! - [`checkpoint`]: the loop's state on disk, for `gcl train --resume`.
+//! - [`crate::io::gcl_checkpoint`]: the loop's state on disk, for `gcl train --resume`.
 
-pub mod checkpoint;
 pub mod config;
 
 use std::time::Instant;
@@ -23,15 +22,15 @@ use std::time::Instant;
 use gymwire_proto::rollout::Trajectory;
 use serde::{Deserialize, Serialize};
 
+use crate::algorithm::optimize::{self, ActionModel, Init, OptimizeConfig, TaskInfo, derive_seed};
 use crate::algorithm::{AlgorithmConfig, ConditionReport, TrajOptAlgorithm};
 use crate::cost::neural::{NeuralCostConfig, NeuralCostParams};
 use crate::cost::{BoxedCost, Cost};
-use crate::demos::Demos;
 use crate::error::{Error, Result};
+use crate::io::demos::Demos;
 use crate::ioc::objective::{IocTrajectory, LossTerms, PartitionStats, partition_stats};
 use crate::ioc::weights::log_fused_density;
 use crate::ioc::{Ioc, IocConfig};
-use crate::optimize::{self, ActionModel, Init, OptimizeConfig, TaskInfo, derive_seed};
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
 use crate::sampler::Sampler;
@@ -131,7 +130,8 @@ pub enum CostInput {
 }
 
 /// Everything a GCL run is set by.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct GclConfig {
     /// Conditions, iterations, samples per condition, horizon, seed, action model, initial
     /// variance and the policy step's settings (its `init` is replaced by [`Self::init`]).

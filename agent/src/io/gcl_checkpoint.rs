@@ -1,5 +1,5 @@
-//! The GCL loop's state on disk: a safetensors file ([`crate::tensor_file`], written atomically)
-//! with the policy step's state (as [`crate::checkpoint`] stores it), θ, Adam's moments and step
+//! The GCL loop's state on disk: a safetensors file ([`crate::io::tensor_file`], written atomically)
+//! with the policy step's state (as [`crate::io::checkpoint`] stores it), θ, Adam's moments and step
 //! count, every controller run so far and every background sample. With the rollout and
 //! minibatch seeds derived from (seed, iteration, …), a run resumed from it computes what the
 //! uninterrupted run would have, bit for bit.
@@ -7,14 +7,14 @@
 use std::path::Path;
 
 use crate::algorithm::AlgorithmConfig;
-use crate::checkpoint::{get_policy, put_policy, read_algorithm, write_algorithm};
+use crate::algorithm::gcl::Gcl;
 use crate::cost::neural::{NeuralCostConfig, NeuralCostParams};
 use crate::error::{Error, Result};
+use crate::io::checkpoint::{get_policy, put_policy, read_algorithm, write_algorithm};
+use crate::io::tensor_file::{TensorReader, TensorWriter};
 use crate::ioc::Ioc;
 use crate::ioc::adam::Adam;
 use crate::sample::SampleSet;
-use crate::tensor_file::{TensorReader, TensorWriter};
-use crate::train::Gcl;
 
 /// The `format` metadata of a GCL checkpoint.
 pub const FORMAT: &str = "gymwire-gcl-train-checkpoint";

@@ -17,40 +17,47 @@
 //! `result.json` per finished unit (skipped when rerun), `results.json`, `results.md` and the
 //! plots. `--markdown FILE` puts the tables between `<!-- experiment:NAME:begin/end -->` there.
 
+pub mod config;
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use crate::error::{Context, Error, Result, bail};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use gcl::algorithm::TrajOptAlgorithm;
-use gcl::cost::Cost;
-use gcl::cost::neural::NeuralCost;
-use gcl::experiment::{ExperimentConfig, Variant, reset_options};
-use gcl::optimize::{self, Init, OptimizeConfig, TaskInfo};
-use gcl::plot_png::{self, PALETTE, Series};
-use gcl::sample::SampleSet;
-use gcl::sampler::{Sampler, SamplerOptions};
-use gcl::stats::{Summary, paired_difference, paired_ratio};
-use gcl::train::config::TrainConfig;
-use gcl::train::{Gcl, PolicyInit};
+use crate::algorithm::TrajOptAlgorithm;
+use crate::algorithm::gcl::config::TrainConfig;
+use crate::algorithm::gcl::{Gcl, PolicyInit};
+use crate::algorithm::optimize::{self, Init, OptimizeConfig, TaskInfo};
+use crate::commands::experiment::config::{ExperimentConfig, Variant, reset_options};
+use crate::cost::Cost;
+use crate::cost::neural::NeuralCost;
+use crate::plot_png::{self, PALETTE, Series};
+use crate::run::{RunFolder, write_atomic, write_between_markers};
+use crate::sample::SampleSet;
+use crate::sampler::{Sampler, SamplerOptions};
+use crate::stats::{Summary, paired_difference, paired_ratio};
 use gymwire_bridge::zenoh_transport::ZenohOptions;
 use gymwire_bridge::{Address, SpawnOptions, SpawnedServer};
 use gymwire_proto::rollout::Trajectory;
 
-use super::train::{Session, train};
+use crate::commands::train::{Session, train};
 
 /// What the command line sets.
-pub(crate) struct ExperimentArgs<'a> {
-    pub(crate) config: &'a Path,
-    pub(crate) run_dir: Option<&'a Path>,
-    pub(crate) markdown: Option<&'a Path>,
+pub struct ExperimentArgs<'a> {
+    /// The experiment file (TOML, [`config::ExperimentConfig`]).
+    pub config: &'a Path,
+    /// The run folder (default `runs/NAME`, or `runs/NAME-tiny`).
+    pub run_dir: Option<&'a Path>,
+    /// Also write the tables into this Markdown file, between experiment markers.
+    pub markdown: Option<&'a Path>,
     /// Every budget shrunk to seconds (the test suite's version of the command).
-    pub(crate) tiny: bool,
-    pub(crate) json: bool,
+    pub tiny: bool,
+    /// Print a JSON summary as the last line.
+    pub json: bool,
     /// The zenoh network of a `zenoh:` env address (the `gcl` flags).
-    pub(crate) zenoh: &'a ZenohOptions,
+    pub zenoh: &'a ZenohOptions,
 }
 
 /// The task metric (and success rate) of one set of controllers.
@@ -141,7 +148,9 @@ struct Experiment {
     zenoh: ZenohOptions,
 }
 
-pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
+/// `gcl experiment`: the whole experiment, resumed unit by unit; tables to stdout, the run
+/// folder and `markdown`.
+pub fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
     let started = Instant::now();
     let mut cfg = ExperimentConfig::load(a.config)?;
     if a.tiny {
@@ -151,27 +160,12 @@ pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
         Some(d) => d.to_path_buf(),
         None => PathBuf::from("runs").join(if a.tiny { format!("{}-tiny", cfg.name) } else { cfg.name.clone() }),
     };
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let resolved = toml::to_string(&cfg).context("writing the resolved config")?;
     // Compared as settings, not as text: a run folder written before a setting existed holds
     // the same experiment when the new setting is at its default.
-    let same = |saved: &str| {
-        let parse = |t: &str| ExperimentConfig::parse(t, "experiment.toml").ok();
-        saved == resolved || parse(saved).is_some_and(|a| Some(a) == parse(&resolved))
-    };
-    if let Ok(saved) = std::fs::read_to_string(dir.join("experiment.toml"))
-        && !same(&saved)
-    {
-        bail!(
-            "{} holds an experiment with other settings (its experiment.toml differs); use another --run-dir, \
-             or delete it to start over",
-            dir.display()
-        );
-    }
-    super::write_atomic(&dir, "experiment.toml", resolved.as_bytes())?;
+    RunFolder::create(&dir)?.settings_file("experiment.toml", &cfg)?;
 
     // One server for the whole experiment: every GCL run reconnects to it.
-    let server = match gymwire_bridge::Address::parse(&cfg.env).map_err(|e| anyhow::anyhow!("{e}"))? {
+    let server = match gymwire_bridge::Address::parse(&cfg.env).map_err(|e| Error::InvalidArgument(e.to_string()))? {
         Address::Spawn { env_id } => {
             eprintln!("gcl experiment: starting gymwire-serve {env_id}");
             let opts = SpawnOptions { max_num_envs: Some(cfg.parallel.max(1) as u32), ..SpawnOptions::default() };
@@ -209,16 +203,16 @@ pub(crate) fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
         peak_agent: max(saved.peak_agent, gymwire_bridge::spawn::peak_rss_of("/proc/self/status")),
         peak_server: max(saved.peak_server, server.as_ref().and_then(SpawnedServer::peak_rss_bytes)),
     };
-    super::write_atomic(&x.dir, "usage.json", serde_json::to_string(&usage)?.as_bytes())?;
+    write_atomic(&x.dir.join("usage.json"), serde_json::to_string(&usage)?.as_bytes())?;
     let md = x.markdown(&tables, &usage, a);
-    super::write_atomic(&x.dir, "results.md", md.as_bytes())?;
+    write_atomic(&x.dir.join("results.md"), md.as_bytes())?;
     // The frames are rendered through the server, so it stops only after the plots.
     x.plots(&tables)?;
     drop(server);
     let summary = x.summary_json(&tables, seconds, &usage);
-    super::write_atomic(&x.dir, "results.json", format!("{summary:#}\n").as_bytes())?;
+    write_atomic(&x.dir.join("results.json"), format!("{summary:#}\n").as_bytes())?;
     if let Some(path) = a.markdown {
-        super::write_between_markers(path, &format!("experiment:{}", x.cfg.name), &md)?;
+        write_between_markers(path, &format!("experiment:{}", x.cfg.name), &md)?;
     }
     println!("{md}");
     println!("run folder {}; {seconds:.0} s", x.dir.display());
@@ -267,7 +261,7 @@ impl Experiment {
 
     fn sampler(&self) -> Result<Sampler> {
         let opts = SamplerOptions { parallel: self.cfg.parallel, zenoh: self.zenoh.clone(), ..Default::default() };
-        Ok(Sampler::connect(&self.address, &opts)?)
+        Sampler::connect(&self.address, &opts)
     }
 
     /// The demonstrations (made once) and their own score on the training conditions
@@ -295,7 +289,7 @@ impl Experiment {
             oc.conditions.len()
         };
         let created_by = format!("gcl experiment {} (gcl {})", self.cfg.name, env!("CARGO_PKG_VERSION"));
-        let (d, trajs) = super::demo::expert_demos_from(&mut sampler, &oc, &e.per_condition(n), created_by)?;
+        let (d, trajs) = crate::commands::demo::expert_demos_from(&mut sampler, &oc, &e.per_condition(n), created_by)?;
         // The demos' metric at their last step, on the training conditions (all demos where none
         // is on them).
         let on_train: Vec<&Vec<Trajectory>> = d
@@ -323,7 +317,7 @@ impl Experiment {
         d.save(&self.demos).with_context(|| format!("writing {}", self.demos.display()))?;
         let unit = DemoUnit { score, seconds: started.elapsed().as_secs_f64() };
         self.compute_seconds += unit.seconds;
-        super::write_atomic(&self.dir, "demos_score.json", serde_json::to_string(&unit)?.as_bytes())?;
+        write_atomic(&self.dir.join("demos_score.json"), serde_json::to_string(&unit)?.as_bytes())?;
         eprintln!(
             "gcl experiment: {} demonstrations, {} {:.4} at the last step",
             d.len(),
@@ -347,7 +341,7 @@ impl Experiment {
             return Ok(Some(d.score));
         }
         let demos =
-            gcl::demos::Demos::load(&self.demos).with_context(|| format!("reading {}", self.demos.display()))?;
+            crate::io::demos::Demos::load(&self.demos).with_context(|| format!("reading {}", self.demos.display()))?;
         let started = Instant::now();
         let mut sampler = self.sampler()?;
         let (dx, du) = sampler.dims();
@@ -369,7 +363,7 @@ impl Experiment {
         let (score, _) = self.score_n(&mut sampler, &task, &policies, DEMONSTRATOR_SEED, DEMONSTRATOR_SAMPLES)?;
         let unit = DemoUnit { score, seconds: started.elapsed().as_secs_f64() };
         self.compute_seconds += unit.seconds;
-        super::write_atomic(&self.dir, "demonstrator_score.json", serde_json::to_string(&unit)?.as_bytes())?;
+        write_atomic(&self.dir.join("demonstrator_score.json"), serde_json::to_string(&unit)?.as_bytes())?;
         Ok(Some(score))
     }
 
@@ -389,7 +383,8 @@ impl Experiment {
 
     fn save_unit(dir: &Path, r: &UnitResult) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        super::write_atomic(dir, "result.json", serde_json::to_string(r)?.as_bytes())
+        write_atomic(&dir.join("result.json"), serde_json::to_string(r)?.as_bytes())?;
+        Ok(())
     }
 
     /// One GCL run into `sub/label`, with its score, curve and (with held-out starts) the
@@ -519,7 +514,7 @@ impl Experiment {
         }
         let mut task = session.task.clone();
         task.reset_options =
-            g.held_out.iter().map(|t| reset_options(t).map_err(anyhow::Error::msg)).collect::<Result<Vec<_>>>()?;
+            g.held_out.iter().map(|t| reset_options(t).map_err(Error::InvalidArgument)).collect::<Result<Vec<_>>>()?;
         task.conditions = (0..task.reset_options.len()).collect();
         let alg = reoptimize(&mut session.sampler, &task, cost, &session.config.run, g.reoptimize_iterations)?;
         Ok(Some(self.score(&mut session.sampler, &task, &alg.policies(), seed)?.0))
@@ -530,7 +525,7 @@ impl Experiment {
         &self,
         sampler: &mut Sampler,
         task: &TaskInfo,
-        policies: &[&gcl::policy::LinearGaussianPolicy],
+        policies: &[&crate::policy::LinearGaussianPolicy],
         seed: u64,
     ) -> Result<(Score, Vec<Vec<Trajectory>>)> {
         self.score_n(sampler, task, policies, seed, 5)
@@ -541,7 +536,7 @@ impl Experiment {
         &self,
         sampler: &mut Sampler,
         task: &TaskInfo,
-        policies: &[&gcl::policy::LinearGaussianPolicy],
+        policies: &[&crate::policy::LinearGaussianPolicy],
         seed: u64,
         n: usize,
     ) -> Result<(Score, Vec<Vec<Trajectory>>)> {
@@ -564,11 +559,11 @@ impl Experiment {
 
     /// `dir/frame.png`: the last frame of the first condition's controller mean, where the env
     /// renders `rgb_array` (MuJoCo headless through EGL, the native envs' own raster).
-    fn save_frame(&self, dir: &Path, task: &TaskInfo, policies: &[&gcl::policy::LinearGaussianPolicy]) -> Result<()> {
+    fn save_frame(&self, dir: &Path, task: &TaskInfo, policies: &[&crate::policy::LinearGaussianPolicy]) -> Result<()> {
         let Some(p) = policies.first() else { return Ok(()) };
         if let Some(frame) = self.render_final(task, p, 0)? {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-            super::write_atomic(dir, "frame.png", &frame.to_png().context("encoding a PNG")?)?;
+            write_atomic(&dir.join("frame.png"), &frame.to_png().context("encoding a PNG")?)?;
         }
         Ok(())
     }
@@ -579,12 +574,14 @@ impl Experiment {
     fn render_final(
         &self,
         task: &TaskInfo,
-        policy: &gcl::policy::LinearGaussianPolicy,
+        policy: &crate::policy::LinearGaussianPolicy,
         m: usize,
     ) -> Result<Option<plot_png::Canvas>> {
         use gymwire_proto::Env;
         let mode = Some("rgb_array");
-        let mut env: Box<dyn Env> = match Address::parse(&self.address).map_err(|e| anyhow::anyhow!("{e}"))? {
+        let mut env: Box<dyn Env> = match Address::parse(&self.address)
+            .map_err(|e| Error::InvalidArgument(e.to_string()))?
+        {
             Address::Local { env_id } => {
                 let registry = gymwire_envs::registry();
                 let probe = registry.make(&env_id, None)?;
@@ -712,7 +709,7 @@ fn reoptimize(
 
 /// Mean per time step of the learned (and true) cost along the demos and along `trajs`.
 fn cost_along(session: &Session, cost: &NeuralCost, trajs: &[Vec<Trajectory>]) -> Result<CostAlong> {
-    let sets = gcl::train::sample_sets(trajs, session.config.run.action_model)?;
+    let sets = crate::algorithm::gcl::sample_sets(trajs, session.config.run.action_model)?;
     let demos = std::slice::from_ref(&session.demos.samples);
     let along = |c: &dyn Cost, sets: &[SampleSet]| -> Result<Vec<f64>> {
         let mut sum: Vec<f64> = Vec::new();
@@ -1075,7 +1072,8 @@ impl Experiment {
     fn plots(&self, t: &Tables) -> Result<()> {
         let m = &self.cfg.metric;
         let png = |c: &plot_png::Canvas, name: &str| -> Result<()> {
-            super::write_atomic(&self.dir, name, &c.to_png().context("encoding a PNG")?)
+            write_atomic(&self.dir.join(name), &c.to_png().context("encoding a PNG")?)?;
+            Ok(())
         };
         // The metric against samples, averaged over seeds.
         let mean_curve = |runs: &[UnitResult]| -> Vec<(f64, f64)> {
@@ -1138,7 +1136,7 @@ impl Experiment {
         }
 
         // Rendered last frames of the first training condition, side by side.
-        let d = gcl::demos::Demos::load(&self.demos)?;
+        let d = crate::io::demos::Demos::load(&self.demos)?;
         if !self.dir.join("demos_frame.png").exists()
             && let Some(k) = d.conditions.iter().position(|c| self.cfg.train.conditions.first() == Some(c))
         {

@@ -19,7 +19,7 @@
 //! conditions = []         # [] = every condition the env declares
 //! demos = 20              # in all, spread over the conditions, the first get one more
 //!
-//! [train]                 # gcl train's settings for every GCL run (gcl::train::config)
+//! [train]                 # gcl train's settings for every GCL run (gcl::algorithm::gcl::config)
 //! iterations = 15
 //! conditions = [0, 3, 6, 9]   # the comparison's initial conditions
 //!
@@ -46,10 +46,10 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::algorithm::gcl::PolicyInit;
+use crate::algorithm::gcl::config::TrainConfig;
+use crate::algorithm::optimize::{ActionModel, Init, OptimizeConfig};
 use crate::error::{Error, Result};
-use crate::optimize::{ActionModel, Init, OptimizeConfig};
-use crate::train::PolicyInit;
-use crate::train::config::TrainConfig;
 
 /// The file's top level.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -258,11 +258,17 @@ pub struct GeneralizationToml {
     pub held_out: Vec<toml::Table>,
 }
 
+impl crate::run::RunSettings for ExperimentConfig {
+    /// An experiment's budgets decide its numbers: nothing may change on a rerun.
+    const RESUMABLE: &'static [&'static str] = &[];
+    const WHAT: &'static str = "an experiment";
+}
+
 impl ExperimentConfig {
     /// Parses `text`; `origin` names it in errors.
     pub fn parse(text: &str, origin: &str) -> Result<ExperimentConfig> {
         let c: ExperimentConfig = toml::from_str(text)
-            .map_err(|e| Error::InvalidArgument(format!("{origin}: {}", crate::train::config::explain(&e))))?;
+            .map_err(|e| Error::InvalidArgument(format!("{origin}: {}", crate::algorithm::gcl::config::explain(&e))))?;
         c.validate().map_err(|e| Error::InvalidArgument(format!("{origin}: {e}")))?;
         Ok(c)
     }
@@ -361,7 +367,7 @@ mod tests {
 
     #[test]
     fn the_documented_example_parses() {
-        let example = crate::train::config::tests::toml_example(include_str!("experiment.rs"));
+        let example = crate::algorithm::gcl::config::tests::toml_example(include_str!("config.rs"));
         let c = ExperimentConfig::parse(&example, "example").unwrap();
         assert_eq!(c.train.conditions, vec![0, 3, 6, 9]);
         assert_eq!(c.ablation.variants, vec![Variant::Full, Variant::NoLcr, Variant::NoMono]);

@@ -10,28 +10,36 @@
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use crate::error::{Context, Result, bail};
 use serde_json::json;
 
-use gcl::algorithm::TrajOptAlgorithm;
-use gcl::demos::Demos;
-use gcl::optimize::{self, Init, OptimizeConfig, TaskInfo};
-use gcl::sampler::{Sampler, SamplerOptions};
-use gcl::train::config::TrainConfig;
+use crate::algorithm::TrajOptAlgorithm;
+use crate::algorithm::gcl::config::TrainConfig;
+use crate::algorithm::optimize::{self, Init, OptimizeConfig, TaskInfo};
+use crate::io::demos::Demos;
+use crate::sampler::{Sampler, SamplerOptions};
 
-use super::train::{evaluate, train};
+use crate::commands::train::{evaluate, train};
 
 /// Settings of the demo that the tests shrink.
-pub(crate) struct DemoArgs<'a> {
-    pub(crate) run_dir: &'a Path,
-    pub(crate) expert_iterations: usize,
-    pub(crate) iterations: usize,
-    pub(crate) ioc_steps: usize,
-    pub(crate) conditions: usize,
-    pub(crate) json: bool,
+pub struct DemoArgs<'a> {
+    /// Where the demos, the run folder and the plots go; rerunning resumes.
+    pub run_dir: &'a Path,
+    /// Iterations of the expert's policy step under the true cost.
+    pub expert_iterations: usize,
+    /// GCL iterations.
+    pub iterations: usize,
+    /// IOC steps per GCL iteration.
+    pub ioc_steps: usize,
+    /// Starts used (the first N of Nav2D's 32).
+    pub conditions: usize,
+    /// Print a JSON summary as the last line.
+    pub json: bool,
 }
 
-pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
+/// `gcl demo`: Nav2D in-process, demos from the true cost, GCL learns the cost; a summary of
+/// the learned controllers' distance to the goal against the demos', and the plots.
+pub fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
     let started = Instant::now();
     std::fs::create_dir_all(a.run_dir).with_context(|| format!("creating {}", a.run_dir.display()))?;
     let env = "local:Nav2D-v0";
@@ -47,9 +55,9 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
         demos: demos_path.clone(),
         iterations: a.iterations,
         conditions,
-        ioc: gcl::ioc::IocConfig { steps: a.ioc_steps, ..Default::default() },
+        ioc: crate::ioc::IocConfig { steps: a.ioc_steps, ..Default::default() },
         // Nav2D's demos: 1–2 per start from 32 starts (docs/RESULTS.md, "Cost learning").
-        demo_density: gcl::train::DemoDensity::PerConditionPrior,
+        demo_density: crate::algorithm::gcl::DemoDensity::PerConditionPrior,
         ..TrainConfig::default()
     };
     // Nav2D in process: no zenoh network.
@@ -65,7 +73,7 @@ pub(crate) fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
         })
         .collect();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    let pick = |e: &super::train::ConditionEval, samples: bool| {
+    let pick = |e: &crate::commands::train::ConditionEval, samples: bool| {
         let m = if samples { &e.samples } else { &e.mean };
         m.iter().find(|(k, _)| k == "distance_to_goal").map_or(f64::NAN, |p| p.1)
     };
@@ -120,13 +128,13 @@ pub(crate) fn expert_demos_from(
     let (dx, du) = sampler.dims();
     let task = TaskInfo::new(sampler.spec(), dx, du, config)?;
     if per_condition.len() != task.conditions.len() || per_condition.contains(&0) {
-        anyhow::bail!(
+        bail!(
             "every one of the {} expert conditions needs at least one demonstration ({} asked for)",
             task.conditions.len(),
             per_condition.iter().sum::<usize>()
         );
     }
-    let cost = gcl::cost::true_cost(sampler.spec(), dx, du)?;
+    let cost = crate::cost::true_cost(sampler.spec(), dx, du)?;
     let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(sampler, &task, config)?)?;
     eprintln!(
         "gcl: optimizing the expert controllers under the true cost ({} conditions, {} iterations)",

@@ -1,4 +1,4 @@
-//! `gcl consistency`: the paper's Appendix B evaluation (see `gcl::consistency`), every variant
+//! `gcl consistency`: the paper's Appendix B evaluation (see `crate::consistency`), every variant
 //! over several seeds, as a table (and, with `--markdown FILE`, written into FILE between the
 //! markers `<!-- consistency:begin -->` and `<!-- consistency:end -->`, or
 //! `consistency-random-init:…` with `--cost-init random`).
@@ -17,19 +17,19 @@
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use crate::error::{Context, Result, bail};
 use serde_json::json;
 
-use gcl::consistency::{self, Consistency};
-use gcl::cost::neural::{CostInit, NeuralCostConfig};
-use gcl::demos::Demos;
-use gcl::ioc::IocConfig;
-use gcl::optimize::{self, OptimizeConfig, TaskInfo};
-use gcl::sampler::{Sampler, SamplerOptions};
-use gcl::train::{DemoData, DemoDensity, Gcl, GclConfig, PolicyInit, default_algorithm};
+use crate::algorithm::gcl::{DemoData, DemoDensity, Gcl, GclConfig, PolicyInit, default_algorithm};
+use crate::algorithm::optimize::{self, OptimizeConfig, TaskInfo};
+use crate::consistency::{self, Consistency};
+use crate::cost::neural::{CostInit, NeuralCostConfig};
+use crate::io::demos::Demos;
+use crate::ioc::IocConfig;
+use crate::sampler::{Sampler, SamplerOptions};
 
 /// The variants, their names and the paper's numbers (KL summed over 100 steps).
-pub(crate) const VARIANTS: [(&str, &str); 6] = [
+pub const VARIANTS: [(&str, &str); 6] = [
     ("true", "230.66"),
     ("estimated", "272.71"),
     ("estimated_in_sample", "—"),
@@ -38,21 +38,30 @@ pub(crate) const VARIANTS: [(&str, &str); 6] = [
     ("no_maxent", "variance → 0"),
 ];
 
-pub(crate) struct ConsistencyArgs<'a> {
-    pub(crate) seeds: usize,
-    pub(crate) iterations: usize,
-    pub(crate) ioc_steps: usize,
-    pub(crate) demos_per_condition: usize,
-    pub(crate) variants: &'a [String],
-    pub(crate) markdown: Option<&'a Path>,
-    pub(crate) cost_init: CostInit,
-    pub(crate) json: bool,
+/// What `gcl consistency` is run with.
+pub struct ConsistencyArgs<'a> {
+    /// Seeds per variant (0, 1, …).
+    pub seeds: usize,
+    /// GCL iterations per run.
+    pub iterations: usize,
+    /// IOC steps per GCL iteration.
+    pub ioc_steps: usize,
+    /// Demos per condition.
+    pub demos_per_condition: usize,
+    /// The variants to run (names of [`VARIANTS`]).
+    pub variants: &'a [String],
+    /// Also write the table into this Markdown file, between consistency markers.
+    pub markdown: Option<&'a Path>,
+    /// The cost network's initialization.
+    pub cost_init: CostInit,
+    /// Print a JSON summary as the last line.
+    pub json: bool,
 }
 
 /// One run's result: per condition, the iterations, and its wall time.
 pub(crate) struct RunResult {
     pub(crate) per_condition: Vec<Consistency>,
-    pub(crate) history: Vec<gcl::train::GclSummary>,
+    pub(crate) history: Vec<crate::algorithm::gcl::GclSummary>,
     pub(crate) seconds: f64,
 }
 
@@ -73,7 +82,7 @@ pub(crate) fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &Consi
         ..OptimizeConfig::default()
     };
     let task = TaskInfo::new(sampler.spec(), dx, du, &run)?;
-    let truth = starts.iter().map(|&s| consistency::true_policy(s, task.horizon)).collect::<gcl::Result<Vec<_>>>()?;
+    let truth = starts.iter().map(|&s| consistency::true_policy(s, task.horizon)).collect::<crate::Result<Vec<_>>>()?;
     let refs: Vec<_> = truth.iter().collect();
     let trajs = optimize::sample_conditions(sampler, &task, &refs, a.demos_per_condition, seed, Some(u64::MAX - 2))?;
     let demos = Demos::from_rollouts(&task, &sampler.spec().metadata, &refs, &trajs, "gcl consistency".into())?;
@@ -102,7 +111,7 @@ pub(crate) fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &Consi
         .iter()
         .zip(starts)
         .map(|(p, s)| consistency::compare(p, s))
-        .collect::<gcl::Result<Vec<_>>>()?;
+        .collect::<crate::Result<Vec<_>>>()?;
     Ok(RunResult { per_condition, history, seconds: started.elapsed().as_secs_f64() })
 }
 
@@ -113,7 +122,8 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
+/// `gcl consistency`: KL(learned ‖ true) on the point mass per variant over seeds, as a table.
+pub fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
     for v in a.variants {
         if !VARIANTS.iter().any(|(n, _)| n == v) {
             bail!("unknown variant {v:?}; expected some of {}", VARIANTS.map(|v| v.0).join(", "));
@@ -173,7 +183,7 @@ pub(crate) fn run_consistency(a: &ConsistencyArgs<'_>) -> Result<()> {
     println!("{table}\n{note}");
     if let Some(path) = a.markdown {
         let marker = if a.cost_init == CostInit::Identity { "consistency" } else { "consistency-random-init" };
-        super::write_between_markers(path, marker, &format!("{table}\n{note}"))?;
+        crate::run::write_between_markers(path, marker, &format!("{table}\n{note}"))?;
         eprintln!("gcl consistency: wrote the table into {}", path.display());
     }
     if a.json {

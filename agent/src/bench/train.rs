@@ -1,5 +1,5 @@
 //! `gcl bench-train`: where the time of guided cost learning goes. One IOC step (burn) for
-//! the 2D-navigation and peg networks (`gcl::bench_ioc`; `scripts/bench.sh gcl-ioc` runs the
+//! the 2D-navigation and peg networks (`crate::bench::ioc`; `scripts/bench.sh gcl-ioc` runs the
 //! NumPy peer beside it), and the wall time per GCL iteration split into sampling, IOC,
 //! dynamics and policy step on PointMass (the Appendix B run, "estimated" variant) and Nav2D
 //! (the `gcl demo` setup, the expert's optimization not counted).
@@ -7,15 +7,15 @@
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::Result;
+use crate::error::Result;
 use serde_json::json;
 
-use gcl::sampler::{Sampler, SamplerOptions};
-use gcl::train::config::TrainConfig;
-use gcl::train::{GclSummary, Timings};
+use crate::algorithm::gcl::config::TrainConfig;
+use crate::algorithm::gcl::{GclSummary, Timings};
+use crate::sampler::{Sampler, SamplerOptions};
 
-use super::consistency::{ConsistencyArgs, run_one};
-use super::train::train;
+use crate::commands::consistency::{ConsistencyArgs, run_one};
+use crate::commands::train::train;
 
 fn mean_timings(h: &[GclSummary]) -> (Timings, f64) {
     let n = h.len().max(1) as f64;
@@ -38,8 +38,11 @@ fn row(name: &str, t: &Timings, sps: f64, run: f64) -> String {
     )
 }
 
-pub(crate) fn run_bench(repeats: usize, iterations: usize, write_inputs: Option<&Path>, json_out: bool) -> Result<()> {
-    let ioc = gcl::bench_ioc::run(repeats, write_inputs)?;
+/// `gcl bench-train`: one IOC step timed for two network sizes, and a GCL iteration's seconds
+/// split into its parts on PointMass and Nav2D; `write_inputs` keeps the IOC step's inputs for
+/// `scripts/bench_ioc_numpy.py`.
+pub fn run_bench(repeats: usize, iterations: usize, write_inputs: Option<&Path>, json_out: bool) -> Result<()> {
+    let ioc = crate::bench::ioc::run(repeats, write_inputs)?;
     println!("one IOC step (5 demos + 5 samples, T = 100: loss, gradient by burn autodiff, Adam)");
     for t in &ioc {
         println!(
@@ -62,7 +65,7 @@ pub(crate) fn run_bench(repeats: usize, iterations: usize, write_inputs: Option<
         demos_per_condition: 10,
         variants: &[],
         markdown: None,
-        cost_init: gcl::cost::neural::CostInit::Identity,
+        cost_init: crate::cost::neural::CostInit::Identity,
         json: false,
     };
     let pm = run_one(&mut sampler, "estimated", 0, &args)?;
@@ -71,7 +74,7 @@ pub(crate) fn run_bench(repeats: usize, iterations: usize, write_inputs: Option<
     let dir = std::env::temp_dir().join(format!("gcl-bench-train-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let conditions: Vec<usize> = (0..32).collect();
-    let demos = super::demo::expert_demos(&conditions, 12)?;
+    let demos = crate::commands::demo::expert_demos(&conditions, 12)?;
     demos.save(&dir.join("demos.safetensors"))?;
     let config = TrainConfig {
         env: "local:Nav2D-v0".into(),
