@@ -57,13 +57,20 @@ pub(crate) fn clear_upper_state() {
     std::hint::black_box(&c);
 }
 
+/// Column-major storage with column stride `ld`: entry `(i, j)` at `data[i + j·ld]`.
+#[derive(Debug)]
+pub(crate) struct Strided<S> {
+    pub(crate) data: S,
+    pub(crate) ld: usize,
+}
+
 /// `dst ← alpha a b` for a short `a` (`[m, k]`, column-major, contiguous) and `b` (`[k, n]`,
 /// column-major with column stride `ldb`); `dst` is `[m, n]` with column stride `ldd`. For
 /// m, k ≤ 8, plain loops on `a` padded to 8 rows: on 7×7×27 they take 0.30 µs here, faer's
 /// small-matrix kernel 0.37–0.52 µs (masked 8-row AVX tiles plus its dispatch). Larger
 /// shapes go to [`mm`].
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn small_mm(dst: &mut [f64], ldd: usize, m: usize, a: &[f64], b: &[f64], ldb: usize, n: usize, alpha: f64) {
+pub(crate) fn small_mm(dst: Strided<&mut [f64]>, m: usize, a: &[f64], b: Strided<&[f64]>, n: usize, alpha: f64) {
+    let (Strided { data: dst, ld: ldd }, Strided { data: b, ld: ldb }) = (dst, b);
     if m == 0 || n == 0 {
         return;
     }
@@ -389,10 +396,10 @@ pub(crate) fn cholesky(a: &DMatrix<f64>) -> Option<DMatrix<f64>> {
     cholesky_in_place(&mut l).then_some(l)
 }
 
-/// `ln Σ exp(v)`, stable; `-∞` for an empty or all `-∞` input.
+/// `ln Σ exp(v)`, stable; `-∞` for an empty or all `-∞` input, `+∞` where an entry is.
 pub(crate) fn logsumexp(v: &[f64]) -> f64 {
     let m = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    if m == f64::NEG_INFINITY {
+    if !m.is_finite() {
         return m;
     }
     m + v.iter().map(|x| (x - m).exp()).sum::<f64>().ln()

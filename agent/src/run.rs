@@ -263,16 +263,6 @@ impl RunFolder {
     pub fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
         write_atomic(&self.path(name), bytes)
     }
-
-    /// Writes `value` as JSON to `name` atomically.
-    pub fn write_json<T: Serialize>(&self, name: &str, value: &T) -> Result<()> {
-        self.write(name, tree(value)?.to_string().as_bytes())
-    }
-
-    /// Reads `name` as JSON, `None` when it is missing or unreadable (a unit to be redone).
-    pub fn read_json<T: DeserializeOwned>(&self, name: &str) -> Option<T> {
-        std::fs::read_to_string(self.path(name)).ok().and_then(|t| serde_json::from_str(&t).ok())
-    }
 }
 
 /// `{}` for empty text: settings saved before anything was set parse to the defaults.

@@ -61,11 +61,12 @@ enum Backend {
     Local {
         envs: Vec<Box<dyn Env>>,
     },
-    /// Fields drop in order: the server of a `spawn:` address stops after the session.
+    /// Fields drop in order: the server of a `spawn:` address (held only to keep it running)
+    /// stops after the session.
     Grpc {
         runtime: tokio::runtime::Runtime,
         session: Box<Option<Session>>,
-        server: Option<SpawnedServer>,
+        _server: Option<SpawnedServer>,
     },
     /// Dropped inside its runtime (zenoh sessions close from within one): see `Drop`.
     Pool {
@@ -147,22 +148,6 @@ impl Sampler {
     /// (dX, dU): the flattened observation and action sizes.
     pub fn dims(&self) -> (usize, usize) {
         (self.dx, self.du)
-    }
-
-    /// Peak resident memory of the server this sampler started (`spawn:` addresses), in bytes.
-    pub fn server_peak_rss_bytes(&self) -> Option<u64> {
-        match &self.backend {
-            Backend::Grpc { server: Some(s), .. } => s.peak_rss_bytes(),
-            _ => None,
-        }
-    }
-
-    /// The pool now, for a `zenoh:` or multi-address sampler.
-    pub fn pool_progress(&self) -> Option<PoolProgress> {
-        match &self.backend {
-            Backend::Pool { pool: Some(p), .. } => Some(p.progress()),
-            _ => None,
-        }
     }
 
     /// The pool's totals (results per worker, re-dispatches, duplicates dropped).
@@ -326,7 +311,7 @@ fn connect_grpc(
         }
         Ok::<_, BridgeError>(client.open(&options).await?)
     })?;
-    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server }))
+    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), _server: server }))
 }
 
 /// The framed fast path: one session on one socket, `opts.parallel` instances in it (capped
@@ -347,7 +332,7 @@ fn connect_framed(
         }
         gymwire_bridge::grpc_client::Session::open_framed(endpoint, &options, &config).await
     })?;
-    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), server: None }))
+    Ok((session.spec().clone(), Backend::Grpc { runtime, session: Box::new(Some(session)), _server: None }))
 }
 
 /// Splits the batch into contiguous chunks, one per env, run on scoped threads.

@@ -13,7 +13,7 @@ use crate::dynamics::{
 use crate::error::Error;
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
-use crate::traj_opt::lqr::{LqrWorkspace, backward_into};
+use crate::traj_opt::lqr::{BackwardOptions, LqrWorkspace, backward_into};
 use crate::traj_opt::{TrajOptConfig, TrajOptLqr, backward, estimate_cost, forward, traj_kl};
 
 fn randn(rng: &mut ChaCha8Rng, r: usize, c: usize, s: f64) -> DMatrix<f64> {
@@ -146,7 +146,9 @@ fn maxent_backward_pass_is_lqr_on_the_augmented_cost() {
     let mut ws = LqrWorkspace::new(horizon, dx, du);
     ws.set_prior(&prev);
     let mut out = LinearGaussianPolicy::zeroed(horizon, dx, du);
-    let used = backward_into(&p.dynamics, &p.cost, eta, nu, 1e-4, 1e16, &mut ws, &mut out).unwrap();
+    let used =
+        backward_into(&p.dynamics, &p.cost, eta, BackwardOptions { nu, del0: 1e-4, max_eta: 1e16 }, &mut ws, &mut out)
+            .unwrap();
     assert_eq!(used, eta);
     for t in 0..horizon {
         let (k, kb, quu) = &reference[t];
@@ -349,7 +351,15 @@ fn indefinite_quu_raises_eta_or_fails_naming_the_step() {
     let mut ws = LqrWorkspace::new(horizon, dx, du);
     ws.set_prior(&prev);
     let mut out = LinearGaussianPolicy::zeroed(horizon, dx, du);
-    let e = backward_into(&p.dynamics, &cost, 1e-3, 1.0, 1e-4, 0.3, &mut ws, &mut out).unwrap_err();
+    let e = backward_into(
+        &p.dynamics,
+        &cost,
+        1e-3,
+        BackwardOptions { nu: 1.0, del0: 1e-4, max_eta: 0.3 },
+        &mut ws,
+        &mut out,
+    )
+    .unwrap_err();
     assert!(matches!(e, Error::IndefiniteQuu { t: 0, .. }), "{e}");
     assert!(e.to_string().contains("time step 0"), "{e}");
 }
@@ -391,7 +401,15 @@ fn eta_search_without_maxent_lands_on_the_target_and_stops_when_the_constraint_i
     let mut ws = LqrWorkspace::new(horizon, dx, du);
     ws.set_prior(&prev);
     let mut opt = LinearGaussianPolicy::zeroed(horizon, dx, du);
-    backward_into(&p.dynamics, &p.cost, 1e-8, 1.0, 1e-4, 1e16, &mut ws, &mut opt).unwrap();
+    backward_into(
+        &p.dynamics,
+        &p.cost,
+        1e-8,
+        BackwardOptions { nu: 1.0, del0: 1e-4, max_eta: 1e16 },
+        &mut ws,
+        &mut opt,
+    )
+    .unwrap();
     let r = maxent.update(&opt, &p.dynamics, &p.cost, 1.0, 10.0).unwrap();
     assert!(r.inactive && !r.converged, "{r:?}");
     assert_eq!(r.eta, 1e-8);

@@ -24,7 +24,7 @@ use serde_json::json;
 use crate::cost::neural::{CostInit, NeuralCostConfig, NeuralCostParams};
 use crate::error::{Error, Result};
 use crate::ioc::adam::{Adam, AdamConfig};
-use crate::ioc::objective::{IocTrajectory, Regularization, loss_tensor};
+use crate::ioc::objective::{IocBatch, IocTrajectory, Regularization, loss_tensor};
 use crate::ioc::{Precision, device};
 
 /// One size's timing.
@@ -70,7 +70,14 @@ pub fn run(repeats: usize, write_inputs: Option<&Path>) -> Result<Vec<IocStepTim
         let dev = device();
         let (loss0, grad0) = {
             let tensors = params.to_tensors(&dev, DType::F64);
-            let (loss, terms) = loss_tensor(&tensors, dx, &demos, &samples, t, &reg, &dev, DType::F64)?;
+            let (loss, terms) = loss_tensor(
+                &tensors,
+                dx,
+                IocBatch { demos: &demos, samples: &samples, horizon: t },
+                &reg,
+                &dev,
+                DType::F64,
+            )?;
             (terms, params.gradient(&tensors, &loss.backward())?)
         };
         let theta0 = params.theta().to_vec();
@@ -81,7 +88,14 @@ pub fn run(repeats: usize, write_inputs: Option<&Path>) -> Result<Vec<IocStepTim
             let mut adam = Adam::new(theta0.len());
             let mut step = || -> Result<()> {
                 let tensors = params.to_tensors(&dev, dtype);
-                let (loss, _) = loss_tensor(&tensors, dx, &demos, &samples, t, &reg, &dev, dtype)?;
+                let (loss, _) = loss_tensor(
+                    &tensors,
+                    dx,
+                    IocBatch { demos: &demos, samples: &samples, horizon: t },
+                    &reg,
+                    &dev,
+                    dtype,
+                )?;
                 let g = params.gradient(&tensors, &loss.backward())?;
                 adam.step(&adam_config, params.theta_mut(), &g);
                 Ok(())
@@ -108,7 +122,8 @@ pub fn run(repeats: usize, write_inputs: Option<&Path>) -> Result<Vec<IocStepTim
             // The peer computes in f64: its inputs carry the f64 timing.
             if let (Some(root), Precision::F64) = (write_inputs, precision) {
                 let p0 = NeuralCostParams::from_theta(&config, dx, theta0.clone())?;
-                write(&root.join(name), &p0, &trajs, nd, t, &reg, &loss0, &grad0, &timing)?;
+                let problem = IocProblem { params: &p0, trajs: &trajs, demos: nd, horizon: t, reg: &reg };
+                write(&root.join(name), &problem, &loss0, &grad0, &timing)?;
             }
             out.push(timing);
         }
@@ -116,18 +131,26 @@ pub fn run(repeats: usize, write_inputs: Option<&Path>) -> Result<Vec<IocStepTim
     Ok(out)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// One timed IOC step's inputs: θ, the trajectories (the first `demos` of them demos), T and
+/// the regularizers.
+struct IocProblem<'a> {
+    params: &'a NeuralCostParams,
+    trajs: &'a [IocTrajectory],
+    demos: usize,
+    horizon: usize,
+    reg: &'a Regularization,
+}
+
+/// Writes `problem`, the loss terms and gradient it gave and the step's timing into `dir`
+/// (`header.json` and one `NAME.f64` per array) for `scripts/bench_ioc_numpy.py`.
 fn write(
     dir: &Path,
-    params: &NeuralCostParams,
-    trajs: &[IocTrajectory],
-    nd: usize,
-    t: usize,
-    reg: &Regularization,
+    problem: &IocProblem<'_>,
     terms: &crate::ioc::objective::LossTerms,
     grad: &[f64],
     timing: &IocStepTiming,
 ) -> Result<()> {
+    let IocProblem { params, trajs, demos: nd, horizon: t, reg } = *problem;
     let err = |e: std::io::Error| Error::InvalidArgument(format!("bench inputs {}: {e}", dir.display()));
     std::fs::create_dir_all(dir).map_err(err)?;
     let dx = params.dx();

@@ -456,7 +456,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
     let mut marg = Marginals::zeros(horizon, dx, du);
     let t_back = time(reps, || {
         ws.set_prior(&p.prev);
-        let e = backward_into(&p.dynamics, &p.cost, res.eta, c.nu, c.del0, c.max_eta, &mut ws, &mut pol);
+        let e = backward_into(&p.dynamics, &p.cost, res.eta, c.into(), &mut ws, &mut pol);
         black_box(e.ok());
     });
     push(

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::cost::neural::NeuralCostParams;
 use crate::error::{Error, Result};
 use adam::{Adam, AdamConfig};
-use objective::{IocTrajectory, LossTerms, Regularization, loss_tensor};
+use objective::{IocBatch, IocTrajectory, LossTerms, Regularization, loss_tensor};
 
 /// Settings of the cost update.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -192,9 +192,7 @@ impl Ioc {
             let (loss, terms) = loss_tensor(
                 &tensors,
                 next.params.dx(),
-                &d,
-                &s,
-                horizon,
+                IocBatch { demos: &d, samples: &s, horizon },
                 &config.regularization,
                 &device,
                 config.precision.dtype(),

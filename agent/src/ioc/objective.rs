@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::cost::neural::{NeuralCostParams, state_cost_tensor};
 use crate::error::{Error, Result};
+use crate::linalg::logsumexp;
 
 /// One trajectory as the objective sees it.
 #[derive(Clone, Debug, PartialEq)]
@@ -95,15 +96,6 @@ impl LossTerms {
     }
 }
 
-/// `log Σ exp(v)`, stable; `−∞` for an empty slice.
-pub fn log_sum_exp(v: &[f64]) -> f64 {
-    let m = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    if !m.is_finite() {
-        return m;
-    }
-    m + v.iter().map(|x| (x - m).exp()).sum::<f64>().ln()
-}
-
 fn check_batch(demos: &[&IocTrajectory], samples: &[&IocTrajectory], horizon: usize, dx: usize) -> Result<()> {
     if demos.is_empty() {
         return Err(Error::TooFewSamples { what: "the IOC demo batch".into(), got: 0, need: 1 });
@@ -151,7 +143,7 @@ pub fn loss_reference(
         z.push(-(c.iter().sum::<f64>() + t.action_cost) - t.log_q);
     }
     let (nd, m) = (demos.len() as f64, z.len() as f64);
-    Ok(LossTerms::from_parts(demo_cost / nd, log_sum_exp(&z) - m.ln(), lcr_sum / m, mono_sum / nd, reg))
+    Ok(LossTerms::from_parts(demo_cost / nd, logsumexp(&z) - m.ln(), lcr_sum / m, mono_sum / nd, reg))
 }
 
 /// How well the importance-weighted background set estimates the partition function at one θ:
@@ -204,9 +196,9 @@ pub fn partition_stats(
             return 0.0;
         }
         let sq: Vec<f64> = lw.iter().map(|v| 2.0 * v).collect();
-        (2.0 * log_sum_exp(lw) - log_sum_exp(&sq)).exp()
+        (2.0 * logsumexp(lw) - logsumexp(&sq)).exp()
     };
-    let lse = log_sum_exp(&all);
+    let lse = logsumexp(&all);
     let max = |v: &[f64]| v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
     let log_q: Vec<f64> = demos.iter().map(|t| t.log_q).collect();
@@ -228,7 +220,7 @@ pub fn partition_stats(
         trajectories: all.len(),
         ess: ess(&all),
         ess_samples: ess(&ws),
-        demo_weight: (log_sum_exp(&wd) - lse).exp(),
+        demo_weight: (logsumexp(&wd) - lse).exp(),
         max_weight: (max(&all) - lse).exp(),
         demo_log_q: [min(&log_q), max(&log_q)],
         max_cost: [max(&cd), max(&cs)],
@@ -237,20 +229,30 @@ pub fn partition_stats(
     Ok(stats)
 }
 
+/// One minibatch of the objective: demos and samples, each `[T, dX]` states with their action
+/// cost and `log q`.
+#[derive(Clone, Copy, Debug)]
+pub struct IocBatch<'a> {
+    /// The demos of the batch.
+    pub demos: &'a [&'a IocTrajectory],
+    /// The samples of the batch.
+    pub samples: &'a [&'a IocTrajectory],
+    /// T of every trajectory.
+    pub horizon: usize,
+}
+
 /// The objective as a burn graph on `device`, differentiable in `tensors` (from
 /// [`NeuralCostParams::to_tensors`] on the same device, of `dtype`). Returns `L(θ)` `[1]` and its
 /// terms.
-#[allow(clippy::too_many_arguments)]
 pub fn loss_tensor(
     tensors: &[(Tensor<2>, Tensor<2>)],
     dx: usize,
-    demos: &[&IocTrajectory],
-    samples: &[&IocTrajectory],
-    horizon: usize,
+    batch: IocBatch<'_>,
     reg: &Regularization,
     device: &Device,
     dtype: DType,
 ) -> Result<(Tensor<1>, LossTerms)> {
+    let IocBatch { demos, samples, horizon } = batch;
     check_batch(demos, samples, horizon, dx)?;
     let (nd, b) = (demos.len(), demos.len() + samples.len());
     let mut x = Vec::with_capacity(b * horizon * dx);
@@ -365,9 +367,15 @@ mod tests {
         let r = loss_reference(&p, &refs(&d), &refs(&s), T, &reg()).unwrap();
         assert!((r.total - want).abs() < 1e-12, "reference {} vs formula {want}", r.total);
         let dev = device();
-        let (loss, terms) =
-            loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64)
-                .unwrap();
+        let (loss, terms) = loss_tensor(
+            &p.to_tensors(&dev, DType::F64),
+            DX,
+            IocBatch { demos: &refs(&d), samples: &refs(&s), horizon: T },
+            &reg(),
+            &dev,
+            DType::F64,
+        )
+        .unwrap();
         let v = loss.into_data().convert::<f64>().try_into_vec::<f64>().unwrap()[0];
         assert!((v - want).abs() < 1e-10, "burn {v} vs formula {want}");
         assert!((terms.total - want).abs() < 1e-10 && (terms.mono - mono_mean).abs() < 1e-10);
@@ -379,7 +387,15 @@ mod tests {
         let (d, s) = batch();
         let dev = device();
         let tensors = p.to_tensors(&dev, DType::F64);
-        let (loss, _) = loss_tensor(&tensors, DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64).unwrap();
+        let (loss, _) = loss_tensor(
+            &tensors,
+            DX,
+            IocBatch { demos: &refs(&d), samples: &refs(&s), horizon: T },
+            &reg(),
+            &dev,
+            DType::F64,
+        )
+        .unwrap();
         let g = p.gradient(&tensors, &loss.backward()).unwrap();
         let h = 1e-6;
         let mut checked = 0;
@@ -404,7 +420,15 @@ mod tests {
         let dev = device();
         let run = |dtype: DType| {
             let tensors = p.to_tensors(&dev, dtype);
-            let (loss, terms) = loss_tensor(&tensors, DX, &refs(&d), &refs(&s), T, &reg(), &dev, dtype).unwrap();
+            let (loss, terms) = loss_tensor(
+                &tensors,
+                DX,
+                IocBatch { demos: &refs(&d), samples: &refs(&s), horizon: T },
+                &reg(),
+                &dev,
+                dtype,
+            )
+            .unwrap();
             (terms.total, p.gradient(&tensors, &loss.backward()).unwrap())
         };
         let ((l64, g64), (l32, g32)) = (run(DType::F64), run(DType::F32));
@@ -424,9 +448,15 @@ mod tests {
             t.action_cost += 3000.0;
         }
         let dev = device();
-        let (_, terms) =
-            loss_tensor(&p.to_tensors(&dev, DType::F64), DX, &refs(&d), &refs(&s), T, &reg(), &dev, DType::F64)
-                .unwrap();
+        let (_, terms) = loss_tensor(
+            &p.to_tensors(&dev, DType::F64),
+            DX,
+            IocBatch { demos: &refs(&d), samples: &refs(&s), horizon: T },
+            &reg(),
+            &dev,
+            DType::F64,
+        )
+        .unwrap();
         let r = loss_reference(&p, &refs(&d), &refs(&s), T, &reg()).unwrap();
         assert!(terms.total.is_finite() && (terms.total - r.total).abs() < 1e-8 * r.total.abs());
     }

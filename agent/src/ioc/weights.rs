@@ -7,7 +7,7 @@
 //! is the controllers' action log-likelihood of the commanded actions, in log space throughout.
 
 use crate::error::{Error, Result};
-use crate::ioc::objective::log_sum_exp;
+use crate::linalg::logsumexp;
 use crate::policy::LinearGaussianPolicy;
 
 /// `log (1/k) Σ_κ q_κ(u|x)` for one trajectory: `states` `[≥T, dX]`, `commanded` `[T, dU]`.
@@ -18,7 +18,7 @@ pub fn log_fused_density(densities: &[&LinearGaussianPolicy], states: &[f64], co
         ));
     }
     let ll = densities.iter().map(|p| p.log_likelihood(states, commanded)).collect::<Result<Vec<f64>>>()?;
-    Ok(log_sum_exp(&ll) - (densities.len() as f64).ln())
+    Ok(logsumexp(&ll) - (densities.len() as f64).ln())
 }
 
 #[cfg(test)]

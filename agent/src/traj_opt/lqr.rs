@@ -8,7 +8,7 @@ use crate::cost::TrajCost;
 use crate::dynamics::LinearGaussianDynamics;
 use crate::error::{Error, Result};
 use crate::linalg::{
-    cholesky_in_place, cholesky_inverse, copy_transpose, fblock, fm, fm_mut, mm, small_mm, symmetrize,
+    Strided, cholesky_in_place, cholesky_inverse, copy_transpose, fblock, fm, fm_mut, mm, small_mm, symmetrize,
 };
 use crate::policy::LinearGaussianPolicy;
 
@@ -103,7 +103,8 @@ impl LqrWorkspace {
             kk[du * dx..].copy_from_slice(kb.as_slice());
             let q = &mut self.prior_qa[t];
             // −[P̂K̂ | P̂k̂] straight into its block, then K̂ᵀ[P̂K̂ | P̂k̂] = −K̂ᵀ·(that block).
-            small_mm(&mut q.as_mut_slice()[dx..], dx + du, du, p.as_slice(), self.kk.as_slice(), du, dx + 1, -1.0);
+            let dst = Strided { data: &mut q.as_mut_slice()[dx..], ld: dx + du };
+            small_mm(dst, du, p.as_slice(), Strided { data: self.kk.as_slice(), ld: du }, dx + 1, -1.0);
             let (top, bottom) = fm_mut(q).split_at_row_mut(dx);
             mm(
                 top.submatrix_mut(0, 0, dx, dx + 1),
@@ -163,18 +164,15 @@ pub(crate) fn check_problem(
 /// `del0` and doubling (GPS), until η reaches `max_eta`, which is an error naming the step.
 /// Returns the η used. `out` is overwritten; `ws` must be sized for the problem and have had
 /// `set_prior(prev)` called (done by [`backward`]'s callers in this crate).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_into(
     dynamics: &LinearGaussianDynamics,
     cost: &TrajCost,
     eta: f64,
-    nu: f64,
-    del0: f64,
-    max_eta: f64,
+    opts: BackwardOptions,
     ws: &mut LqrWorkspace,
     out: &mut LinearGaussianPolicy,
 ) -> Result<f64> {
-    let (horizon, dx, du) = (dynamics.horizon(), dynamics.dx(), dynamics.du());
+    let BackwardOptions { nu, del0, max_eta } = opts;
     if !(eta >= 0.0 && nu >= 0.0 && eta + nu > 0.0 && eta.is_finite() && nu.is_finite()) {
         return Err(Error::InvalidArgument(format!(
             "backward pass needs finite η ≥ 0, ν ≥ 0 with η + ν > 0; got η = {eta}, ν = {nu}"
@@ -184,7 +182,7 @@ pub(crate) fn backward_into(
     let mut eta = eta;
     let mut del = del0;
     loop {
-        match backward_once(dynamics, cost, eta, nu, ws, out, horizon, dx, du) {
+        match backward_once(dynamics, cost, eta, nu, ws, out) {
             Ok(()) => return Ok(eta),
             Err(t) => {
                 eta = eta0 + del;
@@ -197,8 +195,22 @@ pub(crate) fn backward_into(
     }
 }
 
+/// The entropy weight ν of the backward pass and its fix for an indefinite Q_uu (η raised by
+/// `del0`, doubling, up to `max_eta`), from [`super::TrajOptConfig`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct BackwardOptions {
+    pub(crate) nu: f64,
+    pub(crate) del0: f64,
+    pub(crate) max_eta: f64,
+}
+
+impl From<super::TrajOptConfig> for BackwardOptions {
+    fn from(c: super::TrajOptConfig) -> Self {
+        BackwardOptions { nu: c.nu, del0: c.del0, max_eta: c.max_eta }
+    }
+}
+
 /// The dynamic programming sweep; `Err(t)` when Q_uu at step `t` is not positive definite.
-#[allow(clippy::too_many_arguments)]
 fn backward_once(
     dynamics: &LinearGaussianDynamics,
     cost: &TrajCost,
@@ -206,10 +218,8 @@ fn backward_once(
     nu: f64,
     ws: &mut LqrWorkspace,
     out: &mut LinearGaussianPolicy,
-    horizon: usize,
-    dx: usize,
-    du: usize,
 ) -> Result<(), usize> {
+    let (horizon, dx, du) = (dynamics.horizon(), dynamics.dx(), dynamics.du());
     let dz = dx + du;
     let scale = 1.0 / (eta + nu);
     let prior_w = eta / (eta + nu);
@@ -275,7 +285,8 @@ fn backward_once(
         }
         // [K | k] = −Q_uu⁻¹ [Q_ux | q_u] with the inverse just formed (one small product
         // instead of 2·(dX+1) triangular solves; same result to rounding for a PD Q_uu).
-        small_mm(ws.kk.as_mut_slice(), du, du, out.covar[t].as_slice(), &q[dx..], dz, dx + 1, -1.0);
+        let dst = Strided { data: ws.kk.as_mut_slice(), ld: du };
+        small_mm(dst, du, out.covar[t].as_slice(), Strided { data: &q[dx..], ld: dz }, dx + 1, -1.0);
         let kk = ws.kk.as_slice();
         out.gain[t].as_mut_slice().copy_from_slice(&kk[..du * dx]);
         out.bias[t].as_mut_slice().copy_from_slice(&kk[du * dx..]);
@@ -311,8 +322,8 @@ pub fn backward(
     let mut ws = LqrWorkspace::new(horizon, dx, du);
     ws.set_prior(prev);
     let mut out = LinearGaussianPolicy::zeroed(horizon, dx, du);
-    let c = super::TrajOptConfig::default();
-    let eta = backward_into(dynamics, cost, eta, nu, c.del0, c.max_eta, &mut ws, &mut out)?;
+    let opts = BackwardOptions { nu, ..BackwardOptions::from(super::TrajOptConfig::default()) };
+    let eta = backward_into(dynamics, cost, eta, opts, &mut ws, &mut out)?;
     Ok((out, eta))
 }
 

@@ -137,7 +137,7 @@ impl TrajOptLqr {
         let mut kl = f64::NAN;
         let mut used = eta;
         for itr in 0..c.max_iterations {
-            used = lqr::backward_into(dynamics, cost, eta, c.nu, c.del0, c.max_eta, &mut self.ws, &mut policy)?;
+            used = lqr::backward_into(dynamics, cost, eta, c.into(), &mut self.ws, &mut policy)?;
             lqr::forward_into(&policy, dynamics, &mut self.ws, &mut self.marginals);
             kl = kl::kl_unchecked(&self.marginals, &policy, prev).iter().sum();
             if !kl.is_finite() {

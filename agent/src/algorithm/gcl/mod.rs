@@ -24,8 +24,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::algorithm::optimize::{self, ActionModel, Init, OptimizeConfig, TaskInfo, derive_seed};
 use crate::algorithm::{AlgorithmConfig, ConditionReport, TrajOptAlgorithm};
+use crate::cost::Cost;
 use crate::cost::neural::{NeuralCostConfig, NeuralCostParams};
-use crate::cost::{BoxedCost, Cost};
 use crate::error::{Error, Result};
 use crate::io::demos::Demos;
 use crate::ioc::objective::{IocTrajectory, LossTerms, PartitionStats, partition_stats};
@@ -403,14 +403,16 @@ impl DemoData {
 /// The loop's state.
 #[derive(Clone, Debug)]
 pub struct Gcl {
+    // Private to the crate: every change goes through `iteration`'s all-or-nothing update (or
+    // the checkpoint reader, which rebuilds a saved state whole).
     /// The policy step's state (controllers, η, step_mult, dynamics priors).
-    pub algorithm: TrajOptAlgorithm,
+    pub(crate) algorithm: TrajOptAlgorithm,
     /// θ and Adam.
-    pub ioc: Ioc,
+    pub(crate) ioc: Ioc,
     /// Per run condition, every controller run so far, oldest first.
-    pub history: Vec<Vec<LinearGaussianPolicy>>,
+    pub(crate) history: Vec<Vec<LinearGaussianPolicy>>,
     /// Per run condition, the samples of each iteration (from `history[m][i]`).
-    pub background: Vec<Vec<SampleSet>>,
+    pub(crate) background: Vec<Vec<SampleSet>>,
 }
 
 /// Seconds spent in each part of one iteration.
@@ -490,6 +492,21 @@ impl Gcl {
             history: vec![Vec::new(); n],
             background: vec![Vec::new(); n],
         })
+    }
+
+    /// The policy step's state (controllers, η, step_mult, dynamics priors).
+    pub fn algorithm(&self) -> &TrajOptAlgorithm {
+        &self.algorithm
+    }
+
+    /// Per run condition, every controller run so far, oldest first.
+    pub fn history(&self) -> &[Vec<LinearGaussianPolicy>] {
+        &self.history
+    }
+
+    /// Per run condition, the samples of each iteration.
+    pub fn background(&self) -> &[Vec<SampleSet>] {
+        &self.background
     }
 
     /// Iterations done.
@@ -981,11 +998,6 @@ pub fn mean_cost(cost: &(dyn Cost + Sync), sets: &[SampleSet]) -> Result<f64> {
         }
     }
     Ok(if n == 0 { f64::NAN } else { total / n as f64 })
-}
-
-/// The task's true cost where its metadata describes one.
-pub fn known_true_cost(sampler: &Sampler, dx: usize, du: usize) -> Option<BoxedCost> {
-    crate::cost::true_cost(sampler.spec(), dx, du).ok()
 }
 
 /// The policy step's settings with GCL's reference step size: `kl_step` 1.0 as in the paper's
