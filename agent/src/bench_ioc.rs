@@ -50,9 +50,12 @@ pub struct IocStepTiming {
 /// `write_inputs/{nav2d,peg}` when given.
 pub fn run(repeats: usize, write_inputs: Option<&Path>) -> Result<Vec<IocStepTiming>> {
     let mut out = Vec::new();
-    for (name, env, dx) in [("nav2d", "Nav2D-v0", 4), ("peg", "gymwire/PegInsertion-v0", 26)] {
+    // The sizes Nav2D-v0 and gymwire/PegInsertion-v0 publish as their `cost_network`.
+    for (name, dx, hidden, features) in [("nav2d", 4, 40, 20), ("peg", 26, 52, 100)] {
         let (t, nd, ns) = (100, 5, 5);
-        let config = NeuralCostConfig { init: CostInit::Random, ..NeuralCostConfig::for_task(env, dx, 0.01) };
+        let network = gymwire_proto::CostNetwork { hidden: vec![hidden; 2], features };
+        let config =
+            NeuralCostConfig { init: CostInit::Random, ..NeuralCostConfig::for_task(Some(&network), dx, 0.01) };
         let params = NeuralCostParams::init(&config, dx, 1)?;
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };

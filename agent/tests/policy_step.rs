@@ -147,11 +147,11 @@ fn a_policy_step_that_fails_leaves_the_state_as_it_was() {
     // A cost for other dimensions.
     let nav = gymwire_envs::registry().make("Nav2D-v0", None).unwrap();
     let mut spec = nav.spec().clone();
-    spec.metadata = serde_json::json!({"cost": {"terms": [{"start": 0, "stop": 6, "w": 1, "v": 0, "alpha": 1}], "action_weight": 0}})
+    spec.metadata = serde_json::json!({"cost": {"type": "distance", "terms": [{"start": 0, "stop": 6, "w": 1, "v": 0, "alpha": 1}], "action_weight": 0}})
         .as_object()
         .unwrap()
         .clone();
-    assert!(true_cost(&spec, 4, 2).is_err());
+    assert!(true_cost(&spec, 4, 2).err().unwrap().to_string().contains("x[0:6]"));
     assert_eq!(alg.policies()[0], &before);
     set = gcl::sample::SampleSet::from_trajectories(&trajs[0]).unwrap();
     alg.iteration(&[set], cost.as_ref(), None).unwrap();

@@ -10,6 +10,8 @@
 //! - [`wrappers`]: `TimeLimit` and `OrderEnforcing`, applied by the registry as `gymnasium.make`
 //!   applies them.
 //! - [`validate`]: action validation at the boundary (shape, dtype, NaN/Inf, bounds policy).
+//! - [`cost_spec`]: [`CostSpec`], the typed description of a task's true cost that envs publish
+//!   in the handshake metadata, and the [`CostNetwork`] hint for the learned cost's size.
 //! - [`controller`], [`rollout`]: time-varying linear-Gaussian controllers and the server-side
 //!   rollout loop.
 //! - [`convert`]: conversions between the generated messages and the types above, validating
@@ -20,6 +22,7 @@
 
 pub mod controller;
 pub mod convert;
+pub mod cost_spec;
 pub mod dtype;
 pub mod env;
 pub mod error;
@@ -64,6 +67,7 @@ pub mod foreign {
 /// The protocol version this crate speaks.
 pub const PROTOCOL_VERSION: u32 = 1;
 
+pub use cost_spec::{CostNetwork, CostSpec, DistanceTerm};
 pub use dtype::DType;
 pub use env::{Attr, Env, EnvFactory, EnvSpec, Registry, Step};
 pub use error::{Code, Error, Result};

@@ -82,7 +82,11 @@ pub(crate) fn run_one(sampler: &mut Sampler, variant: &str, seed: u64, a: &Consi
         init: PolicyInit::Zero,
         cost: NeuralCostConfig {
             init: a.cost_init,
-            ..NeuralCostConfig::for_task("PointMass-v0", dx, consistency::ACTION_WEIGHT)
+            ..NeuralCostConfig::for_task(
+                gcl::cost::cost_network(sampler.spec())?.as_ref(),
+                dx,
+                consistency::ACTION_WEIGHT,
+            )
         },
         ioc: IocConfig { steps: a.ioc_steps, importance_weights: variant != "no_iw", ..IocConfig::default() },
         demo_density: match variant {

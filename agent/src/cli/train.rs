@@ -45,12 +45,18 @@ impl Session {
         let opts = SamplerOptions { env_id, parallel: train.parallel, zenoh: zenoh.clone(), ..Default::default() };
         let sampler = Sampler::connect(&train.env, &opts)?;
         let (dx, du) = sampler.dims();
-        let true_cost = gcl::cost::true_cost(sampler.spec(), dx, du).ok();
-        let true_wu = task_description(sampler.spec())
-            .get("cost")
-            .and_then(|c| c.get("action_weight").or_else(|| c.get("w_action")))
-            .and_then(Json::as_f64);
-        let mut config = train.gcl_config(&sampler.spec().id, dx, true_wu)?;
+        let true_cost = match gcl::cost::true_cost(sampler.spec(), dx, du) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                if task_description(sampler.spec()).contains_key("cost") {
+                    eprintln!("gcl: warning: the env's true cost is not used: {e}");
+                }
+                None
+            }
+        };
+        let true_wu = gcl::cost::cost_spec(sampler.spec()).ok().map(|c| c.action_weight());
+        let network = gcl::cost::cost_network(sampler.spec())?;
+        let mut config = train.gcl_config(network.as_ref(), dx, true_wu)?;
         if config.run.conditions.is_empty() {
             let mut c = raw.conditions.clone();
             c.sort_unstable();

@@ -22,7 +22,7 @@ pub use distance::{DistanceCost, DistanceHessian};
 pub use nav2d::Nav2dCost;
 pub use quadratic::QuadraticCost;
 pub use sum::SumCost;
-pub use task::{BoxedCost, task_description, true_cost, true_cost_with};
+pub use task::{BoxedCost, cost_network, cost_spec, task_description, true_cost, true_cost_with};
 
 /// Derivatives of a cost along one trajectory, row-major.
 ///

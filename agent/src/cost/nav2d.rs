@@ -1,12 +1,13 @@
-//! The Nav2D true cost (`gymwire_envs::nav2d::NavCost`) quadratized by Gauss-Newton.
+//! The Nav2D true cost, rebuilt from the handshake's [`CostSpec::Nav2d`], quadratized by
+//! Gauss-Newton.
 
-use gymwire_envs::nav2d::NavCost;
+use gymwire_proto::CostSpec;
 
 use super::{Cost, StepMut};
 
-/// `c = w_goal ‖p − g‖² + w_obstacle max(0, R − ‖p − o‖)² + w_action ‖u‖²` on the state
+/// `c = w_goal ‖p − g‖² + w_obstacle max(0, R − ‖p − o‖)² + w_u ‖u‖²` on the state
 /// `[px, py, vx, vy]` and action `[ax, ay]`, written as a sum of squared residuals
-/// `r = [√w_goal (p − g); √w_obstacle max(0, R − ‖p − o‖); √w_action u]`.
+/// `r = [√w_goal (p − g); √w_obstacle max(0, R − ‖p − o‖); √w_u u]`.
 ///
 /// The gradient `2 Jᵀ r` is exact wherever the cost is differentiable (everywhere except the
 /// obstacle centre; the penetration term is C¹ across the boundary). The Hessian is the
@@ -14,21 +15,47 @@ use super::{Cost, StepMut};
 /// it drops `2 r ∇²r`, whose curvature along the boundary is negative — so the model stays PSD.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Nav2dCost {
-    /// The env's cost parameters.
-    pub cost: NavCost,
+    /// Goal position g.
+    pub goal: [f64; 2],
+    /// Obstacle centre o.
+    pub obstacle: [f64; 2],
+    /// Obstacle radius R.
+    pub radius: f64,
+    /// Weight of ‖p − g‖².
+    pub w_goal: f64,
+    /// Weight of the squared obstacle penetration.
+    pub w_obstacle: f64,
+    /// `w_u`, the weight of ‖u‖².
+    pub action_weight: f64,
 }
 
 impl Nav2dCost {
+    /// The parameters of a [`CostSpec::Nav2d`]; `None` for the other forms.
+    pub fn from_spec(spec: &CostSpec) -> Option<Self> {
+        match *spec {
+            CostSpec::Nav2d { goal, obstacle, radius, w_goal, w_obstacle, action_weight } => {
+                Some(Nav2dCost { goal, obstacle, radius, w_goal, w_obstacle, action_weight })
+            }
+            _ => None,
+        }
+    }
+
+    /// `c(x, u)`, evaluated as the env evaluates its reward.
+    pub fn value(&self, x: &[f64], u: &[f64]) -> f64 {
+        let d = (x[0] - self.goal[0]).hypot(x[1] - self.goal[1]);
+        let pen = (self.radius - (x[0] - self.obstacle[0]).hypot(x[1] - self.obstacle[1])).max(0.0);
+        self.w_goal * d * d + self.w_obstacle * pen * pen + self.action_weight * (u[0] * u[0] + u[1] * u[1])
+    }
+
     /// The residual vector `r` (`c = ‖r‖²`).
     pub fn residuals(&self, x: &[f64], u: &[f64]) -> [f64; 5] {
-        let c = &self.cost;
-        let d = (x[0] - c.obstacle[0]).hypot(x[1] - c.obstacle[1]);
+        let d = (x[0] - self.obstacle[0]).hypot(x[1] - self.obstacle[1]);
         [
-            c.w_goal.sqrt() * (x[0] - c.goal[0]),
-            c.w_goal.sqrt() * (x[1] - c.goal[1]),
-            c.w_obstacle.sqrt() * (c.radius - d).max(0.0),
-            c.w_action.sqrt() * u[0],
-            c.w_action.sqrt() * u[1],
+            self.w_goal.sqrt() * (x[0] - self.goal[0]),
+            self.w_goal.sqrt() * (x[1] - self.goal[1]),
+            self.w_obstacle.sqrt() * (self.radius - d).max(0.0),
+            self.action_weight.sqrt() * u[0],
+            self.action_weight.sqrt() * u[1],
         ]
     }
 }
@@ -39,14 +66,13 @@ impl Cost for Nav2dCost {
     }
 
     fn eval_step(&self, _t: usize, x: &[f64], u: &[f64], out: &mut StepMut<'_>) {
-        let c = &self.cost;
-        let xs = [x[0], x[1], x[2], x[3]];
-        *out.l += c.cost(&xs, &[u[0], u[1]]);
+        let c = self;
+        *out.l += c.value(x, u);
         for i in 0..2 {
             out.lx[i] += 2.0 * c.w_goal * (x[i] - c.goal[i]);
             out.lxx[i * 4 + i] += 2.0 * c.w_goal;
-            out.lu[i] += 2.0 * c.w_action * u[i];
-            out.luu[i * 2 + i] += 2.0 * c.w_action;
+            out.lu[i] += 2.0 * c.action_weight * u[i];
+            out.luu[i * 2 + i] += 2.0 * c.action_weight;
         }
         let (dx, dy) = (x[0] - c.obstacle[0], x[1] - c.obstacle[1]);
         let dist = dx.hypot(dy);
@@ -69,16 +95,23 @@ mod tests {
     use super::*;
     use crate::cost::fd;
 
+    /// The cost `Nav2D-v0` publishes in its handshake.
+    fn nav2d() -> Nav2dCost {
+        let env = gymwire_envs::registry().make("Nav2D-v0", None).unwrap();
+        let spec = CostSpec::from_metadata(&env.spec().metadata).unwrap().unwrap();
+        Nav2dCost::from_spec(&spec).unwrap()
+    }
+
     fn split(z: &[f64]) -> ([f64; 4], [f64; 2]) {
         ([z[0], z[1], z[2], z[3]], [z[4], z[5]])
     }
 
     #[test]
     fn nav2d_derivatives_match_finite_differences() {
-        let c = Nav2dCost { cost: NavCost::default() };
+        let c = nav2d();
         let f = |z: &[f64]| {
             let (x, u) = split(z);
-            c.cost.cost(&x, &u)
+            c.value(&x, &u)
         };
         // Inside the obstacle, outside it, and far away; none on the boundary or the centre.
         for z in [[0.1, 0.2, 0.3, -0.1, 0.5, -0.7], [-0.6, 0.1, 0.0, 0.2, 1.0, 0.0], [2.0, -1.5, 1.0, 1.0, -0.3, 0.2]] {
@@ -120,8 +153,8 @@ mod tests {
                 }
             }
             // Outside the obstacle the cost is quadratic, so GN is the exact Hessian.
-            let dist = (x[0] - c.cost.obstacle[0]).hypot(x[1] - c.cost.obstacle[1]);
-            if dist > c.cost.radius + 1e-3 {
+            let dist = (x[0] - c.obstacle[0]).hypot(x[1] - c.obstacle[1]);
+            if dist > c.radius + 1e-3 {
                 let h = fd::hessian(&f, &z, 1e-4);
                 for i in 0..4 {
                     for j in 0..4 {
@@ -132,7 +165,7 @@ mod tests {
         }
         assert!(
             (c.residuals(&[0.1, 0.2, 0.0, 0.0], &[0.5, -0.7]).iter().map(|r| r * r).sum::<f64>()
-                - c.cost.cost(&[0.1, 0.2, 0.0, 0.0], &[0.5, -0.7]))
+                - c.value(&[0.1, 0.2, 0.0, 0.0], &[0.5, -0.7]))
             .abs()
                 < 1e-12
         );
@@ -140,7 +173,7 @@ mod tests {
 
     #[test]
     fn nav2d_rejects_other_dims() {
-        let c = Nav2dCost { cost: NavCost::default() };
+        let c = nav2d();
         let e = c.eval(&[0.0; 26], &[0.0; 7], 1, 26, 7).unwrap_err();
         assert!(e.to_string().contains("dX = 4") && e.to_string().contains("dX = 26"), "{e}");
     }

@@ -61,18 +61,14 @@ impl Default for NeuralCostConfig {
 }
 
 impl NeuralCostConfig {
-    /// The paper's network for a task (App. D): 2D navigation and the point mass 2×40 hidden,
-    /// 20 features; reaching 2×24, 100; peg insertion 2×52, 100; otherwise 2 × 2·dX hidden and
-    /// max(dX, 20) features (wide enough for the identity).
-    pub fn for_task(env_id: &str, dx: usize, action_weight: f64) -> Self {
-        let (hidden, features) = if env_id.contains("Nav2D") || env_id.contains("PointMass") {
-            (vec![40, 40], 20)
-        } else if env_id.contains("Reacher") {
-            (vec![24, 24], 100)
-        } else if env_id.contains("Peg") {
-            (vec![52, 52], 100)
-        } else {
-            (vec![2 * dx, 2 * dx], dx.max(20))
+    /// The network for a task: the size its env suggests in the handshake (`network`, the
+    /// metadata's `cost_network`: the paper's App. D sizes, e.g. 2×40 hidden and 20 features
+    /// for 2D navigation, 2×24 and 100 for reaching, 2×52 and 100 for peg insertion), else
+    /// 2 × 2·dX hidden and max(dX, 20) features (wide enough for the identity).
+    pub fn for_task(network: Option<&gymwire_proto::CostNetwork>, dx: usize, action_weight: f64) -> Self {
+        let (hidden, features) = match network {
+            Some(n) => (n.hidden.clone(), n.features),
+            None => (vec![2 * dx, 2 * dx], dx.max(20)),
         };
         NeuralCostConfig { hidden, features, action_weight, init: CostInit::Identity }
     }
@@ -574,8 +570,23 @@ mod tests {
 
     #[test]
     fn identity_initialization_gives_f_of_x_equal_to_x() {
-        for (env, dx) in [("Nav2D-v0", 4), ("gymwire/Reacher3Link-v0", 10), ("gymwire/PegInsertion-v0", 26)] {
-            let c = NeuralCostConfig::for_task(env, dx, 0.01);
+        let nav2d = gymwire_envs::registry().make("Nav2D-v0", None).unwrap().spec().clone();
+        let nav2d = crate::cost::cost_network(&nav2d).unwrap();
+        let hint = |hidden: usize, features| Some(gymwire_proto::CostNetwork { hidden: vec![hidden; 2], features });
+        // Nav2D's published hint, the reacher's and the peg's (as their Python tasks publish
+        // them), and none (the fallback for dX = 7).
+        for (env, dx, network) in [
+            ("Nav2D-v0", 4, nav2d),
+            ("gymwire/Reacher3Link-v0", 10, hint(24, 100)),
+            ("gymwire/PegInsertion-v0", 26, hint(52, 100)),
+            ("no hint", 7, None),
+        ] {
+            let c = NeuralCostConfig::for_task(network.as_ref(), dx, 0.01);
+            if let Some(n) = &network {
+                assert_eq!((&c.hidden, c.features), (&n.hidden, n.features));
+            } else {
+                assert_eq!((c.hidden.clone(), c.features), (vec![14, 14], 20));
+            }
             let p = NeuralCostParams::init(&c, dx, 3).unwrap();
             let x: Vec<f64> = (0..dx).map(|i| (i as f64 - 1.7) * 0.37).collect();
             let f = p.features(&x);

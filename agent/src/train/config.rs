@@ -36,8 +36,8 @@
 //! ```
 //!
 //! Every table refuses keys it does not know, naming the key, the nearest valid one and the
-//! line. Unset `[cost]` fields take the paper's sizes for the task
-//! ([`NeuralCostConfig::for_task`]), known only once the env is reached.
+//! line. Unset `[cost]` fields take the sizes the task suggests in its handshake
+//! (`cost_network`, [`NeuralCostConfig::for_task`]), known only once the env is reached.
 
 use std::path::{Path, PathBuf};
 
@@ -188,9 +188,15 @@ impl TrainConfig {
         Ok(c)
     }
 
-    /// The loop's settings for an env with `env_id` and state size `dx`, whose true cost (if
-    /// known) charges `true_action_weight` per `‖u‖²`.
-    pub fn gcl_config(&self, env_id: &str, dx: usize, true_action_weight: Option<f64>) -> Result<GclConfig> {
+    /// The loop's settings for an env with state size `dx` that suggests the learned cost's
+    /// `network` (its handshake's `cost_network`, if any) and whose true cost (if known) charges
+    /// `true_action_weight` per `‖u‖²`.
+    pub fn gcl_config(
+        &self,
+        network: Option<&gymwire_proto::CostNetwork>,
+        dx: usize,
+        true_action_weight: Option<f64>,
+    ) -> Result<GclConfig> {
         let mut algorithm = default_algorithm();
         let p = &self.policy;
         algorithm.traj_opt.kl_step = p.kl_step;
@@ -215,7 +221,7 @@ impl TrainConfig {
             )));
         }
         let wu = self.cost.action_weight.or(true_action_weight).unwrap_or(0.01);
-        let mut cost = NeuralCostConfig::for_task(env_id, dx, wu);
+        let mut cost = NeuralCostConfig::for_task(network, dx, wu);
         if let Some(h) = &self.cost.hidden {
             cost.hidden = h.clone();
         }
@@ -325,15 +331,19 @@ pub(crate) mod tests {
         assert!(TrainConfig::parse("iterations = \"many\"\n", "f").unwrap_err().to_string().contains("f:"));
         assert!(TrainConfig::parse("init = \"warm\"\n", "f").is_err());
         let c = TrainConfig::parse("[policy]\nkl_step = -1\n", "f").unwrap();
-        assert!(c.gcl_config("Nav2D-v0", 4, None).unwrap_err().to_string().contains("kl_step"));
+        assert!(c.gcl_config(None, 4, None).unwrap_err().to_string().contains("kl_step"));
         let c = TrainConfig::parse("[cost]\nhidden = [3]\n", "f").unwrap();
-        assert!(c.gcl_config("Nav2D-v0", 4, None).unwrap_err().to_string().contains("2·dX"));
+        assert!(c.gcl_config(None, 4, None).unwrap_err().to_string().contains("2·dX"));
     }
 
     #[test]
-    fn cost_sizes_default_to_the_papers_per_task() {
+    fn cost_sizes_default_to_the_tasks_hint() {
         let c = TrainConfig::default();
-        let g = c.gcl_config("gymwire/Reacher3Link-v0", 10, Some(0.5)).unwrap();
+        // The reacher's hint, as its handshake carries it.
+        let reacher = gymwire_proto::CostNetwork { hidden: vec![24, 24], features: 100 };
+        let g = c.gcl_config(Some(&reacher), 10, Some(0.5)).unwrap();
         assert_eq!((g.cost.hidden.clone(), g.cost.features, g.cost.action_weight), (vec![24, 24], 100, 0.5));
+        let g = c.gcl_config(None, 10, None).unwrap();
+        assert_eq!((g.cost.hidden.clone(), g.cost.features, g.cost.action_weight), (vec![20, 20], 20, 0.01));
     }
 }

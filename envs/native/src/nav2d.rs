@@ -19,9 +19,9 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use gymwire_proto::{Dict, EnvSpec, Value};
+use gymwire_proto::{CostSpec, Dict, EnvSpec, Value};
 
-use crate::point_mass::{PointMassEnv, Task, base_spec};
+use crate::point_mass::{COST_EVALUATED_ON, PointMassEnv, Task, base_spec, cost_network};
 use crate::render::Canvas;
 
 /// The Nav2D true cost and its parameters.
@@ -38,16 +38,35 @@ pub struct NavCost {
     /// Weight of the squared obstacle penetration.
     pub w_obstacle: f64,
     /// Weight of ‖u‖².
-    pub w_action: f64,
+    pub action_weight: f64,
 }
 
 impl Default for NavCost {
     fn default() -> Self {
-        NavCost { goal: [1.0, 0.0], obstacle: [0.0, 0.0], radius: 0.4, w_goal: 1.0, w_obstacle: 200.0, w_action: 0.01 }
+        NavCost {
+            goal: [1.0, 0.0],
+            obstacle: [0.0, 0.0],
+            radius: 0.4,
+            w_goal: 1.0,
+            w_obstacle: 200.0,
+            action_weight: 0.01,
+        }
     }
 }
 
 impl NavCost {
+    /// The cost as the handshake describes it ([`CostSpec::Nav2d`]).
+    pub fn spec(&self) -> CostSpec {
+        CostSpec::Nav2d {
+            goal: self.goal,
+            obstacle: self.obstacle,
+            radius: self.radius,
+            w_goal: self.w_goal,
+            w_obstacle: self.w_obstacle,
+            action_weight: self.action_weight,
+        }
+    }
+
     /// `max(0, R − ‖p − o‖)`.
     pub fn penetration(&self, x: &[f64; 4]) -> f64 {
         (self.radius - (x[0] - self.obstacle[0]).hypot(x[1] - self.obstacle[1])).max(0.0)
@@ -62,7 +81,7 @@ impl NavCost {
     pub fn cost(&self, x: &[f64; 4], u: &[f64; 2]) -> f64 {
         let d = self.distance_to_goal(x);
         let pen = self.penetration(x);
-        self.w_goal * d * d + self.w_obstacle * pen * pen + self.w_action * (u[0] * u[0] + u[1] * u[1])
+        self.w_goal * d * d + self.w_obstacle * pen * pen + self.action_weight * (u[0] * u[0] + u[1] * u[1])
     }
 }
 
@@ -97,19 +116,14 @@ impl Default for Nav2DTask {
 
 impl Task for Nav2DTask {
     fn spec(&self) -> EnvSpec {
-        let c = &self.cost;
         base_spec(
             "Nav2D-v0",
             serde_json::json!({
                 "state_layout": ["px", "py", "vx", "vy"],
                 "integrator": "exact zero-order-hold double integrator: p' = p + dt v + dt^2/2 a, v' = v + dt a",
-                "cost": {
-                    "type": "nav2d",
-                    "formula": "w_goal*|p-goal|^2 + w_obstacle*max(0, radius-|p-obstacle|)^2 + w_action*|u|^2",
-                    "goal": c.goal, "obstacle": c.obstacle, "radius": c.radius,
-                    "w_goal": c.w_goal, "w_obstacle": c.w_obstacle, "w_action": c.w_action,
-                    "reward": "-cost",
-                },
+                "cost": self.cost.spec().to_json(),
+                "cost_evaluated_on": COST_EVALUATED_ON,
+                "cost_network": cost_network().to_json(),
                 "start_region": START_REGION,
                 "conditions": self.conditions,
                 "metric": "distance_to_goal",
@@ -155,6 +169,20 @@ mod tests {
         assert!((c.cost(&[0.0, 0.0, 0.0, 0.0], &[0.0, 0.0]) - (1.0 + 200.0 * 0.16)).abs() < 1e-12);
         // Outside the obstacle the penalty vanishes.
         assert_eq!(c.penetration(&[0.0, 0.5, 0.0, 0.0]), 0.0);
+    }
+
+    #[test]
+    fn the_handshake_describes_the_cost() {
+        let task = Nav2DTask::default();
+        let meta = task.spec().metadata;
+        let spec = CostSpec::from_metadata(&meta).unwrap().unwrap();
+        assert_eq!(spec, task.cost.spec());
+        spec.validate(4, 2).unwrap();
+        assert_eq!(
+            serde_json::Value::Object(meta)["cost"],
+            serde_json::json!({"type": "nav2d", "goal": [1.0, 0.0], "obstacle": [0.0, 0.0], "radius": 0.4,
+                               "w_goal": 1.0, "w_obstacle": 200.0, "action_weight": 0.01})
+        );
     }
 
     #[test]

@@ -22,7 +22,9 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use gymwire_proto::{DType, Dict, Env, EnvFactory, EnvSpec, Error, Result, Space, Step, Tensor, Value};
+use gymwire_proto::{
+    CostNetwork, CostSpec, DType, Dict, Env, EnvFactory, EnvSpec, Error, Result, Space, Step, Tensor, Value,
+};
 
 use crate::render::Canvas;
 
@@ -36,6 +38,17 @@ pub const ACTION_LIMIT: f64 = 10.0;
 pub const ACTION_WEIGHT: f64 = 0.01;
 /// The four initial conditions of the consistency evaluation.
 pub const CONDITIONS: [[f64; 2]; 4] = [[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]];
+
+/// The learned cost's network for the point-mass tasks (guided cost learning, App. D: 2D
+/// navigation): 2 × 40 hidden units, 20 features. Published as the handshake's `cost_network`.
+pub fn cost_network() -> CostNetwork {
+    CostNetwork { hidden: vec![40, 40], features: 20 }
+}
+
+/// The PointMass cost as the handshake describes it: `‖p‖² + w_u ‖u‖²` ([`cost`]).
+pub fn cost_spec() -> CostSpec {
+    CostSpec::Quadratic { target: vec![0.0; 4], state_weights: vec![1.0, 1.0, 0.0, 0.0], action_weight: ACTION_WEIGHT }
+}
 
 /// `(A, B)` of `x' = A x + B u`, row-major `[4, 4]` and `[4, 2]`.
 pub fn dynamics_matrices() -> ([f64; 16], [f64; 8]) {
@@ -201,6 +214,9 @@ pub fn base_spec(id: &str, metadata: serde_json::Value) -> EnvSpec {
     }
 }
 
+/// Which state the point-mass tasks charge (the handshake's `cost_evaluated_on`).
+pub const COST_EVALUATED_ON: &str = "the state the step starts from and the action applied in it";
+
 /// A point-mass env for task `T`.
 pub struct PointMassEnv<T: Task> {
     spec: EnvSpec,
@@ -296,13 +312,9 @@ impl Task for PointMassTask {
             serde_json::json!({
                 "state_layout": ["px", "py", "vx", "vy"],
                 "integrator": "exact zero-order-hold double integrator: p' = p + dt v + dt^2/2 a, v' = v + dt a",
-                "cost": {
-                    "type": "quadratic",
-                    "target": [0.0, 0.0, 0.0, 0.0],
-                    "state_weights": [1.0, 1.0, 0.0, 0.0],
-                    "action_weight": ACTION_WEIGHT,
-                    "reward": "-cost",
-                },
+                "cost": cost_spec().to_json(),
+                "cost_evaluated_on": COST_EVALUATED_ON,
+                "cost_network": cost_network().to_json(),
                 "conditions": CONDITIONS,
                 "metric": "distance",
             }),
@@ -343,6 +355,20 @@ mod tests {
                 (0..4).map(|j| a[i * 4 + j] * x[j]).sum::<f64>() + (0..2).map(|j| b[i * 2 + j] * u[j]).sum::<f64>();
             assert!((lin - y[i]).abs() < 1e-14);
         }
+    }
+
+    #[test]
+    fn the_handshake_describes_the_cost_the_reward_charges() {
+        let meta = PointMassTask.spec().metadata;
+        let spec = CostSpec::from_metadata(&meta).unwrap().unwrap();
+        assert_eq!(spec, cost_spec());
+        spec.validate(4, 2).unwrap();
+        assert_eq!(CostNetwork::from_metadata(&meta).unwrap(), Some(cost_network()));
+        let CostSpec::Quadratic { target, state_weights, action_weight } = spec else { panic!("{spec:?}") };
+        let (x, u) = ([0.3, -0.2, 1.5, -0.7], [2.0, -3.0]);
+        let from_spec: f64 = (0..4).map(|i| state_weights[i] * (x[i] - target[i]).powi(2)).sum::<f64>()
+            + action_weight * (u[0] * u[0] + u[1] * u[1]);
+        assert!((from_spec - cost(&x, &u)).abs() < 1e-15);
     }
 
     #[test]

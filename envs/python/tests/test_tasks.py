@@ -284,6 +284,7 @@ def test_options_must_be_a_dict() -> None:
 def _cost_from_description(desc: dict[str, Any], obs: np.ndarray, action: np.ndarray) -> np.ndarray:
     """Rebuilds the true cost from the task description alone, as a remote agent would."""
     cost = desc["cost"]
+    assert cost["type"] == "distance"
     total = cost["action_weight"] * np.sum(np.square(action), axis=-1)
     for term in cost["terms"]:
         sq = np.sum(np.square(obs[..., term["start"] : term["stop"]]), axis=-1)

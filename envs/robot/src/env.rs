@@ -31,7 +31,8 @@ use std::time::{Duration, Instant};
 use gymwire_proto::controller::LinearGaussianController;
 use gymwire_proto::rollout::{RolloutSpec, Trajectory};
 use gymwire_proto::{
-    DType, Dict, Env, EnvFactory, EnvSpec, Error as ProtoError, Result as ProtoResult, Space, Step, Tensor, Value,
+    CostSpec, DType, Dict, DistanceTerm, Env, EnvFactory, EnvSpec, Error as ProtoError, Result as ProtoResult, Space,
+    Step, Tensor, Value,
 };
 use serde_json::json;
 
@@ -124,6 +125,31 @@ fn layout(dof: usize, ee: usize) -> Vec<(&'static str, usize, usize)> {
     l
 }
 
+/// The task's cost as the handshake describes it: one distance term on the layout's
+/// `ee_offset` slice.
+fn cost_spec(t: &crate::config::Task, dof: usize, ee: usize) -> CostSpec {
+    let terms = layout(dof, ee)
+        .into_iter()
+        .filter(|(name, ..)| *name == "ee_offset")
+        .map(|(name, start, stop)| DistanceTerm {
+            name: Some(name.into()),
+            start,
+            stop,
+            w: t.w,
+            v: t.v,
+            alpha: t.alpha,
+        })
+        .collect();
+    CostSpec::Distance { terms, action_weight: t.action_weight }
+}
+
+/// `(distance, cost)` of state `x` and normalised action `u` under task `t`.
+fn task_cost(t: &crate::config::Task, dof: usize, ee: usize, x: &[f64], u: &[f64]) -> (f64, f64) {
+    let d2: f64 = x[2 * dof..2 * dof + ee].iter().map(|v| v * v).sum();
+    let u2: f64 = u.iter().map(|v| v * v).sum();
+    (d2.sqrt(), t.w * d2 + t.v * (d2 + t.alpha).ln() + t.action_weight * u2)
+}
+
 fn robot_spec(handle: &RobotHandle) -> ProtoResult<EnvSpec> {
     let c = handle.config();
     let (dof, ee, dx) = (handle.dof(), handle.ee_dim(), handle.dx());
@@ -154,13 +180,8 @@ fn robot_spec(handle: &RobotHandle) -> ProtoResult<EnvSpec> {
             "torque_limits": c.limits.torque,
             "meaning": "normalised joint torques: torque = clip(action, -1, 1) * torque_limit, on top of gravity compensation",
         },
-        "cost": {
-            "form": "sum over terms of w*|x[start:stop]|^2 + v*log(|x[start:stop]|^2 + alpha), plus w_u*|u|^2",
-            "terms": [{"name": "ee_offset", "start": 2 * dof, "stop": 2 * dof + ee, "w": t.w, "v": t.v, "alpha": t.alpha}],
-            "action_weight": t.action_weight,
-            "evaluated_on": "observation after the step and the action applied in it",
-            "reward": "-cost",
-        },
+        "cost": cost_spec(t, dof, ee).to_json(),
+        "cost_evaluated_on": "observation after the step and the action applied in it",
         "conditions": {"kind": "named_joint_configurations", "count": c.conditions.len(), "values": conditions},
         "metrics": [{"name": "distance", "unit": "m", "meaning": "end-effector distance to the target"}],
         "robot": {
@@ -219,10 +240,7 @@ impl RobotEnv {
     /// `(distance, cost)` of state `x` and normalised action `u`.
     fn cost(&self, x: &[f64], u: &[f64]) -> (f64, f64) {
         let (dof, ee, _) = self.dims();
-        let t = &self.handle.config().task;
-        let d2: f64 = x[2 * dof..2 * dof + ee].iter().map(|v| v * v).sum();
-        let u2: f64 = u.iter().map(|v| v * v).sum();
-        (d2.sqrt(), t.w * d2 + t.v * (d2 + t.alpha).ln() + t.action_weight * u2)
+        task_cost(&self.handle.config().task, dof, ee, x, u)
     }
 
     /// The condition `options` name: `{"condition": k}` or `{"condition": "name"}`; 0 without.
@@ -506,5 +524,28 @@ impl RobotEnv {
             final_info,
             index: 0,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_handshake_cost_is_the_one_the_reward_charges() {
+        let t = crate::config::Task { w: 2.0, v: 0.5, alpha: 1e-3, action_weight: 0.1, ..Default::default() };
+        let (dof, ee) = (3, 2);
+        let spec = CostSpec::from_json(&cost_spec(&t, dof, ee).to_json()).unwrap();
+        spec.validate(2 * dof + 2 * ee, dof).unwrap();
+        let CostSpec::Distance { terms, action_weight } = &spec else { panic!("{spec:?}") };
+        assert_eq!(terms.len(), 1);
+        assert_eq!((terms[0].name.as_deref(), terms[0].start, terms[0].stop), (Some("ee_offset"), 6, 8));
+        let x = [0.1, 0.2, 0.3, 1.0, 2.0, 3.0, 0.05, -0.02, 9.0, 9.0];
+        let u = [0.5, -0.25, 1.0];
+        let d2: f64 = x[terms[0].start..terms[0].stop].iter().map(|v| v * v).sum();
+        let from_spec = terms[0].w * d2
+            + terms[0].v * (d2 + terms[0].alpha).ln()
+            + action_weight * u.iter().map(|v| v * v).sum::<f64>();
+        assert_eq!(from_spec, task_cost(&t, dof, ee, &x, &u).1);
     }
 }

@@ -19,12 +19,12 @@ from gymnasium import utils
 from gymnasium.envs.mujoco import MujocoEnv
 from gymnasium.spaces import Box
 
+from gymwire.cost_spec import CostNetwork, DistanceCost, DistanceTerm
 from gymwire.envs import (
     HORIZON,
     check_action_batch,
     check_obs_batch,
     condition_index,
-    l2_log_cost,
     parse_reset_options,
     real_vector,
 )
@@ -87,7 +87,8 @@ class PegInsertionEnv(MujocoEnv, utils.EzPickle):
     every arm body), so the torques only accelerate the arm, as on a robot whose driver adds
     gravity-compensation torques.
 
-    Cost (:meth:`true_cost`), on the state *reached by* a step and the action applied in it::
+    Cost (:meth:`true_cost`, :attr:`COST`), on the state *reached by* a step and the action
+    applied in it::
 
         c(x, u) = Σ_{d ∈ {x[14:17], x[17:20]}} (w·‖d‖² + v·log(‖d‖² + α)) + w_u·‖u‖²
 
@@ -158,6 +159,17 @@ class PegInsertionEnv(MujocoEnv, utils.EzPickle):
     }
     OBS_DIM: ClassVar[int] = 26
     ACTION_DIM: ClassVar[int] = 7
+
+    #: The true cost, as the handshake describes it: a distance term on each peg point's offset.
+    COST: ClassVar[DistanceCost] = DistanceCost(
+        terms=(
+            DistanceTerm.on(STATE_LAYOUT, "tip_offset", w=COST_W, v=COST_V, alpha=COST_ALPHA),
+            DistanceTerm.on(STATE_LAYOUT, "top_offset", w=COST_W, v=COST_V, alpha=COST_ALPHA),
+        ),
+        action_weight=COST_WU,
+    )
+    #: The learned cost's network for peg insertion (guided cost learning, App. D).
+    COST_NETWORK: ClassVar[CostNetwork] = CostNetwork(hidden=(52, 52), features=100)
 
     def __init__(
         self,
@@ -233,7 +245,6 @@ class PegInsertionEnv(MujocoEnv, utils.EzPickle):
         actions: the state layout, the cost's form and weights, the conditions and the metrics.
         """
         (x_lo, x_hi), (y_lo, y_hi) = self.hole_region
-        term = {"w": self.COST_W, "v": self.COST_V, "alpha": self.COST_ALPHA}
         return {
             "name": "PegInsertion",
             "env_id": "gymwire/PegInsertion-v0",
@@ -260,16 +271,9 @@ class PegInsertionEnv(MujocoEnv, utils.EzPickle):
                 "meaning": "normalised joint torques: torque = clip(action, -1, 1) * torque_limit",
                 "gravity": "compensated by the simulator (MuJoCo gravcomp on every arm body)",
             },
-            "cost": {
-                "form": "sum over terms of w*|x[start:stop]|^2 + v*log(|x[start:stop]|^2 + alpha), plus w_u*|u|^2",
-                "terms": [
-                    {"name": "tip_offset", "start": 14, "stop": 17, **term},
-                    {"name": "top_offset", "start": 17, "stop": 20, **term},
-                ],
-                "action_weight": self.COST_WU,
-                "evaluated_on": "observation after the step and the action applied in it",
-                "reward": "-cost",
-            },
+            "cost": self.COST.to_metadata(),
+            "cost_evaluated_on": "observation after the step and the action applied in it",
+            "cost_network": self.COST_NETWORK.to_metadata(),
             "conditions": {
                 "kind": "hole_position_xy",
                 "count": len(self.CONDITIONS),
@@ -301,8 +305,8 @@ class PegInsertionEnv(MujocoEnv, utils.EzPickle):
         ``(..., 7)`` broadcast against each other.
 
         Args:
-            obs: State(s) in the layout of :attr:`STATE_LAYOUT`; the offsets are
-                ``obs[..., 14:17]`` and ``obs[..., 17:20]``.
+            obs: State(s) in the layout of :attr:`STATE_LAYOUT`; the offsets are its
+                ``tip_offset`` and ``top_offset``.
             action: Normalised action(s) ``u``, as passed to :meth:`step`.
 
         Returns:
@@ -315,13 +319,8 @@ class PegInsertionEnv(MujocoEnv, utils.EzPickle):
         """
         x = check_obs_batch(obs, self.OBS_DIM)
         u = check_action_batch(action, self.ACTION_DIM)
-        w, v, alpha = self.COST_W, self.COST_V, self.COST_ALPHA
         try:
-            cost = (
-                l2_log_cost(x[..., 14:17], w, v, alpha)
-                + l2_log_cost(x[..., 17:20], w, v, alpha)
-                + self.COST_WU * np.sum(np.square(u), axis=-1)
-            )
+            cost = self.COST.evaluate(x, u)
         except ValueError as e:
             raise ValueError(f"obs shape {x.shape} and action shape {u.shape} do not broadcast") from e
         if np.ndim(cost) == 0:
@@ -475,7 +474,7 @@ class PegInsertionEnv(MujocoEnv, utils.EzPickle):
         ).astype(np.float64)
 
     def _info(self, obs: np.ndarray) -> dict[str, Any]:
-        distance = float(np.linalg.norm(obs[14:17]))
+        distance = float(np.linalg.norm(obs[slice(*self.STATE_LAYOUT["tip_offset"])]))
         hole = self.data.site_xpos[self._hole_bottom]
         return {
             "distance": distance,

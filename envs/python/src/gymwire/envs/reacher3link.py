@@ -17,12 +17,12 @@ from gymnasium import utils
 from gymnasium.envs.mujoco import MujocoEnv
 from gymnasium.spaces import Box
 
+from gymwire.cost_spec import CostNetwork, DistanceCost, DistanceTerm
 from gymwire.envs import (
     HORIZON,
     check_action_batch,
     check_obs_batch,
     condition_index,
-    l2_log_cost,
     parse_reset_options,
     real_vector,
 )
@@ -57,9 +57,10 @@ class Reacher3LinkEnv(MujocoEnv, utils.EzPickle):
     Action: 3 normalised torques in ``[-1, 1]``, scaled by the actuators' gears
     (:attr:`TORQUE_LIMITS`, N·m). MuJoCo clamps commands outside ``[-1, 1]``.
 
-    Cost (:meth:`true_cost`), on the state *reached by* a step and the action applied in it::
+    Cost (:meth:`true_cost`, :attr:`COST`), on the state *reached by* a step and the action
+    applied in it::
 
-        c(x, u) = w·‖d‖² + v·log(‖d‖² + α) + w_u·‖u‖²,   d = x[6:8]
+        c(x, u) = w·‖d‖² + v·log(‖d‖² + α) + w_u·‖u‖²,   d = x[6:8] (ee_offset)
 
     with :attr:`COST_W`, :attr:`COST_V`, :attr:`COST_ALPHA`, :attr:`COST_WU`. The reward of a
     step is ``−c(obs_after_step, action)``. ``info["distance"]`` is ``‖d‖`` in metres, at reset
@@ -126,6 +127,14 @@ class Reacher3LinkEnv(MujocoEnv, utils.EzPickle):
     OBS_DIM: ClassVar[int] = 10
     ACTION_DIM: ClassVar[int] = 3
 
+    #: The true cost, as the handshake describes it: one distance term on ``ee_offset``.
+    COST: ClassVar[DistanceCost] = DistanceCost(
+        terms=(DistanceTerm.on(STATE_LAYOUT, "ee_offset", w=COST_W, v=COST_V, alpha=COST_ALPHA),),
+        action_weight=COST_WU,
+    )
+    #: The learned cost's network for reaching (guided cost learning, App. D).
+    COST_NETWORK: ClassVar[CostNetwork] = CostNetwork(hidden=(24, 24), features=100)
+
     def __init__(
         self,
         render_mode: str | None = None,
@@ -189,22 +198,9 @@ class Reacher3LinkEnv(MujocoEnv, utils.EzPickle):
                 "meaning": "normalised joint torques: torque = clip(action, -1, 1) * torque_limit",
             },
             "target": [float(t) for t in self._target],
-            "cost": {
-                "form": "sum over terms of w*|x[start:stop]|^2 + v*log(|x[start:stop]|^2 + alpha), plus w_u*|u|^2",
-                "terms": [
-                    {
-                        "name": "ee_offset",
-                        "start": 6,
-                        "stop": 8,
-                        "w": self.COST_W,
-                        "v": self.COST_V,
-                        "alpha": self.COST_ALPHA,
-                    }
-                ],
-                "action_weight": self.COST_WU,
-                "evaluated_on": "observation after the step and the action applied in it",
-                "reward": "-cost",
-            },
+            "cost": self.COST.to_metadata(),
+            "cost_evaluated_on": "observation after the step and the action applied in it",
+            "cost_network": self.COST_NETWORK.to_metadata(),
             "conditions": {
                 "kind": "initial_joint_angles",
                 "count": len(self.CONDITIONS),
@@ -231,7 +227,7 @@ class Reacher3LinkEnv(MujocoEnv, utils.EzPickle):
         ``(..., 3)`` broadcast against each other.
 
         Args:
-            obs: State(s) in the layout of :attr:`STATE_LAYOUT`; ``d = obs[..., 6:8]``.
+            obs: State(s) in the layout of :attr:`STATE_LAYOUT`; ``d`` is its ``ee_offset``.
             action: Normalised action(s) ``u``, as passed to :meth:`step`.
 
         Returns:
@@ -245,9 +241,7 @@ class Reacher3LinkEnv(MujocoEnv, utils.EzPickle):
         x = check_obs_batch(obs, self.OBS_DIM)
         u = check_action_batch(action, self.ACTION_DIM)
         try:
-            cost = l2_log_cost(x[..., 6:8], self.COST_W, self.COST_V, self.COST_ALPHA) + self.COST_WU * np.sum(
-                np.square(u), axis=-1
-            )
+            cost = self.COST.evaluate(x, u)
         except ValueError as e:
             raise ValueError(f"obs shape {x.shape} and action shape {u.shape} do not broadcast") from e
         if np.ndim(cost) == 0:
@@ -358,4 +352,4 @@ class Reacher3LinkEnv(MujocoEnv, utils.EzPickle):
         ).astype(np.float64)
 
     def _info(self, obs: np.ndarray) -> dict[str, Any]:
-        return {"distance": float(np.linalg.norm(obs[6:8]))}
+        return {"distance": float(np.linalg.norm(obs[slice(*self.STATE_LAYOUT["ee_offset"])]))}
