@@ -27,7 +27,7 @@ fn mean_timings(h: &[GclSummary]) -> (Timings, f64) {
         t.policy += s.seconds.policy / n;
         t.total += s.seconds.total / n;
     }
-    let steps_per_second = h.iter().map(|s| s.ioc_steps_per_second).sum::<f64>() / n;
+    let steps_per_second = h.iter().map(|s| s.ioc.steps_per_second).sum::<f64>() / n;
     (t, steps_per_second)
 }
 

@@ -11,7 +11,6 @@ use std::time::Instant;
 
 use crate::error::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde_json::{Value as Json, json};
 
 use crate::algorithm::gcl::config::{TrainConfig, TrainSettings};
 use crate::algorithm::gcl::{DemoData, Gcl, GclConfig, GclSummary, mean_cost};
@@ -121,7 +120,7 @@ impl TrainFolder {
 
     /// After an iteration: the metrics line, the checkpoint, the plots.
     fn record(&mut self, s: &GclSummary, gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Result<()> {
-        self.folder.push_metrics(&summary_json(s))?;
+        self.folder.push_metrics(s)?;
         checkpoint::save(&self.folder.path("checkpoint.safetensors"), gcl, &self.settings)?;
         let f = &self.folder;
         let mut series: Vec<(String, Vec<f64>)> = vec![
@@ -159,32 +158,13 @@ fn check_conditions(ckpt: &Path, gcl: &Gcl, task: &TaskInfo) -> Result<()> {
     Ok(())
 }
 
-fn terms_json(t: &crate::ioc::objective::LossTerms) -> Json {
-    json!({"total": t.total, "demo_cost": t.demo_cost, "log_partition": t.log_partition, "lcr": t.lcr, "mono": t.mono})
-}
-
-fn metrics_json(m: &[(String, f64)]) -> Json {
-    Json::Object(m.iter().map(|(k, v)| (k.clone(), json!(v))).collect())
-}
-
-fn summary_json(s: &GclSummary) -> Json {
-    json!({
-        "iteration": s.iteration,
-        "ioc": {"first": terms_json(&s.ioc_first), "last": terms_json(&s.ioc_last), "steps_per_second": s.ioc_steps_per_second},
-        "partition": serde_json::to_value(&s.partition).unwrap_or(Json::Null),
-        "learned_cost": s.learned_cost, "true_cost": s.true_cost, "kl": s.kl, "kl_target": s.kl_target,
-        "step_mult": s.step_mult, "clipped": s.clipped, "metrics": metrics_json(&s.metrics),
-        "seconds": s.seconds,
-    })
-}
-
 fn format_summary(s: &GclSummary) -> String {
     let metrics: String = s.metrics.iter().map(|(k, v)| format!("  {k} {v:.4}")).collect();
     format!(
         "itr {:3}  ioc {:9.3} → {:9.3}  ess {:6.2}/{}  learned {:9.3}  true {}  kl {:7.3}/{:7.3}  step {:5.3}{metrics}  [{:.1} s: sample {:.1}, ioc {:.1}, dyn {:.1}, policy {:.1}]",
         s.iteration,
-        s.ioc_first.total,
-        s.ioc_last.total,
+        s.ioc.first.total,
+        s.ioc.last.total,
         s.partition.ess,
         s.partition.trajectories,
         s.learned_cost,
@@ -300,7 +280,7 @@ pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohO
             } else {
                 bar.println(&line);
             }
-            bar.set_message(format!("ioc loss {:.3}", s.ioc_last.total));
+            bar.set_message(format!("ioc loss {:.3}", s.ioc.last.total));
             bar.inc(1);
             folder
                 .record(s, g, task, demos)
@@ -317,8 +297,10 @@ pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohO
 pub(crate) struct ConditionEval {
     pub(crate) condition: usize,
     /// Metrics of the controller's mean (no noise).
+    #[serde(serialize_with = "crate::run::named_values")]
     pub(crate) mean: Vec<(String, f64)>,
     /// Metrics averaged over noisy samples.
+    #[serde(serialize_with = "crate::run::named_values")]
     pub(crate) samples: Vec<(String, f64)>,
     pub(crate) true_cost: Option<f64>,
     pub(crate) learned_cost: f64,
@@ -368,16 +350,19 @@ fn print_eval(evals: &[ConditionEval]) {
     }
 }
 
-fn eval_json(evals: &[ConditionEval]) -> Json {
-    Json::Array(
-        evals
-            .iter()
-            .map(|e| {
-                json!({"condition": e.condition, "mean": metrics_json(&e.mean), "samples": metrics_json(&e.samples),
-                       "true_cost": e.true_cost, "learned_cost": e.learned_cost})
-            })
-            .collect(),
-    )
+/// The `--json` line of `gcl train` (`history` empty for `gcl eval`).
+#[derive(serde::Serialize)]
+struct TrainSummary<'a> {
+    run_dir: &'a Path,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    env_id: Option<&'a str>,
+    iterations: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    history: Option<&'a [GclSummary]>,
+    #[serde(rename = "final")]
+    final_controllers: &'a [ConditionEval],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    seconds: Option<f64>,
 }
 
 /// `gcl train`: `--config FILE` into `run_dir`, or `--resume DIR`.
@@ -424,12 +409,15 @@ pub fn run_train(
     print_eval(&evals);
     println!("{} iterations in {:.1} s; run folder {}", t.gcl.iteration_count(), t.seconds, dir.display());
     if json_out {
-        let summary = json!({
-            "run_dir": dir, "env_id": session.task.env_id, "iterations": t.gcl.iteration_count(),
-            "history": t.history.iter().map(summary_json).collect::<Vec<_>>(),
-            "final": eval_json(&evals), "seconds": t.seconds,
-        });
-        println!("{summary}");
+        let summary = TrainSummary {
+            run_dir: &dir,
+            env_id: Some(&session.task.env_id),
+            iterations: t.gcl.iteration_count(),
+            history: Some(&t.history),
+            final_controllers: &evals,
+            seconds: Some(t.seconds),
+        };
+        println!("{}", serde_json::to_string(&summary)?);
     }
     Ok(())
 }
@@ -445,7 +433,15 @@ pub fn run_eval(dir: &Path, samples: usize, json_out: bool, zenoh: &ZenohOptions
     let evals = evaluate(&mut session, &gcl, samples.max(1))?;
     print_eval(&evals);
     if json_out {
-        println!("{}", json!({"run_dir": dir, "iterations": gcl.iteration_count(), "final": eval_json(&evals)}));
+        let summary = TrainSummary {
+            run_dir: dir,
+            env_id: None,
+            iterations: gcl.iteration_count(),
+            history: None,
+            final_controllers: &evals,
+            seconds: None,
+        };
+        println!("{}", serde_json::to_string(&summary)?);
     }
     Ok(())
 }

@@ -435,12 +435,8 @@ pub struct Timings {
 pub struct GclSummary {
     /// 0-based iteration.
     pub iteration: usize,
-    /// IOC loss terms of the first and the last minibatch of this update.
-    pub ioc_first: LossTerms,
-    /// See `ioc_first`.
-    pub ioc_last: LossTerms,
-    /// IOC steps per second.
-    pub ioc_steps_per_second: f64,
+    /// The cost update of this iteration.
+    pub ioc: IocSummary,
     /// The importance-weighted partition estimate over the whole background set under the
     /// updated cost: its effective sample size first.
     pub partition: PartitionStats,
@@ -454,15 +450,26 @@ pub struct GclSummary {
     pub kl_target: f64,
     /// Mean over conditions of `step_mult`.
     pub step_mult: f64,
-    /// Task metrics of this iteration's samples (means at the last step).
+    /// Task metrics of this iteration's samples (means at the last step; a JSON object).
+    #[serde(serialize_with = "crate::run::named_values")]
     pub metrics: Vec<(String, f64)>,
     /// Fraction of action entries the env clipped.
     pub clipped: f64,
     /// Where the time went.
     pub seconds: Timings,
     /// Per condition.
-    #[serde(skip)]
     pub conditions: Vec<ConditionReport>,
+}
+
+/// One iteration's cost update.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct IocSummary {
+    /// Loss terms of the first minibatch.
+    pub first: LossTerms,
+    /// Loss terms of the last minibatch.
+    pub last: LossTerms,
+    /// IOC steps per second.
+    pub steps_per_second: f64,
 }
 
 impl Gcl {
@@ -657,9 +664,11 @@ impl Gcl {
         let learned_cost = if policy_step { mean(&|r| r.sample_cost) } else { mean_cost(&cost, &sets)? };
         let summary = GclSummary {
             iteration: itr,
-            ioc_first: report.first,
-            ioc_last: report.last,
-            ioc_steps_per_second: if report.seconds > 0.0 { report.steps as f64 / report.seconds } else { 0.0 },
+            ioc: IocSummary {
+                first: report.first,
+                last: report.last,
+                steps_per_second: if report.seconds > 0.0 { report.steps as f64 / report.seconds } else { 0.0 },
+            },
             partition,
             learned_cost,
             true_cost,
