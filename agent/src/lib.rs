@@ -27,7 +27,8 @@
 //! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`), the only networking.
 //! - [`optimize`]: the policy step on its own with a known cost (`gcl optimize`, `gcl demos`).
 //! - [`demos`], [`checkpoint`], [`tensor_file`]: demonstrations and checkpoints as safetensors.
-//! - [`plot`], [`plot_png`]: the SVG and PNG charts of run directories.
+//! - [`report`]: the PNG figures of run folders (`report::plot`) and Markdown tables
+//!   (`report::table`).
 //! - [`bench`](mod@bench), [`bench_ioc`]: timings (`gcl bench`, `gcl bench-train`).
 //! - [`error`]: the one error enum.
 //!
@@ -38,6 +39,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod algorithm;
+mod atomic_write;
 pub mod bench;
 pub mod bench_ioc;
 pub mod checkpoint;
@@ -50,9 +52,8 @@ pub mod experiment;
 pub mod ioc;
 mod linalg;
 pub mod optimize;
-pub mod plot;
-pub mod plot_png;
 pub mod policy;
+pub mod report;
 pub mod sample;
 pub mod sampler;
 pub mod stats;

@@ -607,8 +607,8 @@ fn resolved_config(args: &RunArgs, config: &OptimizeConfig, task: &TaskInfo) -> 
 
 /// A run directory: `config.json` (resolved settings), `metrics.jsonl` (one line per
 /// iteration), `checkpoint.safetensors` (the loop's state after the last iteration) and
-/// `progress.svg` (cost, KL, step_mult and the metrics against the iteration). Rerunning the
-/// same command on it resumes after the last checkpointed iteration.
+/// `progress.png` (cost, KL, step_mult and the metrics against the iteration, the chart `gcl
+/// train` draws). Rerunning the same command on it resumes after the last checkpointed iteration.
 struct RunDir {
     dir: PathBuf,
     config: String,
@@ -703,6 +703,7 @@ impl RunDir {
             series.push((format!("{name} (last step, mean over samples)"), col(&|h| h["metrics"][name].as_f64())));
         }
         let refs: Vec<(&str, &[f64])> = series.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
-        self.write("progress.svg", &gcl::plot::line_chart_svg("gcl optimize", &refs)).map_err(io)
+        let png = gcl::report::plot::line_charts("gcl optimize", &refs).to_png().map_err(|e| io(e.into()))?;
+        cli::write_atomic(&self.dir, "progress.png", &png).map_err(io)
     }
 }

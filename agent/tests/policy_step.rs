@@ -316,7 +316,7 @@ fn a_run_directory_resumes_to_the_same_controllers_and_refuses_other_settings() 
     assert!(run(&resumed, "3", &[]).status.success());
     for d in [&straight, &resumed] {
         assert_eq!(std::fs::read_to_string(d.join("metrics.jsonl")).unwrap().lines().count(), 3);
-        assert!(std::fs::read_to_string(d.join("progress.svg")).unwrap().contains("<polyline"));
+        assert!(std::fs::read(d.join("progress.png")).unwrap().starts_with(b"\x89PNG\r\n\x1a\n"));
     }
     // Other settings on the same directory: refused, naming them, and nothing is overwritten.
     let before = std::fs::read(resumed.join("checkpoint.safetensors")).unwrap();

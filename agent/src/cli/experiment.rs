@@ -29,7 +29,8 @@ use gcl::cost::Cost;
 use gcl::cost::neural::NeuralCost;
 use gcl::experiment::{ExperimentConfig, Variant, reset_options};
 use gcl::optimize::{self, Init, OptimizeConfig, TaskInfo};
-use gcl::plot_png::{self, PALETTE, Series};
+use gcl::report::plot::{self, PALETTE, Series};
+use gcl::report::table::Table;
 use gcl::sample::SampleSet;
 use gcl::sampler::{Sampler, SamplerOptions};
 use gcl::stats::{Summary, paired_difference, paired_ratio};
@@ -581,7 +582,7 @@ impl Experiment {
         task: &TaskInfo,
         policy: &gcl::policy::LinearGaussianPolicy,
         m: usize,
-    ) -> Result<Option<plot_png::Canvas>> {
+    ) -> Result<Option<plot::Canvas>> {
         use gymwire_proto::Env;
         let mode = Some("rgb_array");
         let mut env: Box<dyn Env> = match Address::parse(&self.address).map_err(|e| anyhow::anyhow!("{e}"))? {
@@ -627,7 +628,7 @@ impl Experiment {
         env.close();
         let (shape, rgb) = (frame.shape().to_vec(), frame.as_slice::<u8>().map(<[u8]>::to_vec));
         Ok(match (shape.as_slice(), rgb) {
-            ([h, w, 3], Some(rgb)) => plot_png::Canvas::from_rgb(*w as u32, *h as u32, rgb),
+            ([h, w, 3], Some(rgb)) => plot::Canvas::from_rgb(*w as u32, *h as u32, rgb),
             _ => None,
         })
     }
@@ -806,57 +807,56 @@ impl Experiment {
         budgets.dedup();
         s += "**Main comparison** (the paper's Figure 2): noisy samples of the controllers after that many samples \
               (GCL: the controllers learned during IOC; RelEnt IRL: its cost re-optimized).\n\n";
-        s += "| method |";
-        for b in &budgets {
-            s += &format!(" {} samples |", (*b as f64 * per_itr) as usize);
-        }
-        s += " final, controller means |";
+        let mut header = vec!["method".to_string()];
+        header.extend(budgets.iter().map(|b| format!("{} samples", (*b as f64 * per_itr) as usize)));
+        header.push("final, controller means".into());
         if !c.success.is_empty() {
-            s += &format!(" {} (samples / means) |", c.success);
+            header.push(format!("{} (samples / means)", c.success));
         }
-        s += "\n|---|";
-        s += &"---|".repeat(budgets.len() + 1 + usize::from(!c.success.is_empty()));
-        s += "\n";
+        let mut table = Table::new(header);
         let row = |name: &str, runs: &[UnitResult], at_budget: &dyn Fn(&UnitResult, usize) -> f64| {
-            let mut r = format!("| {name} |");
+            let mut r = vec![name.to_string()];
             for &b in &budgets {
                 let v: Vec<f64> = runs.iter().map(|u| at_budget(u, b)).collect();
-                r += &format!(" {} |", pm(&v));
+                r.push(pm(&v));
             }
-            r += &format!(" {} |", pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>()));
+            r.push(pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>()));
             if !c.success.is_empty() {
                 let ss: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_samples).collect();
                 let sm: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_means).collect();
-                r += &format!(" {} / {} |", pct(&ss), pct(&sm));
+                r.push(format!("{} / {}", pct(&ss), pct(&sm)));
             }
-            r + "\n"
+            r
         };
         for (init, runs) in &t.main.gcl {
-            s += &row(method_name(*init), runs, &|u, b| at(&u.curve, b as f64 * per_itr));
+            table.row(row(method_name(*init), runs, &|u, b| at(&u.curve, b as f64 * per_itr)));
         }
         if !t.main.relent.is_empty() {
-            s += &row("RelEnt IRL (re-optimized)", &t.main.relent, &|u, b| {
+            table.row(row("RelEnt IRL (re-optimized)", &t.main.relent, &|u, b| {
                 u.budgets.iter().find(|x| x.0 == b).map_or(f64::NAN, |x| x.2.samples)
-            });
+            }));
         }
-        let demo_success = t.demo.success_samples.map(|v| format!(" {:.0}% |", 100.0 * v)).unwrap_or_default();
-        s += &format!(
-            "| demos (reference) |{} — |{}\n",
-            format!(" {:.4} |", t.demo.samples).repeat(budgets.len()),
-            if c.success.is_empty() { String::new() } else { demo_success }
-        );
+        let mut demos = vec!["demos (reference)".to_string()];
+        demos.extend(std::iter::repeat_n(format!("{:.4}", t.demo.samples), budgets.len()));
+        demos.push("—".into());
+        if !c.success.is_empty() {
+            demos.push(t.demo.success_samples.map_or("—".into(), |v| format!("{:.0}%", 100.0 * v)));
+        }
+        table.row(demos);
         if let Some(d) = &t.demonstrator {
-            let success = match (d.success_samples, d.success_means) {
-                (Some(a), Some(b)) => format!(" {:.0}% / {:.0}% |", 100.0 * a, 100.0 * b),
-                _ => String::new(),
-            };
-            s += &format!(
-                "| demonstrator: the demos' controllers, {DEMONSTRATOR_SAMPLES} rollouts per condition |{} {} |{}\n",
-                format!(" {:.4} |", d.samples).repeat(budgets.len()),
-                d.means.map_or("—".into(), |v| format!("{v:.4}")),
-                if c.success.is_empty() { String::new() } else { success }
-            );
+            let mut r =
+                vec![format!("demonstrator: the demos' controllers, {DEMONSTRATOR_SAMPLES} rollouts per condition")];
+            r.extend(std::iter::repeat_n(format!("{:.4}", d.samples), budgets.len()));
+            r.push(d.means.map_or("—".into(), |v| format!("{v:.4}")));
+            if !c.success.is_empty() {
+                r.push(match (d.success_samples, d.success_means) {
+                    (Some(a), Some(b)) => format!("{:.0}% / {:.0}%", 100.0 * a, 100.0 * b),
+                    _ => "—".into(),
+                });
+            }
+            table.row(r);
         }
+        s += &table.to_markdown();
         s += "\n";
         // Ablation.
         if !t.ablation.is_empty() {
@@ -866,28 +866,27 @@ impl Experiment {
             } else {
                 s += &format!(", and `{}` of samples / means.\n\n", c.success);
             }
-            s += "| init | variant | runs | final (samples) | final (means) |";
-            s += if c.success.is_empty() {
-                "\n|---|---|---|---|---|\n"
-            } else {
-                " success |\n|---|---|---|---|---|---|\n"
-            };
+            let mut header = vec!["init", "variant", "runs", "final (samples)", "final (means)"];
+            if !c.success.is_empty() {
+                header.push("success");
+            }
+            let mut table = Table::new(header);
             for (variant, init, runs) in &t.ablation {
-                s += &format!(
-                    "| {} | {} | {} | {} | {} |",
-                    init_name(*init),
-                    variant.name(),
-                    runs.len(),
+                let mut r = vec![
+                    init_name(*init).to_string(),
+                    variant.name().to_string(),
+                    runs.len().to_string(),
                     pm(&runs.iter().map(|u| u.score.samples).collect::<Vec<_>>()),
-                    pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>())
-                );
+                    pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>()),
+                ];
                 if !c.success.is_empty() {
                     let ss: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_samples).collect();
                     let sm: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_means).collect();
-                    s += &format!(" {} / {} |", pct(&ss), pct(&sm));
+                    r.push(format!("{} / {}", pct(&ss), pct(&sm)));
                 }
-                s += "\n";
+                table.row(r);
             }
+            s += &table.to_markdown();
             s += "\n";
         }
         // Generalization.
@@ -895,11 +894,12 @@ impl Experiment {
             s += &format!(
                 "**Generalization**: each learned cost re-optimized ({} iterations, from zero-mean controllers) from {} \
                  held-out starts, against the controllers learned during IOC on the training conditions; noisy \
-                 samples / controller means.\n\n| method | IOC controllers, training conditions | re-optimized cost, \
-                 held-out starts |\n|---|---|---|\n",
+                 samples / controller means.\n\n",
                 c.generalization.reoptimize_iterations,
                 c.generalization.held_out.len()
             );
+            let mut table =
+                Table::new(["method", "IOC controllers, training conditions", "re-optimized cost, held-out starts"]);
             let mut rows: Vec<(String, &Vec<UnitResult>)> =
                 t.main.gcl.iter().map(|(i, r)| (method_name(*i).to_string(), r)).collect();
             if !t.main.relent.is_empty() {
@@ -916,12 +916,14 @@ impl Experiment {
                     )
                 };
                 let h: Vec<&Score> = runs.iter().filter_map(|u| u.held_out.as_ref()).collect();
-                s += &format!(
-                    "| {name} | {train_cell} | {} / {} |\n",
+                let held_out = format!(
+                    "{} / {}",
                     pm(&h.iter().map(|x| x.samples).collect::<Vec<_>>()),
                     pm(&h.iter().map(|x| x.means.unwrap_or(f64::NAN)).collect::<Vec<_>>())
                 );
+                table.row([name, train_cell, held_out]);
             }
+            s += &table.to_markdown();
             s += "\n";
         }
         s += &self.claims(t);
@@ -1061,20 +1063,19 @@ impl Experiment {
         if rows.is_empty() {
             return String::new();
         }
-        let mut s =
-            "**Claims at 95% confidence**: each a statistic over seeds, paired by seed, as mean [95% interval] \
-                     (Student's t); a claim holds only where the whole interval is on its side.\n\n\
-                     | claim | seeds | statistic | verdict |\n|---|---|---|---|\n"
-                .to_string();
+        let mut table = Table::new(["claim", "seeds", "statistic", "verdict"]);
         for (claim, seeds, stat, v) in rows {
-            s += &format!("| {claim} | {seeds} | {stat} | {v} |\n");
+            table.row([claim, seeds, stat, v.to_string()]);
         }
-        s + "\n"
+        format!(
+            "**Claims at 95% confidence**: each a statistic over seeds, paired by seed, as mean [95% interval] \
+             (Student's t); a claim holds only where the whole interval is on its side.\n\n{table}\n"
+        )
     }
 
     fn plots(&self, t: &Tables) -> Result<()> {
         let m = &self.cfg.metric;
-        let png = |c: &plot_png::Canvas, name: &str| -> Result<()> {
+        let png = |c: &plot::Canvas, name: &str| -> Result<()> {
             super::write_atomic(&self.dir, name, &c.to_png().context("encoding a PNG")?)
         };
         // The metric against samples, averaged over seeds.
@@ -1106,7 +1107,7 @@ impl Experiment {
             dots: false,
         });
         let title = format!("{}: {m} at the last step", self.cfg.name);
-        png(&plot_png::xy_chart(&title, "samples used", m, &series, false), "distance_vs_samples.png")?;
+        png(&plot::xy_chart(&title, "samples used", m, &series, false), "distance_vs_samples.png")?;
 
         // Cost along the demos and the final samples (seed 0 of the first GCL init).
         if let Some(ca) = t.main.gcl.iter().find_map(|(_, r)| r.first()).and_then(|r| r.cost_along.as_ref()) {
@@ -1120,7 +1121,7 @@ impl Experiment {
                     dots: false,
                 },
             ];
-            let learned = plot_png::xy_chart("learned cost along the trajectories", "time step", "cost", &s, false);
+            let learned = plot::xy_chart("learned cost along the trajectories", "time step", "cost", &s, false);
             s.clear();
             if let (Some(d), Some(l)) = (&ca.demos_true, &ca.samples_true) {
                 s.push(Series { label: "true cost, demos", color: PALETTE[0], lines: idx(d), dots: false });
@@ -1130,8 +1131,8 @@ impl Experiment {
                     lines: idx(l),
                     dots: false,
                 });
-                let truth = plot_png::xy_chart("true cost along the trajectories", "time step", "cost", &s, false);
-                png(&stack(&learned, &truth), "cost_along_trajectories.png")?;
+                let truth = plot::xy_chart("true cost along the trajectories", "time step", "cost", &s, false);
+                png(&plot::Canvas::stack(&[&learned, &truth]), "cost_along_trajectories.png")?;
             } else {
                 png(&learned, "cost_along_trajectories.png")?;
             }
@@ -1155,9 +1156,9 @@ impl Experiment {
                 png(&f, "demos_frame.png")?;
             }
         }
-        let mut frames: Vec<(String, plot_png::Canvas)> = Vec::new();
+        let mut frames: Vec<(String, plot::Canvas)> = Vec::new();
         let mut add = |label: &str, path: PathBuf| {
-            if let Some(c) = std::fs::read(&path).ok().and_then(|b| plot_png::Canvas::from_png(&b)) {
+            if let Some(c) = std::fs::read(&path).ok().and_then(|b| plot::Canvas::from_png(&b)) {
                 frames.push((label.to_string(), c));
             }
         };
@@ -1167,21 +1168,12 @@ impl Experiment {
         }
         add("RelEnt IRL", self.dir.join("main/relent-s0/frame.png"));
         if !frames.is_empty() {
-            let (w, h) = frames.iter().fold((0, 0), |(w, h), (_, c)| (w + c.width() + 8, h.max(c.height())));
-            let mut strip = plot_png::Canvas::new(w, h + 40);
             let title = format!(
                 "{}: last frame, condition {} (seed 0)",
                 self.cfg.name,
                 self.cfg.train.conditions.first().copied().unwrap_or(0)
             );
-            strip.draw_text(4, 4, &title, [30, 30, 30], 1);
-            let mut x = 0;
-            for (label, c) in &frames {
-                strip.draw_text(x as i32 + 4, 22, label, [30, 30, 30], 1);
-                strip.blit(c, x, 36);
-                x += c.width() + 8;
-            }
-            png(&strip, "frames.png")?;
+            png(&plot::frame_strip(&title, &frames), "frames.png")?;
         }
 
         // Sketch of the final policies in the state plane.
@@ -1204,7 +1196,7 @@ impl Experiment {
             }
             let title = format!("{}: final samples, state[{i}] vs state[{j}] (seed 0)", self.cfg.name);
             let (xl, yl) = (format!("state[{i}]"), format!("state[{j}]"));
-            png(&plot_png::xy_chart(&title, &xl, &yl, &series, true), "trajectories.png")?;
+            png(&plot::xy_chart(&title, &xl, &yl, &series, true), "trajectories.png")?;
         }
         Ok(())
     }
@@ -1227,13 +1219,4 @@ impl Experiment {
 
 fn mib(b: Option<u64>) -> String {
     b.map_or("—".into(), |b| format!("{:.0} MiB", b as f64 / (1u64 << 20) as f64))
-}
-
-/// Two canvases one above the other.
-fn stack(a: &plot_png::Canvas, b: &plot_png::Canvas) -> plot_png::Canvas {
-    let (w, h) = (a.width().max(b.width()), a.height() + b.height());
-    let mut c = plot_png::Canvas::new(w, h);
-    c.blit(a, 0, 0);
-    c.blit(b, 0, a.height());
-    c
 }

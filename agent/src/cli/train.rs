@@ -16,7 +16,7 @@ use serde_json::{Value as Json, json};
 use gcl::cost::{BoxedCost, Cost, task_description};
 use gcl::demos::Demos;
 use gcl::optimize::{self, TaskInfo};
-use gcl::plot_png::{self, Overlay};
+use gcl::report::plot::{self, Overlay};
 use gcl::sample::SampleSet;
 use gcl::sampler::{Sampler, SamplerOptions};
 use gcl::train::config::TrainConfig;
@@ -159,8 +159,8 @@ impl RunFolder {
             series.push((format!("{name} (last step, mean over samples)"), col(&|h| h["metrics"][name].as_f64())));
         }
         let refs: Vec<(&str, &[f64])> = series.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
-        let png = |c: &plot_png::Canvas| c.to_png().context("encoding a PNG");
-        self.write("progress.png", &png(&plot_png::line_charts("gcl train", &refs))?)?;
+        let png = |c: &plot::Canvas| c.to_png().context("encoding a PNG");
+        self.write("progress.png", &png(&plot::line_charts("gcl train", &refs))?)?;
         if let Some(map) = cost_map(gcl, task, demos) {
             self.write("cost_map.png", &png(&map)?)?;
         }
@@ -238,7 +238,7 @@ fn format_summary(s: &GclSummary) -> String {
 /// The learned state cost (velocity 0) over the positions the demos cover, with the demos and
 /// the latest samples drawn on it: for tasks whose first two state entries are a position
 /// (the point-mass envs).
-pub(crate) fn cost_map(gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Option<plot_png::Canvas> {
+pub(crate) fn cost_map(gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Option<plot::Canvas> {
     let id = &task.env_id;
     if !(id.contains("Nav2D") || id.contains("PointMass")) {
         return None;
@@ -275,7 +275,7 @@ pub(crate) fn cost_map(gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Option<p
         Overlay { label: "latest samples", color: [230, 60, 40], width: 1, lines: latest, end_marker: true },
     ];
     let title = format!("learned cost (v = 0), iteration {}", gcl.iteration_count());
-    Some(plot_png::heat_map(&title, &field, nx, ny, xr, yr, &overlays))
+    Some(plot::heat_map(&title, &field, nx, ny, xr, yr, &overlays))
 }
 
 /// The outcome of [`train`].
