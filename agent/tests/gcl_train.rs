@@ -140,6 +140,11 @@ fn a_killed_run_resumes_to_the_same_result_as_an_uninterrupted_one() {
                 let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
                 v.as_object_mut().unwrap().remove("seconds");
                 v["ioc"].as_object_mut().unwrap().remove("steps_per_second");
+                // Wall times differ between runs; everything else is the same run's.
+                for c in v["conditions"].as_array_mut().unwrap() {
+                    let c = c.as_object_mut().unwrap();
+                    c.retain(|k, _| !k.ends_with("_seconds"));
+                }
                 v
             })
             .collect()

@@ -13,6 +13,7 @@ use crate::cost::{DistanceHessian, true_cost_with};
 use crate::error::{Context, Result, bail};
 use crate::io::checkpoint;
 use crate::io::demos::Demos;
+use crate::report::plot;
 use crate::run::{RunFolder, RunSettings};
 use crate::sampler::{Sampler, SamplerOptions};
 use gymwire_bridge::zenoh_transport::ZenohOptions;
@@ -301,7 +302,7 @@ impl RunSettings for OptimizeSettings {
 
 /// A `gcl optimize` run folder: `config.json` (the resolved settings), `metrics.jsonl` (one line
 /// per iteration), `checkpoint.safetensors` (the loop's state after the last iteration) and
-/// `progress.svg` (cost, KL, step_mult and the metrics against the iteration). Rerunning the
+/// `progress.png` (cost, KL, step_mult and the metrics against the iteration). Rerunning the
 /// same command on it resumes after the last checkpointed iteration.
 struct RunDir {
     folder: RunFolder,
@@ -340,6 +341,6 @@ impl RunDir {
             series.push((format!("{name} (last step, mean over samples)"), f.column(|h| h["metrics"][name].as_f64())));
         }
         let refs: Vec<(&str, &[f64])> = series.iter().map(|(n, v)| (n.as_str(), v.as_slice())).collect();
-        f.write("progress.svg", crate::plot::line_chart_svg("gcl optimize", &refs).as_bytes())
+        f.write("progress.png", &plot::line_charts("gcl optimize", &refs).to_png().context("encoding a PNG")?)
     }
 }
