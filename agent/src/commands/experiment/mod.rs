@@ -18,6 +18,8 @@
 //! plots. `--markdown FILE` puts the tables between `<!-- experiment:NAME:begin/end -->` there.
 
 pub mod config;
+mod plots;
+mod tables;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -737,6 +739,23 @@ fn cost_along(session: &Session, cost: &NeuralCost, trajs: &[Vec<Trajectory>]) -
     })
 }
 
+impl Experiment {
+    fn summary_json(&self, t: &Tables, seconds: f64, usage: &Usage) -> serde_json::Value {
+        json!({
+            "name": self.cfg.name, "metric": self.cfg.metric, "seconds": seconds,
+            "compute_seconds": usage.compute_seconds,
+            "peak_rss_bytes": {"agent": usage.peak_agent, "server": usage.peak_server},
+            "demos": t.demo,
+            "demonstrator": t.demonstrator,
+            "main": {
+                "gcl": t.main.gcl.iter().map(|(i, r)| json!({"init": init_name(*i), "runs": r})).collect::<Vec<_>>(),
+                "relent": t.main.relent,
+            },
+            "ablation": t.ablation.iter().map(|(v, i, r)| json!({"variant": v.name(), "init": init_name(*i), "runs": r})).collect::<Vec<_>>(),
+        })
+    }
+}
+
 fn init_name(i: PolicyInit) -> &'static str {
     match i {
         PolicyInit::Zero => "zero",
@@ -776,445 +795,85 @@ fn at(curve: &[(f64, f64)], x: f64) -> f64 {
     curve.iter().rev().find(|p| p.0 <= x + 1e-9).map_or(f64::NAN, |p| p.1)
 }
 
-impl Experiment {
-    fn markdown(&self, t: &Tables, usage: &Usage, a: &ExperimentArgs<'_>) -> String {
-        let c = &self.cfg;
-        let m = &c.metric;
-        let per_itr = (c.train.conditions.len() * c.train.samples_per_condition) as f64;
-        let mut s = String::new();
-        let cmd = format!("gcl experiment --config {}{}", a.config.display(), if a.tiny { " --tiny" } else { "" });
-        s += &format!(
-            "Command: `{cmd}`; {:.1} min of run time (the units' own times summed over every invocation, \
-             resumes included), peak memory {} (agent) + {} (env server); 2 cores.\n\n",
-            usage.compute_seconds / 60.0,
-            mib(usage.peak_agent),
-            mib(usage.peak_server)
-        );
-        s += &format!(
-            "Training conditions {:?}, {} samples per condition and iteration, {} seeds; `{m}` at the last step \
-             (lower is better), mean ± sd over seeds of the mean over conditions.\n\n",
-            c.train.conditions, c.train.samples_per_condition, c.main.seeds
-        );
-        // Main comparison: the metric against samples.
-        let mut budgets = c.main.baseline_budgets.clone();
-        if budgets.is_empty() {
-            budgets = vec![c.train.iterations];
-        }
-        budgets.sort_unstable();
-        budgets.dedup();
-        s += "**Main comparison** (the paper's Figure 2): noisy samples of the controllers after that many samples \
-              (GCL: the controllers learned during IOC; RelEnt IRL: its cost re-optimized).\n\n";
-        let mut header = vec!["method".to_string()];
-        header.extend(budgets.iter().map(|b| format!("{} samples", (*b as f64 * per_itr) as usize)));
-        header.push("final, controller means".into());
-        if !c.success.is_empty() {
-            header.push(format!("{} (samples / means)", c.success));
-        }
-        let mut table = Table::new(header);
-        let row = |name: &str, runs: &[UnitResult], at_budget: &dyn Fn(&UnitResult, usize) -> f64| {
-            let mut r = vec![name.to_string()];
-            for &b in &budgets {
-                let v: Vec<f64> = runs.iter().map(|u| at_budget(u, b)).collect();
-                r.push(pm(&v));
-            }
-            r.push(pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>()));
-            if !c.success.is_empty() {
-                let ss: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_samples).collect();
-                let sm: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_means).collect();
-                r.push(format!("{} / {}", pct(&ss), pct(&sm)));
-            }
-            r
+/// A finished experiment made up in memory: two GCL arms and RelEnt over two seeds, an
+/// ablation arm, held-out scores; what the tables and plots are tested on.
+#[cfg(test)]
+pub(super) mod fixture {
+    use super::*;
+
+    /// The experiment, with a demos file of one demo on a condition it does not train (so that
+    /// no frame needs rendering through a server).
+    pub(super) fn experiment(dir: &Path) -> Experiment {
+        let (t, dx, du) = (3, 4, 2);
+        std::fs::create_dir_all(dir).unwrap();
+        let demos = crate::io::demos::Demos {
+            env_id: "PointMass-v0".into(),
+            horizon: t,
+            dx,
+            du,
+            conditions: vec![7],
+            task: serde_json::Map::new(),
+            states: (0..(t + 1) * dx).map(|i| 1.0 - i as f64 * 0.05).collect(),
+            actions: vec![0.1; t * du],
+            commanded: vec![0.1; t * du],
+            rewards: vec![-1.0; t],
+            noise: vec![0.0; t * du],
+            condition: vec![0],
+            controllers: vec![crate::policy::LinearGaussianPolicy::constant(t, dx, &[0.0; 2], 0.1).unwrap()],
+            created_by: "fixture".into(),
         };
-        for (init, runs) in &t.main.gcl {
-            table.row(row(method_name(*init), runs, &|u, b| at(&u.curve, b as f64 * per_itr)));
+        demos.save(&dir.join("demos.safetensors")).unwrap();
+        let mut cfg = ExperimentConfig { name: "fixture".into(), metric: "distance".into(), ..Default::default() };
+        cfg.train.conditions = vec![0, 1];
+        cfg.train.samples_per_condition = 5;
+        cfg.main.seeds = 2;
+        cfg.main.baseline_budgets = vec![1, 2];
+        Experiment {
+            cfg,
+            dir: dir.to_path_buf(),
+            address: "local:PointMass-v0".into(),
+            demos: dir.join("demos.safetensors"),
+            sketch: Some([0, 1]),
+            units_done: 0,
+            started: Instant::now(),
+            compute_seconds: 12.0,
+            zenoh: ZenohOptions::default(),
         }
-        if !t.main.relent.is_empty() {
-            table.row(row("RelEnt IRL (re-optimized)", &t.main.relent, &|u, b| {
-                u.budgets.iter().find(|x| x.0 == b).map_or(f64::NAN, |x| x.2.samples)
-            }));
-        }
-        let mut demos = vec!["demos (reference)".to_string()];
-        demos.extend(std::iter::repeat_n(format!("{:.4}", t.demo.samples), budgets.len()));
-        demos.push("—".into());
-        if !c.success.is_empty() {
-            demos.push(t.demo.success_samples.map_or("—".into(), |v| format!("{:.0}%", 100.0 * v)));
-        }
-        table.row(demos);
-        if let Some(d) = &t.demonstrator {
-            let mut r =
-                vec![format!("demonstrator: the demos' controllers, {DEMONSTRATOR_SAMPLES} rollouts per condition")];
-            r.extend(std::iter::repeat_n(format!("{:.4}", d.samples), budgets.len()));
-            r.push(d.means.map_or("—".into(), |v| format!("{v:.4}")));
-            if !c.success.is_empty() {
-                r.push(match (d.success_samples, d.success_means) {
-                    (Some(a), Some(b)) => format!("{:.0}% / {:.0}%", 100.0 * a, 100.0 * b),
-                    _ => "—".into(),
-                });
-            }
-            table.row(r);
-        }
-        s += &table.to_markdown();
-        s += "\n";
-        // Ablation.
-        if !t.ablation.is_empty() {
-            s += "**Regularization ablation** (Appendix E): final noisy samples";
-            if c.success.is_empty() {
-                s += ".\n\n";
-            } else {
-                s += &format!(", and `{}` of samples / means.\n\n", c.success);
-            }
-            let mut header = vec!["init", "variant", "runs", "final (samples)", "final (means)"];
-            if !c.success.is_empty() {
-                header.push("success");
-            }
-            let mut table = Table::new(header);
-            for (variant, init, runs) in &t.ablation {
-                let mut r = vec![
-                    init_name(*init).to_string(),
-                    variant.name().to_string(),
-                    runs.len().to_string(),
-                    pm(&runs.iter().map(|u| u.score.samples).collect::<Vec<_>>()),
-                    pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>()),
-                ];
-                if !c.success.is_empty() {
-                    let ss: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_samples).collect();
-                    let sm: Vec<Option<f64>> = runs.iter().map(|u| u.score.success_means).collect();
-                    r.push(format!("{} / {}", pct(&ss), pct(&sm)));
-                }
-                table.row(r);
-            }
-            s += &table.to_markdown();
-            s += "\n";
-        }
-        // Generalization.
-        if !c.generalization.held_out.is_empty() {
-            s += &format!(
-                "**Generalization**: each learned cost re-optimized ({} iterations, from zero-mean controllers) from {} \
-                 held-out starts, against the controllers learned during IOC on the training conditions; noisy \
-                 samples / controller means.\n\n",
-                c.generalization.reoptimize_iterations,
-                c.generalization.held_out.len()
-            );
-            let mut table =
-                Table::new(["method", "IOC controllers, training conditions", "re-optimized cost, held-out starts"]);
-            let mut rows: Vec<(String, &Vec<UnitResult>)> =
-                t.main.gcl.iter().map(|(i, r)| (method_name(*i).to_string(), r)).collect();
-            if !t.main.relent.is_empty() {
-                rows.push(("RelEnt IRL (largest budget)".into(), &t.main.relent));
-            }
-            for (name, runs) in rows {
-                let train_cell = if name.starts_with("RelEnt") {
-                    "— (no controllers of its own)".to_string()
-                } else {
-                    format!(
-                        "{} / {}",
-                        pm(&runs.iter().map(|u| u.score.samples).collect::<Vec<_>>()),
-                        pm(&runs.iter().map(|u| u.score.means.unwrap_or(f64::NAN)).collect::<Vec<_>>())
-                    )
-                };
-                let h: Vec<&Score> = runs.iter().filter_map(|u| u.held_out.as_ref()).collect();
-                let held_out = format!(
-                    "{} / {}",
-                    pm(&h.iter().map(|x| x.samples).collect::<Vec<_>>()),
-                    pm(&h.iter().map(|x| x.means.unwrap_or(f64::NAN)).collect::<Vec<_>>())
-                );
-                table.row([name, train_cell, held_out]);
-            }
-            s += &table.to_markdown();
-            s += "\n";
-        }
-        s += &self.claims(t);
-        let plots = ["distance_vs_samples.png", "cost_along_trajectories.png", "trajectories.png", "frames.png"];
-        s += &format!(
-            "Plots in the run folder ({}): {}.\n",
-            self.dir.display(),
-            plots.iter().map(|p| format!("`{p}`")).collect::<Vec<_>>().join(", ")
-        );
-        s
     }
 
-    /// The paper's claims as paired comparisons over seeds, each with its 95% interval: a claim
-    /// holds only where the interval lies on its side.
-    fn claims(&self, t: &Tables) -> String {
-        let c = &self.cfg;
-        let m = &c.metric;
-        let seeds = |runs: &[UnitResult]| -> String {
-            let s: Vec<String> = runs.iter().filter_map(|u| u.label.rsplit("-s").next().map(str::to_string)).collect();
-            s.join(", ")
-        };
-        let samples = |runs: &[UnitResult]| -> Vec<f64> { runs.iter().map(|u| u.score.samples).collect() };
-        let held = |runs: &[UnitResult]| -> Vec<f64> {
-            runs.iter().map(|u| u.held_out.as_ref().map_or(f64::NAN, |h| h.samples)).collect()
-        };
-        let success = |runs: &[UnitResult]| -> Vec<f64> {
-            runs.iter().map(|u| u.score.success_samples.unwrap_or(f64::NAN)).collect()
-        };
-        let ci = |x: &Summary| format!("{:.4} [{:.4}, {:.4}]", x.mean, x.ci95[0], x.ci95[1]);
-        // `holds`: the interval is wholly on the claim's side; `opposite`: wholly on the other.
-        let verdict = |holds: bool, opposite: bool, x: &Summary| {
-            if x.n < 2 {
-                "— (one seed)"
-            } else if x.sd == 0.0 {
-                // Identical differences on a handful of seeds (a success rate in 5% steps): a
-                // zero-width interval is no estimate of anything.
-                "— (no spread over seeds)"
-            } else if holds {
-                "**holds**"
-            } else if opposite {
-                "**the opposite holds**"
-            } else {
-                "not at 95%"
-            }
-        };
-        let mut rows = Vec::new();
-        // (claim, seeds, statistic, verdict)
-        let diff = |claim: String, a: &[UnitResult], av: Vec<f64>, bv: Vec<f64>| {
-            let d = paired_difference(&av, &bv);
-            (claim, seeds(a), format!("A − B = {}", ci(&d)), verdict(d.below(0.0), d.above(0.0), &d))
-        };
-        let relent = &t.main.relent;
-        for (init, runs) in &t.main.gcl {
-            if !relent.is_empty() {
-                rows.push(diff(
-                    format!("{} ends nearer than RelEnt IRL (A: GCL, B: RelEnt, final `{m}`)", method_name(*init)),
-                    runs,
-                    samples(runs),
-                    samples(relent),
-                ));
-            }
-        }
-        let find = |v: Variant, i: PolicyInit| t.ablation.iter().find(|(vv, ii, _)| *vv == v && *ii == i).map(|x| &x.2);
-        for init in &c.ablation.inits {
-            let Some(full) = find(Variant::Full, *init) else { continue };
-            for v in [Variant::NoLcr, Variant::NoMono] {
-                let Some(other) = find(v, *init) else { continue };
-                let n = full.len().min(other.len());
-                rows.push(diff(
-                    format!("{} init: full ends nearer than {} (final `{m}`)", init_name(*init), v.name()),
-                    &full[..n],
-                    samples(&full[..n]),
-                    samples(&other[..n]),
-                ));
-                if !c.success.is_empty() {
-                    let d = paired_difference(&success(&other[..n]), &success(&full[..n]));
-                    rows.push((
-                        format!(
-                            "{} init: full inserts more often than {} (A: {}, B: full)",
-                            init_name(*init),
-                            v.name(),
-                            v.name()
-                        ),
-                        seeds(&full[..n]),
-                        format!("A − B = {}", ci(&d)),
-                        verdict(d.below(0.0), d.above(0.0), &d),
-                    ));
-                }
-            }
-        }
-        if !c.generalization.held_out.is_empty() {
-            for (init, runs) in &t.main.gcl {
-                let r = paired_ratio(&held(runs), &samples(runs));
-                rows.push((
-                    format!(
-                        "{}: cost re-optimized from held-out starts within 1.5× of the IOC controllers",
-                        method_name(*init)
-                    ),
-                    seeds(runs),
-                    format!("held-out / training = {}", ci(&r)),
-                    verdict(r.below(1.5), r.above(1.5), &r),
-                ));
-                if !relent.is_empty() {
-                    let d = paired_difference(&held(runs), &held(relent));
-                    rows.push((
-                        format!("{}: re-optimized cost beats RelEnt IRL's from held-out starts", method_name(*init)),
-                        seeds(runs),
-                        format!("A − B = {}", ci(&d)),
-                        verdict(d.below(0.0), d.above(0.0), &d),
-                    ));
-                }
-            }
-        }
-        let demo = t.demo.samples;
-        for (init, runs) in &t.main.gcl {
-            let r = Summary::of(&samples(runs).iter().map(|v| v / demo).collect::<Vec<_>>());
-            rows.push((
-                format!("{}: final `{m}` relative to the demos' ({demo:.4})", method_name(*init)),
-                seeds(runs),
-                format!("GCL / demos = {}", ci(&r)),
-                if r.n < 2 { "— (one seed)" } else { "(a ratio, no claim)" },
-            ));
-            if let Some(d) = &t.demonstrator {
-                let r = Summary::of(&samples(runs).iter().map(|v| v / d.samples).collect::<Vec<_>>());
-                rows.push((
-                    format!(
-                        "{}: final `{m}` relative to the demonstrator's expectation ({:.4})",
-                        method_name(*init),
-                        d.samples
-                    ),
-                    seeds(runs),
-                    format!("GCL / demonstrator = {}", ci(&r)),
-                    if r.n < 2 { "— (one seed)" } else { "(a ratio, no claim)" },
-                ));
-            }
-        }
-        if rows.is_empty() {
-            return String::new();
-        }
-        let mut table = Table::new(["claim", "seeds", "statistic", "verdict"]);
-        for (claim, seeds, stat, v) in rows {
-            table.row([claim, seeds, stat, v.to_string()]);
-        }
-        format!(
-            "**Claims at 95% confidence**: each a statistic over seeds, paired by seed, as mean [95% interval] \
-             (Student's t); a claim holds only where the whole interval is on its side.\n\n{table}\n"
-        )
+    fn score(v: f64) -> Score {
+        Score { samples: v, means: Some(v * 0.9), success_samples: None, success_means: None }
     }
 
-    fn plots(&self, t: &Tables) -> Result<()> {
-        let m = &self.cfg.metric;
-        let png = |c: &plot::Canvas, name: &str| -> Result<()> {
-            write_atomic(&self.dir.join(name), &c.to_png().context("encoding a PNG")?)?;
-            Ok(())
-        };
-        // The metric against samples, averaged over seeds.
-        let mean_curve = |runs: &[UnitResult]| -> Vec<(f64, f64)> {
-            let xs: Vec<f64> = runs.first().map(|r| r.curve.iter().map(|p| p.0).collect()).unwrap_or_default();
-            xs.iter().map(|&x| (x, mean(&runs.iter().map(|r| at(&r.curve, x)).collect::<Vec<_>>()))).collect()
-        };
-        let mut labels: Vec<String> = t.main.gcl.iter().map(|(i, _)| method_name(*i).to_string()).collect();
-        labels.push("RelEnt IRL (re-optimized)".into());
-        labels.push("demos".into());
-        let mut series = Vec::new();
-        for (k, (_, runs)) in t.main.gcl.iter().enumerate() {
-            series.push(Series { label: &labels[k], color: PALETTE[k], lines: vec![mean_curve(runs)], dots: true });
+    pub(super) fn unit(label: &str, seed: u64, final_metric: f64) -> UnitResult {
+        let s = seed as f64 * 0.01;
+        UnitResult {
+            label: format!("{label}-s{seed}"),
+            curve: vec![(10.0, 1.0 + s), (20.0, 0.5 + s), (30.0, final_metric + s)],
+            score: score(final_metric + s),
+            held_out: Some(score(2.0 * final_metric + s)),
+            budgets: vec![(1, 10.0, score(0.8 + s)), (2, 20.0, score(0.6 + s))],
+            sketch: vec![vec![(1.0, 1.0), (0.5, 0.4 + s), (0.0, 0.1)]],
+            cost_along: Some(CostAlong {
+                demos_learned: vec![3.0, 2.0, 1.0],
+                samples_learned: vec![4.0, 2.5, 1.5],
+                demos_true: Some(vec![2.0, 1.0, 0.5]),
+                samples_true: None,
+            }),
+            seconds: 1.0,
         }
-        let n = t.main.gcl.len();
-        if !t.main.relent.is_empty() {
-            series.push(Series {
-                label: &labels[n],
-                color: PALETTE[3],
-                lines: vec![mean_curve(&t.main.relent)],
-                dots: true,
-            });
-        }
-        let xmax = series.iter().flat_map(|s| s.lines.iter().flatten()).map(|p| p.0).fold(0.0, f64::max);
-        series.push(Series {
-            label: &labels[n + 1],
-            color: PALETTE[5],
-            lines: vec![vec![(0.0, t.demo.samples), (xmax, t.demo.samples)]],
-            dots: false,
-        });
-        let title = format!("{}: {m} at the last step", self.cfg.name);
-        png(&plot::xy_chart(&title, "samples used", m, &series, false), "distance_vs_samples.png")?;
-
-        // Cost along the demos and the final samples (seed 0 of the first GCL init).
-        if let Some(ca) = t.main.gcl.iter().find_map(|(_, r)| r.first()).and_then(|r| r.cost_along.as_ref()) {
-            let idx = |v: &[f64]| vec![v.iter().enumerate().map(|(k, &c)| (k as f64, c)).collect::<Vec<_>>()];
-            let mut s = vec![
-                Series { label: "learned cost, demos", color: PALETTE[0], lines: idx(&ca.demos_learned), dots: false },
-                Series {
-                    label: "learned cost, learned controllers",
-                    color: PALETTE[1],
-                    lines: idx(&ca.samples_learned),
-                    dots: false,
-                },
-            ];
-            let learned = plot::xy_chart("learned cost along the trajectories", "time step", "cost", &s, false);
-            s.clear();
-            if let (Some(d), Some(l)) = (&ca.demos_true, &ca.samples_true) {
-                s.push(Series { label: "true cost, demos", color: PALETTE[0], lines: idx(d), dots: false });
-                s.push(Series {
-                    label: "true cost, learned controllers",
-                    color: PALETTE[1],
-                    lines: idx(l),
-                    dots: false,
-                });
-                let truth = plot::xy_chart("true cost along the trajectories", "time step", "cost", &s, false);
-                png(&plot::Canvas::stack(&[&learned, &truth]), "cost_along_trajectories.png")?;
-            } else {
-                png(&learned, "cost_along_trajectories.png")?;
-            }
-        }
-
-        // Rendered last frames of the first training condition, side by side.
-        let d = crate::io::demos::Demos::load(&self.demos)?;
-        if !self.dir.join("demos_frame.png").exists()
-            && let Some(k) = d.conditions.iter().position(|c| self.cfg.train.conditions.first() == Some(c))
-        {
-            let sampler = self.sampler()?;
-            let (dx, du) = sampler.dims();
-            let oc = OptimizeConfig {
-                conditions: vec![d.conditions[k]],
-                horizon: Some(d.horizon),
-                ..OptimizeConfig::default()
-            };
-            let task = TaskInfo::new(sampler.spec(), dx, du, &oc)?;
-            drop(sampler);
-            if let Some(f) = self.render_final(&task, &d.controllers[k], 0)? {
-                png(&f, "demos_frame.png")?;
-            }
-        }
-        let mut frames: Vec<(String, plot::Canvas)> = Vec::new();
-        let mut add = |label: &str, path: PathBuf| {
-            if let Some(c) = std::fs::read(&path).ok().and_then(|b| plot::Canvas::from_png(&b)) {
-                frames.push((label.to_string(), c));
-            }
-        };
-        add("expert (demos)", self.dir.join("demos_frame.png"));
-        for (i, _) in &t.main.gcl {
-            add(method_name(*i), self.dir.join(format!("main/gcl-{}-s0/frame.png", init_name(*i))));
-        }
-        add("RelEnt IRL", self.dir.join("main/relent-s0/frame.png"));
-        if !frames.is_empty() {
-            let title = format!(
-                "{}: last frame, condition {} (seed 0)",
-                self.cfg.name,
-                self.cfg.train.conditions.first().copied().unwrap_or(0)
-            );
-            png(&plot::frame_strip(&title, &frames), "frames.png")?;
-        }
-
-        // Sketch of the final policies in the state plane.
-        if let Some([i, j]) = self.sketch {
-            let demo_lines: Vec<Vec<(f64, f64)>> = (0..d.len())
-                .filter(|&k| self.cfg.train.conditions.contains(&d.conditions[d.condition[k]]))
-                .map(|k| {
-                    let s = &d.states[k * (d.horizon + 1) * d.dx..(k + 1) * (d.horizon + 1) * d.dx];
-                    s.chunks(d.dx).map(|x| (x[i], x[j])).collect()
-                })
-                .collect();
-            let mut series = vec![Series { label: "demos", color: PALETTE[5], lines: demo_lines, dots: false }];
-            for (k, (_, runs)) in t.main.gcl.iter().enumerate() {
-                if let Some(r) = runs.first() {
-                    series.push(Series { label: &labels[k], color: PALETTE[k], lines: r.sketch.clone(), dots: false });
-                }
-            }
-            if let Some(r) = t.main.relent.first() {
-                series.push(Series { label: &labels[n], color: PALETTE[3], lines: r.sketch.clone(), dots: false });
-            }
-            let title = format!("{}: final samples, state[{i}] vs state[{j}] (seed 0)", self.cfg.name);
-            let (xl, yl) = (format!("state[{i}]"), format!("state[{j}]"));
-            png(&plot::xy_chart(&title, &xl, &yl, &series, true), "trajectories.png")?;
-        }
-        Ok(())
     }
 
-    fn summary_json(&self, t: &Tables, seconds: f64, usage: &Usage) -> serde_json::Value {
-        json!({
-            "name": self.cfg.name, "metric": self.cfg.metric, "seconds": seconds,
-            "compute_seconds": usage.compute_seconds,
-            "peak_rss_bytes": {"agent": usage.peak_agent, "server": usage.peak_server},
-            "demos": t.demo,
-            "demonstrator": t.demonstrator,
-            "main": {
-                "gcl": t.main.gcl.iter().map(|(i, r)| json!({"init": init_name(*i), "runs": r})).collect::<Vec<_>>(),
-                "relent": t.main.relent,
+    pub(super) fn tables() -> Tables {
+        let runs = |label: &str, m: f64| (0..2).map(|s| unit(label, s, m)).collect::<Vec<_>>();
+        Tables {
+            demo: score(0.05),
+            demonstrator: Some(score(0.04)),
+            main: MainResults {
+                gcl: vec![(PolicyInit::Zero, runs("gcl-zero", 0.1)), (PolicyInit::Demos, runs("gcl-demos", 0.08))],
+                relent: runs("relent", 0.4),
             },
-            "ablation": t.ablation.iter().map(|(v, i, r)| json!({"variant": v.name(), "init": init_name(*i), "runs": r})).collect::<Vec<_>>(),
-        })
+            ablation: vec![(Variant::NoLcr, PolicyInit::Zero, runs("no_lcr-zero", 0.2))],
+        }
     }
-}
-
-fn mib(b: Option<u64>) -> String {
-    b.map_or("—".into(), |b| format!("{:.0} MiB", b as f64 / (1u64 << 20) as f64))
 }
