@@ -15,22 +15,27 @@
 //!   the true cost of a task rebuilt from its handshake.
 //! - [`traj_opt`]: the KL-constrained MaxEnt LQR (backward/forward passes, trajectory KL, the η
 //!   search) and the step-size rule.
-//! - [`algorithm`]: the loop of dynamics fit, step size and policy step (GPS AlgorithmTrajOpt).
 //! - [`ioc`]: the importance-weighted IOC objective with its regularizers, Adam, the cost update
 //!   (Algorithm 2).
-//! - [`train`]: the GCL loop (Algorithm 1), its TOML config and checkpoint.
 //! - [`consistency`]: the paper's Appendix B evaluation.
-//! - [`experiment`]: the `gcl experiment` file (the paper's simulated experiments).
 //! - [`stats`]: mean, sd and 95% intervals over seeds, paired comparisons (the experiments' claims).
 //!
+//! The three loops, in [`algorithm`]: [`algorithm::traj_opt`] (one policy-step iteration for
+//! every condition, GPS `AlgorithmTrajOpt`), [`algorithm::optimize`] (`gcl optimize`: under a
+//! known cost) and [`algorithm::gcl`](mod@algorithm::gcl) (`gcl train`: Algorithm 1).
+//!
 //! Around them:
-//! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`), the only networking.
-//! - [`optimize`]: the policy step on its own with a known cost (`gcl optimize`, `gcl demos`).
-//! - [`demos`], [`checkpoint`], [`tensor_file`]: demonstrations and checkpoints as safetensors.
+//! - [`sampler`]: trajectories from an env address (`local:`, `grpc://`, `zenoh:`, `spawn:`),
+//!   the only networking.
+//! - [`run`]: the run folder (settings and the resume check, metrics, the one atomic write).
+//! - [`io`]: demonstrations, checkpoints and the safetensors files they are.
 //! - [`report`]: the PNG figures of run folders (`report::plot`) and Markdown tables
 //!   (`report::table`).
-//! - [`bench`](mod@bench), [`bench_ioc`]: timings (`gcl bench`, `gcl bench-train`).
+//! - [`commands`]: what each `gcl` command does, from typed arguments.
+//! - [`bench`](mod@bench): timings (`gcl bench`, `gcl bench-train`).
 //! - [`error`]: the one error enum.
+//!
+//! `docs/agent.md` has the same map as one table.
 //!
 //! Names follow GPS (`Fm`, `fv`, `dyn_covar`, `cc/cv/Cm`, `kl_step`, `step_mult`, `eta`).
 
