@@ -57,20 +57,7 @@ pub enum CostSpec {
     },
     /// `c = w_goal ‖p − g‖² + w_obstacle max(0, R − ‖p − o‖)² + w_u ‖u‖²` on the state
     /// `[px, py, vx, vy]` (`p = x[0:2]`) and a 2D action (the native `Nav2D-v0`).
-    Nav2d {
-        /// The goal position `g`.
-        goal: [f64; 2],
-        /// The obstacle centre `o`.
-        obstacle: [f64; 2],
-        /// The obstacle radius `R` ≥ 0.
-        radius: f64,
-        /// `w_goal` ≥ 0.
-        w_goal: f64,
-        /// `w_obstacle` ≥ 0.
-        w_obstacle: f64,
-        /// `w_u` ≥ 0.
-        action_weight: f64,
-    },
+    Nav2d(Nav2dParams),
     /// `c = Σ_terms (w ‖x[start:stop]‖² + v log(‖x[start:stop]‖² + α)) + w_u ‖u‖²`: the paper's
     /// distance cost on slices of the state that are offsets to a target (the MuJoCo tasks, the
     /// robot).
@@ -138,12 +125,50 @@ fn check_vector(what: &str, v: &[f64], len: usize, len_name: &str, weights: bool
     }
 }
 
+/// The parameters of the Nav2D cost ([`CostSpec::Nav2d`]), and the cost itself: the one
+/// formula the env's reward and the agent's rebuilt cost both evaluate.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Nav2dParams {
+    /// The goal position `g`.
+    pub goal: [f64; 2],
+    /// The obstacle centre `o`.
+    pub obstacle: [f64; 2],
+    /// The obstacle radius `R` ≥ 0.
+    pub radius: f64,
+    /// `w_goal` ≥ 0.
+    pub w_goal: f64,
+    /// `w_obstacle` ≥ 0.
+    pub w_obstacle: f64,
+    /// `w_u` ≥ 0.
+    pub action_weight: f64,
+}
+
+impl Nav2dParams {
+    /// `max(0, R − ‖p − o‖)` for a state `[px, py, …]`.
+    pub fn penetration(&self, x: &[f64]) -> f64 {
+        (self.radius - (x[0] - self.obstacle[0]).hypot(x[1] - self.obstacle[1])).max(0.0)
+    }
+
+    /// `‖p − g‖`.
+    pub fn distance_to_goal(&self, x: &[f64]) -> f64 {
+        (x[0] - self.goal[0]).hypot(x[1] - self.goal[1])
+    }
+
+    /// `c(x, u)` for a state `[px, py, …]` and an action `[ux, uy]`.
+    pub fn cost(&self, x: &[f64], u: &[f64]) -> f64 {
+        let d = self.distance_to_goal(x);
+        let pen = self.penetration(x);
+        self.w_goal * d * d + self.w_obstacle * pen * pen + self.action_weight * (u[0] * u[0] + u[1] * u[1])
+    }
+}
+
 impl CostSpec {
     /// The `"type"` tag: `"quadratic"`, `"nav2d"` or `"distance"`.
     pub fn type_name(&self) -> &'static str {
         match self {
             CostSpec::Quadratic { .. } => "quadratic",
-            CostSpec::Nav2d { .. } => "nav2d",
+            CostSpec::Nav2d(_) => "nav2d",
             CostSpec::Distance { .. } => "distance",
         }
     }
@@ -152,7 +177,7 @@ impl CostSpec {
     pub fn action_weight(&self) -> f64 {
         match self {
             CostSpec::Quadratic { action_weight, .. }
-            | CostSpec::Nav2d { action_weight, .. }
+            | CostSpec::Nav2d(Nav2dParams { action_weight, .. })
             | CostSpec::Distance { action_weight, .. } => *action_weight,
         }
     }
@@ -167,7 +192,7 @@ impl CostSpec {
                 check_vector("target", target, dx, "dX", false)?;
                 check_vector("state_weights", state_weights, dx, "dX", true)?;
             }
-            CostSpec::Nav2d { goal, obstacle, radius, w_goal, w_obstacle, .. } => {
+            CostSpec::Nav2d(Nav2dParams { goal, obstacle, radius, w_goal, w_obstacle, .. }) => {
                 if (dx, du) != (4, 2) {
                     return Err(invalid(format!(
                         "a nav2d cost needs dX = 4 ([px, py, vx, vy]) and dU = 2; the env has dX = {dx}, dU = {du}"
@@ -292,14 +317,14 @@ mod tests {
                 state_weights: vec![1.0, 1.0, 0.0, 0.0],
                 action_weight: 0.01,
             },
-            CostSpec::Nav2d {
+            CostSpec::Nav2d(Nav2dParams {
                 goal: [1.0, 0.0],
                 obstacle: [0.0, 0.0],
                 radius: 0.4,
                 w_goal: 1.0,
                 w_obstacle: 200.0,
                 action_weight: 0.01,
-            },
+            }),
             CostSpec::Distance {
                 terms: vec![
                     DistanceTerm { name: Some("tip_offset".into()), start: 0, stop: 2, w: 1.0, v: 1.0, alpha: 1e-5 },

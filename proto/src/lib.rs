@@ -67,7 +67,7 @@ pub mod foreign {
 /// The protocol version this crate speaks.
 pub const PROTOCOL_VERSION: u32 = 1;
 
-pub use cost_spec::{CostNetwork, CostSpec, DistanceTerm};
+pub use cost_spec::{CostNetwork, CostSpec, DistanceTerm, Nav2dParams};
 pub use dtype::DType;
 pub use env::{Attr, Env, EnvFactory, EnvSpec, Registry, Step};
 pub use error::{Code, Error, Result};

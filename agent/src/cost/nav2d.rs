@@ -1,7 +1,7 @@
 //! The Nav2D true cost, rebuilt from the handshake's [`CostSpec::Nav2d`], quadratized by
 //! Gauss-Newton.
 
-use gymwire_proto::CostSpec;
+use gymwire_proto::{CostSpec, Nav2dParams};
 
 use super::{Cost, StepMut};
 
@@ -15,47 +15,29 @@ use super::{Cost, StepMut};
 /// it drops `2 r ∇²r`, whose curvature along the boundary is negative — so the model stays PSD.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Nav2dCost {
-    /// Goal position g.
-    pub goal: [f64; 2],
-    /// Obstacle centre o.
-    pub obstacle: [f64; 2],
-    /// Obstacle radius R.
-    pub radius: f64,
-    /// Weight of ‖p − g‖².
-    pub w_goal: f64,
-    /// Weight of the squared obstacle penetration.
-    pub w_obstacle: f64,
-    /// `w_u`, the weight of ‖u‖².
-    pub action_weight: f64,
+    /// The env's parameters, and its formula for the value ([`Nav2dParams::cost`]).
+    pub params: Nav2dParams,
 }
 
 impl Nav2dCost {
-    /// The parameters of a [`CostSpec::Nav2d`]; `None` for the other forms.
+    /// The cost of a [`CostSpec::Nav2d`]; `None` for the other forms.
     pub fn from_spec(spec: &CostSpec) -> Option<Self> {
         match *spec {
-            CostSpec::Nav2d { goal, obstacle, radius, w_goal, w_obstacle, action_weight } => {
-                Some(Nav2dCost { goal, obstacle, radius, w_goal, w_obstacle, action_weight })
-            }
+            CostSpec::Nav2d(params) => Some(Nav2dCost { params }),
             _ => None,
         }
     }
 
-    /// `c(x, u)`, evaluated as the env evaluates its reward.
-    pub fn value(&self, x: &[f64], u: &[f64]) -> f64 {
-        let d = (x[0] - self.goal[0]).hypot(x[1] - self.goal[1]);
-        let pen = (self.radius - (x[0] - self.obstacle[0]).hypot(x[1] - self.obstacle[1])).max(0.0);
-        self.w_goal * d * d + self.w_obstacle * pen * pen + self.action_weight * (u[0] * u[0] + u[1] * u[1])
-    }
-
     /// The residual vector `r` (`c = ‖r‖²`).
     pub fn residuals(&self, x: &[f64], u: &[f64]) -> [f64; 5] {
-        let d = (x[0] - self.obstacle[0]).hypot(x[1] - self.obstacle[1]);
+        let p = &self.params;
+        let d = (x[0] - p.obstacle[0]).hypot(x[1] - p.obstacle[1]);
         [
-            self.w_goal.sqrt() * (x[0] - self.goal[0]),
-            self.w_goal.sqrt() * (x[1] - self.goal[1]),
-            self.w_obstacle.sqrt() * (self.radius - d).max(0.0),
-            self.action_weight.sqrt() * u[0],
-            self.action_weight.sqrt() * u[1],
+            p.w_goal.sqrt() * (x[0] - p.goal[0]),
+            p.w_goal.sqrt() * (x[1] - p.goal[1]),
+            p.w_obstacle.sqrt() * (p.radius - d).max(0.0),
+            p.action_weight.sqrt() * u[0],
+            p.action_weight.sqrt() * u[1],
         ]
     }
 }
@@ -66,8 +48,8 @@ impl Cost for Nav2dCost {
     }
 
     fn eval_step(&self, _t: usize, x: &[f64], u: &[f64], out: &mut StepMut<'_>) {
-        let c = self;
-        *out.l += c.value(x, u);
+        let c = &self.params;
+        *out.l += c.cost(x, u);
         for i in 0..2 {
             out.lx[i] += 2.0 * c.w_goal * (x[i] - c.goal[i]);
             out.lxx[i * 4 + i] += 2.0 * c.w_goal;
@@ -111,7 +93,7 @@ mod tests {
         let c = nav2d();
         let f = |z: &[f64]| {
             let (x, u) = split(z);
-            c.value(&x, &u)
+            c.params.cost(&x, &u)
         };
         // Inside the obstacle, outside it, and far away; none on the boundary or the centre.
         for z in [[0.1, 0.2, 0.3, -0.1, 0.5, -0.7], [-0.6, 0.1, 0.0, 0.2, 1.0, 0.0], [2.0, -1.5, 1.0, 1.0, -0.3, 0.2]] {
@@ -153,8 +135,8 @@ mod tests {
                 }
             }
             // Outside the obstacle the cost is quadratic, so GN is the exact Hessian.
-            let dist = (x[0] - c.obstacle[0]).hypot(x[1] - c.obstacle[1]);
-            if dist > c.radius + 1e-3 {
+            let dist = (x[0] - c.params.obstacle[0]).hypot(x[1] - c.params.obstacle[1]);
+            if dist > c.params.radius + 1e-3 {
                 let h = fd::hessian(&f, &z, 1e-4);
                 for i in 0..4 {
                     for j in 0..4 {
@@ -165,7 +147,7 @@ mod tests {
         }
         assert!(
             (c.residuals(&[0.1, 0.2, 0.0, 0.0], &[0.5, -0.7]).iter().map(|r| r * r).sum::<f64>()
-                - c.value(&[0.1, 0.2, 0.0, 0.0], &[0.5, -0.7]))
+                - c.params.cost(&[0.1, 0.2, 0.0, 0.0], &[0.5, -0.7]))
             .abs()
                 < 1e-12
         );

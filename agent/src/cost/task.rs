@@ -86,7 +86,7 @@ fn build(cost: &CostSpec, dx: usize, du: usize, hessian: DistanceHessian) -> Res
             let wu = vec![2.0 * action_weight; du];
             Box::new(QuadraticCost::diagonal(&wx, &wu, target, &vec![0.0; du])?)
         }
-        CostSpec::Nav2d { .. } => Box::new(Nav2dCost::from_spec(cost).expect("a nav2d spec")),
+        CostSpec::Nav2d(params) => Box::new(Nav2dCost { params: *params }),
         CostSpec::Distance { terms, action_weight } => {
             let mut sum: Vec<(f64, BoxedCost)> = Vec::with_capacity(terms.len() + 1);
             for t in terms {

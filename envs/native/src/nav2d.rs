@@ -10,7 +10,7 @@
 //! ```
 //!
 //! with goal `g` = (1, 0), obstacle centre `o` = (0, 0) and radius `R` = 0.4, weights
-//! [`NavCost::default`]. Reward is `−c`. Starts are uniform in the start region
+//! [`NAV_COST`]. Reward is `−c`. Starts are uniform in the start region
 //! x ∈ [−1.2, −0.8], y ∈ [−0.4, 0.4] at rest; reset options `initial_state` (float64 `[4]`) or
 //! `condition` (0–31: the 32 fixed starts of [`conditions`]) choose one. Episodes never
 //! terminate; the registry truncates them after 100 steps. `info` carries `distance_to_goal` (the
@@ -19,71 +19,24 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use gymwire_proto::{CostSpec, Dict, EnvSpec, Value};
+use gymwire_proto::{CostSpec, Dict, EnvSpec, Nav2dParams, Value};
 
 use crate::point_mass::{COST_EVALUATED_ON, PointMassEnv, Task, base_spec, cost_network};
 use crate::render::Canvas;
 
-/// The Nav2D true cost and its parameters.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct NavCost {
-    /// Goal position g.
-    pub goal: [f64; 2],
-    /// Obstacle centre o.
-    pub obstacle: [f64; 2],
-    /// Obstacle radius R.
-    pub radius: f64,
-    /// Weight of ‖p − g‖².
-    pub w_goal: f64,
-    /// Weight of the squared obstacle penetration.
-    pub w_obstacle: f64,
-    /// Weight of ‖u‖².
-    pub action_weight: f64,
-}
+/// The Nav2D true cost and its parameters (the formula lives with its handshake description,
+/// [`CostSpec::Nav2d`], so that the agent's rebuilt cost is the env's to the bit).
+pub type NavCost = Nav2dParams;
 
-impl Default for NavCost {
-    fn default() -> Self {
-        NavCost {
-            goal: [1.0, 0.0],
-            obstacle: [0.0, 0.0],
-            radius: 0.4,
-            w_goal: 1.0,
-            w_obstacle: 200.0,
-            action_weight: 0.01,
-        }
-    }
-}
-
-impl NavCost {
-    /// The cost as the handshake describes it ([`CostSpec::Nav2d`]).
-    pub fn spec(&self) -> CostSpec {
-        CostSpec::Nav2d {
-            goal: self.goal,
-            obstacle: self.obstacle,
-            radius: self.radius,
-            w_goal: self.w_goal,
-            w_obstacle: self.w_obstacle,
-            action_weight: self.action_weight,
-        }
-    }
-
-    /// `max(0, R − ‖p − o‖)`.
-    pub fn penetration(&self, x: &[f64; 4]) -> f64 {
-        (self.radius - (x[0] - self.obstacle[0]).hypot(x[1] - self.obstacle[1])).max(0.0)
-    }
-
-    /// ‖p − g‖.
-    pub fn distance_to_goal(&self, x: &[f64; 4]) -> f64 {
-        (x[0] - self.goal[0]).hypot(x[1] - self.goal[1])
-    }
-
-    /// `c(x, u)`.
-    pub fn cost(&self, x: &[f64; 4], u: &[f64; 2]) -> f64 {
-        let d = self.distance_to_goal(x);
-        let pen = self.penetration(x);
-        self.w_goal * d * d + self.w_obstacle * pen * pen + self.action_weight * (u[0] * u[0] + u[1] * u[1])
-    }
-}
+/// The task's cost: goal (1, 0), an obstacle of radius 0.4 at the origin.
+pub const NAV_COST: NavCost = Nav2dParams {
+    goal: [1.0, 0.0],
+    obstacle: [0.0, 0.0],
+    radius: 0.4,
+    w_goal: 1.0,
+    w_obstacle: 200.0,
+    action_weight: 0.01,
+};
 
 /// The start region: x ∈ [−1.2, −0.8], y ∈ [−0.4, 0.4].
 pub const START_REGION: [[f64; 2]; 2] = [[-1.2, -0.8], [-0.4, 0.4]];
@@ -110,7 +63,7 @@ pub struct Nav2DTask {
 
 impl Default for Nav2DTask {
     fn default() -> Self {
-        Nav2DTask { cost: NavCost::default(), conditions: conditions() }
+        Nav2DTask { cost: NAV_COST, conditions: conditions() }
     }
 }
 
@@ -121,7 +74,7 @@ impl Task for Nav2DTask {
             serde_json::json!({
                 "state_layout": ["px", "py", "vx", "vy"],
                 "integrator": "exact zero-order-hold double integrator: p' = p + dt v + dt^2/2 a, v' = v + dt a",
-                "cost": self.cost.spec().to_json(),
+                "cost": CostSpec::Nav2d(self.cost).to_json(),
                 "cost_evaluated_on": COST_EVALUATED_ON,
                 "cost_network": cost_network().to_json(),
                 "start_region": START_REGION,
@@ -162,7 +115,7 @@ mod tests {
 
     #[test]
     fn cost_terms() {
-        let c = NavCost::default();
+        let c = NAV_COST;
         // At the goal, at rest: zero cost.
         assert_eq!(c.cost(&[1.0, 0.0, 0.0, 0.0], &[0.0, 0.0]), 0.0);
         // At the obstacle centre: goal term 1 plus full penetration 200·0.4².
@@ -176,7 +129,7 @@ mod tests {
         let task = Nav2DTask::default();
         let meta = task.spec().metadata;
         let spec = CostSpec::from_metadata(&meta).unwrap().unwrap();
-        assert_eq!(spec, task.cost.spec());
+        assert_eq!(spec, CostSpec::Nav2d(task.cost));
         spec.validate(4, 2).unwrap();
         assert_eq!(
             serde_json::Value::Object(meta)["cost"],
