@@ -101,10 +101,12 @@ pub struct TaskInfo {
     pub metrics: Vec<String>,
     /// Seconds per step.
     pub dt: f64,
+    /// The true cost the env describes in its handshake, if it does.
+    pub cost: Option<gymwire_proto::CostSpec>,
 }
 
 impl TaskInfo {
-    /// Reads the conditions, metrics and horizon from `spec`, checking `config.conditions`.
+    /// Reads the conditions, metrics, horizon and cost from `spec`, checking `config.conditions`.
     pub fn new(spec: &EnvSpec, dx: usize, du: usize, config: &OptimizeConfig) -> Result<TaskInfo> {
         let bad = |reason: String| Error::UnsupportedEnv { env_id: spec.id.clone(), reason };
         let meta = crate::cost::task_description(spec);
@@ -141,7 +143,8 @@ impl TaskInfo {
             _ => Vec::new(),
         };
         let reset_options = conditions.iter().map(|&c| Dict::new().with("condition", Value::i64(c as i64))).collect();
-        Ok(TaskInfo { env_id: spec.id.clone(), dx, du, horizon, conditions, reset_options, metrics, dt: spec.dt })
+        let cost = crate::cost::cost_spec(spec).ok();
+        Ok(TaskInfo { env_id: spec.id.clone(), dx, du, horizon, conditions, reset_options, metrics, dt: spec.dt, cost })
     }
 }
 

@@ -23,6 +23,7 @@ use crate::run::RunFolder;
 use crate::sample::SampleSet;
 use crate::sampler::{Sampler, SamplerOptions};
 use gymwire_bridge::zenoh_transport::ZenohOptions;
+use gymwire_proto::CostSpec;
 
 /// A connected run: env, task, demos, config.
 pub(crate) struct Session {
@@ -181,11 +182,15 @@ fn format_summary(s: &GclSummary) -> String {
 }
 
 /// The learned state cost (velocity 0) over the positions the demos cover, with the demos and
-/// the latest samples drawn on it: for tasks whose first two state entries are a position
-/// (the point-mass envs).
+/// the latest samples drawn on it: for tasks whose state is `[px, py, vx, vy]` with a 2D action,
+/// as their handshake says (a nav2d cost, or a quadratic one of that shape: the point masses).
 pub(crate) fn cost_map(gcl: &Gcl, task: &TaskInfo, demos: &DemoData) -> Option<plot::Canvas> {
-    let id = &task.env_id;
-    if !(id.contains("Nav2D") || id.contains("PointMass")) {
+    let planar = match &task.cost {
+        Some(CostSpec::Nav2d(_)) => true,
+        Some(CostSpec::Quadratic { .. }) => (task.dx, task.du) == (4, 2),
+        _ => false,
+    };
+    if !planar {
         return None;
     }
     let dx = task.dx;

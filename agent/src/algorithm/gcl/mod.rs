@@ -1060,6 +1060,7 @@ mod tests {
             reset_options: vec![gymwire_proto::Dict::new()],
             metrics: Vec::new(),
             dt: 0.05,
+            cost: None,
         };
         (demos, task)
     }
@@ -1161,6 +1162,7 @@ mod tests {
             reset_options: vec![gymwire_proto::Dict::new(); k],
             metrics: Vec::new(),
             dt: 0.05,
+            cost: None,
         };
         (demos, task)
     }

@@ -181,9 +181,9 @@ impl Experiment {
         let verdict = |holds: bool, opposite: bool, x: &Summary| {
             if x.n < 2 {
                 "— (one seed)"
-            } else if x.sd == 0.0 {
-                // Identical differences on a handful of seeds (a success rate in 5% steps): a
-                // zero-width interval is no estimate of anything.
+            } else if x.sd <= 1e-12 * x.mean.abs().max(1.0) {
+                // Identical differences on a handful of seeds (a success rate in 5% steps), but
+                // for rounding: a zero-width interval is no estimate of anything.
                 "— (no spread over seeds)"
             } else if holds {
                 "**holds**"
@@ -339,6 +339,10 @@ mod tests {
                 width = None;
             }
         }
+        // The fixture's paired differences are equal on both seeds but for rounding (0.11 − 0.41
+        // is −0.30000000000000004): no claim may rest on an interval that narrow.
+        assert!(!md.contains("**holds**"), "{md}");
+        assert_eq!(md.matches("— (no spread over seeds)").count(), 2, "{md}");
         // Means ± sd over the two seeds: gcl-zero's controller means end at 0.09 and 0.099.
         assert!(md.contains("| GCL, random init | 1.0050 ± 0.0071 | 0.5050 ± 0.0071 | 0.0945 ± 0.0064 |"), "{md}");
     }
