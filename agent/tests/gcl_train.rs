@@ -101,30 +101,41 @@ fn a_killed_run_resumes_to_the_same_result_as_an_uninterrupted_one() {
     let whole = dir.join("whole");
     ok(&gcl_bin().arg("train").arg("--config").arg(&config).arg("--run-dir").arg(&whole).output().unwrap());
 
-    // Kill the second run once its first iteration is on disk.
-    let killed = dir.join("killed");
-    let mut child = gcl_bin()
-        .arg("train")
-        .arg("--config")
-        .arg(&config)
-        .arg("--run-dir")
-        .arg(&killed)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while Instant::now() < deadline {
-        let lines = std::fs::read_to_string(killed.join("metrics.jsonl")).map(|s| s.lines().count()).unwrap_or(0);
-        if lines >= 1 || child.try_wait().unwrap().is_some() {
+    // Kill the second run once its first iteration is on disk. The kill is the one step that
+    // depends on timing: on a loaded machine the poll below can wake only after the run has
+    // finished all 4 iterations. That is a kill that came too late, not a failed resume, so
+    // it is tried again in a fresh folder (each try: a few hundred ms).
+    let mut killed = None;
+    for attempt in 0..5 {
+        let dir = dir.join(format!("killed{attempt}"));
+        let mut child = gcl_bin()
+            .arg("train")
+            .arg("--config")
+            .arg(&config)
+            .arg("--run-dir")
+            .arg(&dir)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while Instant::now() < deadline {
+            let lines = std::fs::read_to_string(dir.join("metrics.jsonl")).map(|s| s.lines().count()).unwrap_or(0);
+            if lines >= 1 || child.try_wait().unwrap().is_some() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+        let done = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().count();
+        if done < 4 {
+            killed = Some(dir);
             break;
         }
-        std::thread::sleep(Duration::from_millis(20));
+        eprintln!("attempt {attempt}: the run finished ({done} iterations) before it could be killed; again");
     }
-    let _ = child.kill();
-    let _ = child.wait();
-    let done = std::fs::read_to_string(killed.join("metrics.jsonl")).unwrap().lines().count();
-    assert!(done < 4, "the run finished before it could be killed ({done} iterations)");
+    let killed = killed.expect("five runs in a row finished before the kill landed");
 
     let out = ok(&gcl_bin().arg("train").arg("--resume").arg(&killed).arg("--json").output().unwrap());
     assert_eq!(last_json(&out)["iterations"].as_u64(), Some(4));
