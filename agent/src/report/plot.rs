@@ -1257,13 +1257,15 @@ mod tests {
         assert_eq!(bounds([-1e308, -1e305, f64::NAN].into_iter()), Some((-1e300, -1e300)));
     }
 
-    /// Not a check: writes one of each figure to `$GCL_PLOT_SAMPLES` (default: the temp
-    /// directory) to look at, e.g. after changing the layout:
-    /// `GCL_PLOT_SAMPLES=/tmp/p cargo test -p gcl --lib -- --ignored sample_figures`.
+    /// One of each figure, on data shaped like a run's (NaN gaps, a constant series, an empty
+    /// one), saved and read back: every file decodes and has ink beyond its background. With
+    /// `GCL_PLOT_SAMPLES=DIR` the files stay in DIR to look at after changing the layout.
     #[test]
-    #[ignore]
     fn sample_figures() {
-        let dir = std::env::var_os("GCL_PLOT_SAMPLES").map_or_else(std::env::temp_dir, Into::into);
+        let keep = std::env::var_os("GCL_PLOT_SAMPLES").map(std::path::PathBuf::from);
+        let dir = keep
+            .clone()
+            .unwrap_or_else(|| std::env::temp_dir().join(format!("gcl-plot-samples-{}", std::process::id())));
         std::fs::create_dir_all(&dir).unwrap();
         let loss: Vec<f64> = (0..25).map(|k| 50.0 * (-0.2 * f64::from(k)).exp() + 3.0).collect();
         let ess: Vec<f64> = (0..25).map(|k| if k == 7 { f64::NAN } else { 1.0 + 0.1 * f64::from(k) }).collect();
@@ -1353,5 +1355,20 @@ mod tests {
         )
         .save(&dir.join("frames.png"))
         .unwrap();
+        for name in ["line_charts", "heat_map", "xy_chart", "trajectories", "stack", "frames"] {
+            let bytes = std::fs::read(dir.join(format!("{name}.png"))).unwrap();
+            let c = Canvas::from_png(&bytes).unwrap_or_else(|| panic!("{name}.png does not decode"));
+            assert!(c.width() >= 200 && c.height() >= 150, "{name}.png is {}×{}", c.width(), c.height());
+            let background = c.pixel(0, 0);
+            let ink = (0..c.height())
+                .step_by(3)
+                .flat_map(|y| (0..c.width()).step_by(3).map(move |x| (x, y)))
+                .filter(|&(x, y)| c.pixel(x, y) != background)
+                .count();
+            assert!(ink > 200, "{name}.png is nearly blank ({ink} sampled pixels off the background)");
+        }
+        if keep.is_none() {
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
     }
 }

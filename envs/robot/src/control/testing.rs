@@ -93,6 +93,16 @@ pub(super) fn constant_trial(steps: usize, torque: f64) -> TrialSpec {
     }
 }
 
+/// A trial that drives the last joint outwards at its full torque (8 N·m) for `steps` steps: it
+/// reaches its +2.6 rad limit in well under 40 steps (2 s).
+pub(super) fn outward_trial(steps: usize) -> TrialSpec {
+    let mut spec = constant_trial(steps, 0.0);
+    for t in 0..steps {
+        spec.bias[t * 3 + 2] = 8.0;
+    }
+    spec
+}
+
 /// The applied torque less the gravity compensation the loop adds to it.
 pub(super) fn commanded(core: &LoopCore, h: &RobotHandle) -> [f64; MAX_DOF] {
     let (s, mut tau) = h.heartbeat();

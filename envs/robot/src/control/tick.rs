@@ -501,7 +501,7 @@ mod tests {
 
     use super::LoopCore;
     use crate::MAX_DOF;
-    use crate::control::testing::{DX, arm, commanded, config, constant_trial, holding_trial};
+    use crate::control::testing::{DX, arm, commanded, config, constant_trial, holding_trial, outward_trial};
     use crate::control::{ControlLoop, Mode, RobotHandle, TrialEnd, TrialSpec};
     use crate::driver::{Driver, JointState};
     use crate::error::{Error, Result};
@@ -713,13 +713,7 @@ mod tests {
             let mut c = config();
             c.limits.at_position_limit = at;
             let (mut core, h) = LoopCore::new(driver, c).unwrap();
-            // The last joint driven outwards at its full torque: it reaches +2.6 rad in well
-            // under the trial's 2 s.
-            let mut spec = constant_trial(40, 0.0);
-            for t in 0..40 {
-                spec.bias[t * 3 + 2] = 8.0;
-            }
-            h.start_trial(&spec).unwrap();
+            h.start_trial(&outward_trial(40)).unwrap();
             for _ in 0..(40 * 25 + 2) {
                 core.tick();
                 assert!(h.heartbeat().1[2].abs() <= 8.0 + 1e-12);
@@ -824,11 +818,7 @@ mod tests {
         let mut c = config();
         c.limits.at_position_limit = AtPositionLimit::EndTrial;
         let (mut core, h) = LoopCore::new(driver, c).unwrap();
-        let mut spec = constant_trial(40, 0.0);
-        for t in 0..40 {
-            spec.bias[t * 3 + 2] = 8.0;
-        }
-        h.start_trial(&spec).unwrap();
+        h.start_trial(&outward_trial(40)).unwrap();
         for _ in 0..(40 * 25 + 2) {
             core.tick();
             if h.trials_done() > 0 {
