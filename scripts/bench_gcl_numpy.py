@@ -249,7 +249,8 @@ class GMM:
             logobs = self.estep(data)
             ll = np.sum(logsum(logobs, axis=1))
             lls.append(ll)
-            if abs(ll - prevll) < tol:
+            # gcl's rule (GmmConfig::rel_tol): GPS's relative change, safe for a negative ll.
+            if ll - prevll < tol * abs(prevll):
                 break
             prevll = ll
             logw = logobs - logsum(logobs, axis=1)
@@ -293,7 +294,7 @@ def prior_update(gmm, buf_x, buf_u, new_x, new_u, sc):
     u = np.concatenate([buf_u, new_u])[-int(sc["prior_max_samples"]):]
     data = prior_data(x, u)
     K = int(max(2, min(sc["prior_max_clusters"], data.shape[0] // sc["prior_min_samples_per_cluster"])))
-    return gmm.update(data, K, int(sc["gmm_max_iterations"]), sc["gmm_tol"], sc["gmm_reg"])
+    return gmm.update(data, K, int(sc["gmm_max_iterations"]), sc["gmm_rel_tol"], sc["gmm_reg"])
 
 
 # ----------------------------------------------------------------------------- dynamics fit (GPS)

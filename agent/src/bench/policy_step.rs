@@ -507,7 +507,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
         Some(prior_iters),
     );
     // EM for a fixed number of iterations from the previous fit: the per-iteration cost.
-    let em_cfg = GmmConfig { max_iterations: opts.em_iterations, tol: -1.0, ..p.prior.config().gmm };
+    let em_cfg = GmmConfig { max_iterations: opts.em_iterations, rel_tol: f64::NEG_INFINITY, ..p.prior.config().gmm };
     let mut em = p.prior.gmm().clone();
     let t_em = time(slow_reps, || {
         em = p.prior.gmm().clone();
@@ -685,7 +685,7 @@ fn write_problem(w: &mut Writer, p: &Problem) -> Result<()> {
         "regularization": p.fit.regularization, "initial_state_var": p.fit.initial_state_var,
         "prior_min_samples_per_cluster": pc.min_samples_per_cluster, "prior_max_clusters": pc.max_clusters,
         "prior_max_samples": pc.max_samples, "prior_strength": pc.strength,
-        "gmm_max_iterations": pc.gmm.max_iterations, "gmm_tol": pc.gmm.tol, "gmm_reg": pc.gmm.reg,
+        "gmm_max_iterations": pc.gmm.max_iterations, "gmm_rel_tol": pc.gmm.rel_tol, "gmm_reg": pc.gmm.reg,
         "prior_n_fit": p.prior.gmm().num_points(),
     });
     Ok(())
@@ -764,7 +764,7 @@ fn read_problem(dir: &Path) -> Result<Problem> {
     };
     let gmm_cfg = GmmConfig {
         max_iterations: sz("gmm_max_iterations")?,
-        tol: sc("gmm_tol")?,
+        rel_tol: sc("gmm_rel_tol")?,
         reg: sc("gmm_reg")?,
         ..Default::default()
     };

@@ -17,6 +17,7 @@
 
 use burn::tensor::activation::relu;
 use burn::tensor::{DType, Device, Tensor, TensorData};
+use faer::{Mat, MatRef};
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -25,6 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{Cost, CostDerivs, StepMut};
 use crate::error::{Error, Result};
+use crate::linalg::{fm, mm};
 
 /// How θ starts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -502,7 +504,55 @@ impl NeuralCost {
 
     /// `‖A f_θ(x) + b‖²`, the state part of the cost.
     pub fn state_cost(&self, x: &[f64]) -> f64 {
-        self.residual(x, &mut self.scratch())
+        let mut out = [0.0];
+        self.state_costs_into(x, &mut out);
+        out[0]
+    }
+
+    /// [`state_cost`](Self::state_cost) of each of the `out.len()` states in `states`
+    /// (`[n, dX]`, row-major, e.g. a trajectory's `x_0 … x_{T−1}`), into `out`: values only, all
+    /// rows through each layer as one product. The IOC's whole-set statistics evaluate every
+    /// background state this way each iteration (240,000 states on Nav2D by iteration 15), where
+    /// the per-state residual with its Jacobian took 10× longer.
+    pub fn state_costs_into(&self, states: &[f64], out: &mut [f64]) {
+        let n = out.len();
+        assert_eq!(
+            states.len(),
+            n * self.dx,
+            "state_costs_into: {} values for {n} states of {}",
+            states.len(),
+            self.dx
+        );
+        if n == 0 {
+            return;
+        }
+        let mut h = MatRef::from_row_major_slice(states, n, self.dx).to_owned();
+        for (w, b) in &self.hidden {
+            let mut next = Mat::<f64>::zeros(n, w.nrows());
+            mm(next.as_mut(), false, 1.0, h.as_ref(), fm(w).transpose());
+            for (j, bj) in b.iter().enumerate() {
+                for v in next.col_mut(j).iter_mut() {
+                    *v = (*v + bj).max(0.0);
+                }
+            }
+            h = next;
+        }
+        let mut r = Mat::<f64>::zeros(n, self.c0.len());
+        mm(r.as_mut(), false, 1.0, h.as_ref(), fm(&self.p).transpose());
+        out.fill(0.0);
+        for (j, cj) in self.c0.iter().enumerate() {
+            for (o, v) in out.iter_mut().zip(r.col(j).iter()) {
+                let e = v + cj;
+                *o += e * e;
+            }
+        }
+    }
+
+    /// `Σ_t` [`state_cost`](Self::state_cost)`(x_t)` over the `n` states in `states`.
+    pub fn state_cost_sum(&self, states: &[f64], n: usize) -> f64 {
+        let mut out = vec![0.0; n];
+        self.state_costs_into(&states[..n * self.dx], &mut out);
+        out.iter().sum()
     }
 
     /// `∂f/∂x`-based `∂r/∂x` `[F, dX]` at `x` (tests, plots).
@@ -548,6 +598,28 @@ mod tests {
             *v += 0.3 * z;
         }
         p
+    }
+
+    #[test]
+    fn batched_state_costs_equal_the_per_state_residual() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let with_hidden = random_params(4, 3).cost();
+        let c = NeuralCostConfig { hidden: vec![], features: 3, action_weight: 0.0, init: CostInit::Random };
+        let linear = NeuralCostParams::init(&c, 4, 4).unwrap().cost();
+        for cost in [with_hidden, linear] {
+            let n = 37;
+            let xs: Vec<f64> =
+                (0..n * 4).map(|_| 2.0 * Distribution::<f64>::sample(&StandardNormal, &mut rng)).collect();
+            let mut got = vec![0.0; n];
+            cost.state_costs_into(&xs, &mut got);
+            let mut s = cost.scratch();
+            for (r, g) in got.iter().enumerate() {
+                let want = cost.residual(&xs[r * 4..(r + 1) * 4], &mut s);
+                assert!((g - want).abs() <= 1e-12 * want.abs().max(1.0), "state {r}: {g} vs {want}");
+            }
+            assert!((cost.state_cost_sum(&xs, n) - got.iter().sum::<f64>()).abs() < 1e-12);
+            cost.state_costs_into(&[], &mut []);
+        }
     }
 
     #[test]

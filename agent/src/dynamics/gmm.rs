@@ -6,13 +6,15 @@
 //!   `φ(x̃) = [x̃_j x̃_l (j ≤ l), x̃, 1]` of the centred point `x̃ = x − c`, so all N × K
 //!   Mahalanobis terms are `Φ [N, F] × C [F, K]` with `F = D(D+1)/2 + D + 1`: half the FLOPs of
 //!   K whitenings `(X − 1μᵀ) L⁻ᵀ` (the symmetric half of P only) and one well-shaped product
-//!   instead of K thin ones. Φ is built once per fit; C from the factors after each M-step.
-//!   Centring at the data mean keeps the cancellation between the three terms small.
-//! - **M-step on the points that matter.** Responsibilities in D ≈ 60 are sharply peaked: a point
-//!   is within e⁻⁶⁴ of its best cluster for one or two clusters only. Posterior entries below
-//!   that (`R_SKIP`) are dropped, and normalized weights below `W_SKIP` are skipped in the
-//!   means and scatters; the mass either leaves out is below 1e-19 of any cluster that keeps
-//!   its mass, under f64 rounding.
+//!   instead of K thin ones. Φ is built block by block of rows, each block while it is in cache
+//!   (`LIFT_BUDGET`); C from the factors after each M-step. Centring at the data mean keeps the
+//!   cancellation between the three terms small.
+//! - **A sparse posterior.** Responsibilities in D ≈ 60 are sharply peaked: a point is within
+//!   e⁻⁶⁴ of its best cluster for one or two clusters only. Posterior entries below that
+//!   (`R_SKIP`) are dropped before any `exp` (the posterior is kept as per-cluster lists of
+//!   points), and normalized weights below `W_SKIP` are skipped in the means and scatters; the
+//!   mass either leaves out is below 1e-19 of any cluster that keeps its mass, under f64
+//!   rounding. A test checks the whole EM against the dense formulas to 1e-9.
 //! - **Rebooted clusters shared.** GPS refits a cluster whose mass falls below 1e-4/K to all points
 //!   with equal weights; every such cluster gets that same fit, computed once per update, and
 //!   shares its factors and its E-step column (`same_as`).
@@ -28,7 +30,7 @@ use rand_chacha::ChaCha8Rng;
 use super::NiwPrior;
 use crate::error::{Error, Result, check_finite};
 use crate::linalg::{
-    add_scaled, cholesky_in_place, copy_transpose, fm, fm_mut, logsumexp, lower_inverse, mm, symmetrize,
+    add_scaled, cholesky_partial_strided, fm, fm_mut, logsumexp, mm, solve_right_lower_in_place, symmetrize,
 };
 
 /// Normalized responsibilities at or below this are left out of the M-step (see the module doc:
@@ -41,8 +43,8 @@ const W_SKIP: f64 = 1e-25;
 /// `exp` of the many negligible entries of a peaked posterior is never computed.
 const LSE_SKIP: f64 = -50.0;
 
-/// `exp(v)` for `v > LSE_SKIP`, else 0; `exp` only sees arguments ≥ `LSE_SKIP` (see
-/// [`row_exp_in_place`]).
+/// `exp(v)` for `v > LSE_SKIP`, else 0; `exp` only sees arguments ≥ `LSE_SKIP`: LLVM evaluates
+/// `exp` on both sides of the branch, and results in the subnormal range are ≈ 50× slower.
 fn exp_or_zero(v: f64) -> f64 {
     let e = v.max(LSE_SKIP).exp();
     if v > LSE_SKIP { e } else { 0.0 }
@@ -53,31 +55,54 @@ fn lifted_width(d: usize) -> usize {
     d * (d + 1) / 2 + d + 1
 }
 
-/// `out ← φ(pts − 1cᵀ)` row by row (`[n, lifted_width(D)]`): first the products `x̃_j x̃_l` for
-/// `l ≤ j` (l outer), then `x̃`, then 1. `xt` is `[n, D]` scratch for the centred points.
-fn lift_into(pts: &DMatrix<f64>, c: &DVector<f64>, xt: &mut DMatrix<f64>, out: &mut DMatrix<f64>) {
-    let (n, d) = pts.shape();
-    for j in 0..d {
+/// `xt ← pts − 1cᵀ` (both `[n, D]`, column-major).
+fn center_into(pts: &DMatrix<f64>, c: &DVector<f64>, xt: &mut DMatrix<f64>) {
+    let n = pts.nrows();
+    for j in 0..pts.ncols() {
         let (src, dst) = (&pts.as_slice()[j * n..(j + 1) * n], &mut xt.as_mut_slice()[j * n..(j + 1) * n]);
         for (o, v) in dst.iter_mut().zip(src) {
             *o = v - c[j];
         }
     }
+}
+
+/// Lifted entries per block of the E-step (690 KiB): a block's features and the coefficients
+/// (470 KiB at D = 59 and 33 distinct clusters) stay in a core's 2 MiB L2, so the product runs
+/// at compute speed instead of streaming all of Φ (29 MB at 2,000 × 59) from memory each
+/// iteration; at small D a block holds all the rows (one product, no per-call overhead).
+const LIFT_BUDGET: usize = 48 * 1830;
+
+/// Rows per lifted block in `R^d`: 48 at D = 59.
+fn lift_rows(d: usize) -> usize {
+    (LIFT_BUDGET / lifted_width(d)).max(8)
+}
+
+/// Length of the lifted-block scratch [`Gmm::estep_lifted`] needs for `n` points in `R^d`.
+fn lift_scratch(n: usize, d: usize) -> usize {
+    n.min(lift_rows(d)) * lifted_width(d)
+}
+
+/// `out ← φ(x̃)` for rows `r0..r0 + b` of the centred points `xt` (`[n, D]`, column-major), as a
+/// column-major `[b, lifted_width(D)]` slice: first the products `x̃_j x̃_l` for `l ≤ j` (l outer),
+/// then `x̃`, then 1.
+fn lift_block(xt: &DMatrix<f64>, r0: usize, b: usize, out: &mut [f64]) {
+    let (n, d) = xt.shape();
     let x = xt.as_slice();
-    let o = out.as_mut_slice();
+    let col = |j: usize| &x[j * n + r0..j * n + r0 + b];
     let mut f = 0;
     for l in 0..d {
-        let xl = &x[l * n..(l + 1) * n];
+        let xl = col(l);
         for j in l..d {
-            let xj = &x[j * n..(j + 1) * n];
-            for ((v, a), b) in o[f * n..(f + 1) * n].iter_mut().zip(xl).zip(xj) {
-                *v = a * b;
+            for ((v, a), c) in out[f * b..(f + 1) * b].iter_mut().zip(xl).zip(col(j)) {
+                *v = a * c;
             }
             f += 1;
         }
     }
-    o[f * n..(f + d) * n].copy_from_slice(x);
-    o[(f + d) * n..(f + d + 1) * n].fill(1.0);
+    for j in 0..d {
+        out[(f + j) * b..(f + j + 1) * b].copy_from_slice(col(j));
+    }
+    out[(f + d) * b..(f + d + 1) * b].fill(1.0);
 }
 
 /// Row-wise log-sum-exp of the column-major `[n, k]` slice `v`, into `out` (`[n]`).
@@ -104,27 +129,26 @@ fn row_logsumexp(v: &[f64], n: usize, k: usize, max: &mut [f64], out: &mut [f64]
 /// cluster that keeps its mass (≥ 1e-4/K), i.e. below f64 rounding.
 const R_SKIP: f64 = -64.0;
 
+/// The EM posterior, sparse (see the module doc), normalized per cluster after the E-step.
+struct Posterior {
+    /// Per cluster, the points within [`R_SKIP`] of their row's best cluster, in point order.
+    active: Vec<Vec<usize>>,
+    /// Their weights, aligned with `active`: `exp(logobs − row max)`, then the responsibility,
+    /// then the responsibility over the cluster's mass.
+    weight: Vec<Vec<f64>>,
+    /// Clusters that lost their mass and are refitted to all points with equal weights (GPS).
+    reboot: Vec<bool>,
+}
+
 /// The log mass of a cluster that lost all of it (ln of the smallest normal f64).
 const LOG_MASS_FLOOR: f64 = -708.0;
 
-/// For the column-major `[n, k]` slice `v`: `max[i] = max_k v_ik`, `v_ik ← exp(v_ik − max[i])`
-/// (0 below [`R_SKIP`]) and `sum[i] = Σ_k v_ik` (so `ln p(x_i) = max[i] + ln sum[i]`).
-fn row_exp_in_place(v: &mut [f64], n: usize, k: usize, max: &mut [f64], sum: &mut [f64]) {
+/// `max[i] = max_k v_ik` for the column-major `[n, k]` slice `v`.
+fn row_max_into(v: &[f64], n: usize, k: usize, max: &mut [f64]) {
     max.fill(f64::NEG_INFINITY);
     for c in 0..k {
         for (m, x) in max.iter_mut().zip(&v[c * n..(c + 1) * n]) {
             *m = m.max(*x);
-        }
-    }
-    sum.fill(0.0);
-    for c in 0..k {
-        for ((x, m), s) in v[c * n..(c + 1) * n].iter_mut().zip(max.iter()).zip(sum.iter_mut()) {
-            let d = *x - m;
-            // The clamp keeps `exp` off arguments with subnormal results (≈ 50× slower), which
-            // it would otherwise see: LLVM evaluates `exp` on both sides of the branch.
-            let e = d.max(R_SKIP).exp();
-            *x = if d > R_SKIP { e } else { 0.0 };
-            *s += *x;
         }
     }
 }
@@ -144,10 +168,13 @@ fn logsumexp_sparse(v: &[f64]) -> f64 {
 pub struct GmmConfig {
     /// Most EM iterations (GPS `max_iterations`, 100).
     pub max_iterations: usize,
-    /// Stop when the log-likelihood changes by less than this, absolutely (1e-2). GPS stops on a
-    /// decrease or on a change below 1e-5 of the previous value, which never fires for a negative
-    /// log-likelihood, so it stops only on a decrease or at max_iterations.
-    pub tol: f64,
+    /// Stop when the log-likelihood changes by less than this fraction of its previous value's
+    /// magnitude (1e-5). This is GPS's rule (`|ll − prevll| < 1e-5·prevll`) with the sign made
+    /// safe: GPS's never fires for a negative log-likelihood. On the benchmark's prior update
+    /// (2,000 points, D = 59, K = 50) both stop after 14 E-steps. GPS also stops on any decrease;
+    /// EM cannot decrease the likelihood beyond rounding and the covariance regularization, so
+    /// a decrease is treated as a small change and ends the fit here too.
+    pub rel_tol: f64,
     /// Added to every covariance's diagonal after each M-step (GPS: 1e-6).
     pub reg: f64,
     /// Seed of the k-means++ initialization.
@@ -158,7 +185,7 @@ pub struct GmmConfig {
 
 impl Default for GmmConfig {
     fn default() -> Self {
-        GmmConfig { max_iterations: 100, tol: 1e-2, reg: 1e-6, seed: 0, warmstart: true }
+        GmmConfig { max_iterations: 100, rel_tol: 1e-5, reg: 1e-6, seed: 0, warmstart: true }
     }
 }
 
@@ -168,8 +195,8 @@ pub struct Gmm {
     mu: Vec<DVector<f64>>,
     sigma: Vec<DMatrix<f64>>,
     logmass: Vec<f64>,
-    /// L_k⁻ᵀ for Σ_k = L_k L_kᵀ, cached for the E-step.
-    chol_inv_t: Vec<DMatrix<f64>>,
+    /// L_k⁻¹ for Σ_k = L_k L_kᵀ, cached for the E-step.
+    chol_inv: Vec<DMatrix<f64>>,
     /// Σ_i log (L_k)_ii = ½ log det Σ_k.
     half_logdet: Vec<f64>,
     /// The centre c of the lifted E-step (the mean of the last fit's data), `[D]`.
@@ -246,7 +273,7 @@ impl Gmm {
             mu,
             sigma,
             logmass: log_weights,
-            chol_inv_t: vec![DMatrix::zeros(d, d); k],
+            chol_inv: vec![DMatrix::zeros(d, d); k],
             half_logdet: vec![0.0; k],
             center: DVector::zeros(d),
             coef: DMatrix::zeros(0, 0),
@@ -295,23 +322,44 @@ impl Gmm {
         self.refresh_coefs();
 
         let mut xt = DMatrix::zeros(n, d);
-        let mut phi = DMatrix::zeros(n, lifted_width(d));
-        lift_into(data, &self.center, &mut xt, &mut phi);
+        center_into(data, &self.center, &mut xt);
+        let mut lifted = vec![0.0; lift_scratch(n, d)];
         let mut logobs = DMatrix::zeros(n, k);
         let mut dist = DMatrix::zeros(0, 0);
-        let mut w = DMatrix::zeros(n, k);
+        // The posterior kept sparse: per cluster, the points within R_SKIP of their row's best
+        // cluster (in point order) and their weights; the rest are below e⁻⁶⁴ of the row (see
+        // R_SKIP) and are neither exponentiated nor visited again. Peaked posteriors keep a few
+        // percent of the N × K entries.
+        let mut post = Posterior { active: vec![Vec::new(); k], weight: vec![Vec::new(); k], reboot: vec![false; k] };
         let mut buf = vec![0.0; n * d];
         // The fit to all points with equal weights, which every rebooted cluster gets.
         let mut uniform = None;
         let mut row_max = vec![0.0; n];
-        let mut row_lse = vec![0.0; n];
+        let mut row_sum = vec![0.0; n];
         let mut prevll = f64::NEG_INFINITY;
         for _ in 0..config.max_iterations {
-            self.estep_lifted(&phi, &mut dist, &mut logobs);
-            // One exp per entry within R_SKIP of its row's largest: e_ik = exp(logobs_ik − max_i),
-            // kept in `logobs`; the posterior is e_ik / Σ_k e_ik.
-            row_exp_in_place(logobs.as_mut_slice(), n, k, &mut row_max, &mut row_lse);
-            let ll: f64 = row_max.iter().zip(&row_lse).map(|(m, s)| m + s.ln()).sum();
+            self.estep_lifted(&xt, &mut lifted, &mut dist, &mut logobs);
+            // e_ik = exp(logobs_ik − max_i) for the kept entries, Σ_k e_ik per row; the posterior
+            // is e_ik / Σ_k e_ik and ln p(x_i) = max_i + ln Σ_k e_ik.
+            row_max_into(logobs.as_slice(), n, k, &mut row_max);
+            row_sum.fill(0.0);
+            for c in 0..k {
+                let (a, e) = (&mut post.active[c], &mut post.weight[c]);
+                a.clear();
+                e.clear();
+                for (i, (x, m)) in logobs.as_slice()[c * n..(c + 1) * n].iter().zip(&row_max).enumerate() {
+                    let v = x - m;
+                    if v > R_SKIP {
+                        a.push(i);
+                        e.push(v);
+                    }
+                }
+                for (v, &i) in e.iter_mut().zip(a.iter()) {
+                    *v = v.exp();
+                    row_sum[i] += *v;
+                }
+            }
+            let ll: f64 = row_max.iter().zip(&row_sum).map(|(m, s)| m + s.ln()).sum();
             if !ll.is_finite() {
                 return Err(Error::NonFinite {
                     what: "GMM log-likelihood".into(),
@@ -320,7 +368,7 @@ impl Gmm {
                 });
             }
             self.log_likelihoods.push(ll);
-            if (ll - prevll).abs() < config.tol {
+            if ll - prevll < config.rel_tol * prevll.abs() {
                 break;
             }
             prevll = ll;
@@ -328,11 +376,10 @@ impl Gmm {
             // normalized weights w_ik = r_ik / Σ_i r_ik.
             let mut total = 0.0;
             for c in 0..k {
-                let (src, dst) = (&logobs.as_slice()[c * n..(c + 1) * n], &mut w.as_mut_slice()[c * n..(c + 1) * n]);
                 let mut sum = 0.0;
-                for ((o, e), s) in dst.iter_mut().zip(src).zip(&row_lse) {
-                    *o = e / s;
-                    sum += *o;
+                for (v, &i) in post.weight[c].iter_mut().zip(&post.active[c]) {
+                    *v /= row_sum[i];
+                    sum += *v;
                 }
                 self.logmass[c] = sum;
                 total += sum;
@@ -344,18 +391,15 @@ impl Gmm {
                 // (as GPS's log-domain sums do) so no −∞ enters the next E-step.
                 self.logmass[c] = (mass / total).ln().max(LOG_MASS_FLOOR);
                 // Reboot clusters that lost their mass: refit them to all points equally (GPS).
-                let reboot = mass / total < min_mass;
-                let col = &mut w.as_mut_slice()[c * n..(c + 1) * n];
-                if reboot {
-                    col.fill(1.0 / n as f64);
-                } else {
+                post.reboot[c] = mass / total < min_mass;
+                if !post.reboot[c] {
                     let inv = 1.0 / mass;
-                    for v in col.iter_mut() {
+                    for v in post.weight[c].iter_mut() {
                         *v *= inv;
                     }
                 }
             }
-            self.mstep(data, &w, &mut buf, &mut uniform, config.reg)?;
+            self.mstep(data, &post, &mut buf, &mut uniform, config.reg)?;
         }
         Ok(())
     }
@@ -434,33 +478,36 @@ impl Gmm {
             }
         }
         self.logmass = vec![-(k as f64).ln(); k];
-        self.chol_inv_t = vec![DMatrix::zeros(d, d); k];
+        self.chol_inv = vec![DMatrix::zeros(d, d); k];
         self.half_logdet = vec![0.0; k];
         self.center = global_mu;
         self.same_as = (0..k).collect();
         self.refresh_factors()
     }
 
-    /// Recomputes L_k⁻ᵀ, ½ log det Σ_k and the E-step coefficients.
+    /// Recomputes L_k⁻¹, ½ log det Σ_k and the E-step coefficients.
     fn refresh_factors(&mut self) -> Result<()> {
         let d = self.mu[0].len();
         let mut l = DMatrix::zeros(d, d);
-        let mut inv = DMatrix::zeros(d, d);
         for c in 0..self.sigma.len() {
             let j = self.same_as[c];
             if j != c {
                 self.half_logdet[c] = self.half_logdet[j];
-                let (a, b) = self.chol_inv_t.split_at_mut(c);
+                let (a, b) = self.chol_inv.split_at_mut(c);
                 b[0].copy_from(&a[j]);
                 continue;
             }
+            // The panel factorization and the column-axpy inverse (`I L⁻¹`) vectorize; the
+            // textbook loops they replace read rows with stride D (3.3 → 1.7 ms per M-step at
+            // K = 50, D = 59). Both read the lower triangle only.
             l.copy_from(&self.sigma[c]);
-            if !cholesky_in_place(&mut l) {
+            if !cholesky_partial_strided(l.as_mut_slice(), d, d, d) {
                 return Err(Error::NotPositiveDefinite { what: format!("GMM covariance of cluster {c}") });
             }
             self.half_logdet[c] = (0..d).map(|i| l[(i, i)].ln()).sum();
-            lower_inverse(&l, &mut inv);
-            copy_transpose(&mut self.chol_inv_t[c], &inv);
+            let inv = &mut self.chol_inv[c];
+            inv.fill_with_identity();
+            solve_right_lower_in_place(inv.as_mut_slice(), d, l.as_slice(), d, d);
         }
         self.refresh_coefs();
         Ok(())
@@ -490,7 +537,7 @@ impl Gmm {
         let mut pm = DVector::zeros(d);
         for (u, &c) in uniq.iter().enumerate() {
             // P = L⁻ᵀ L⁻¹
-            mm(fm_mut(&mut p), false, 1.0, fm(&self.chol_inv_t[c]), fm(&self.chol_inv_t[c]).transpose());
+            mm(fm_mut(&mut p), false, 1.0, fm(&self.chol_inv[c]).transpose(), fm(&self.chol_inv[c]));
             mt.copy_from(&self.mu[c]);
             mt -= &self.center;
             pm.gemv(1.0, &p, &mt, 0.0);
@@ -510,17 +557,25 @@ impl Gmm {
         }
     }
 
-    /// `logobs[i, k] = log π_k + log N(x_i; μ_k, Σ_k)` from the lifted points `phi`
-    /// (`[n, lifted_width(D)]`, centred at `self.center`); `dist` is scratch for the squared
-    /// distances of the distinct clusters, `[n, columns of coef]`.
-    fn estep_lifted(&self, phi: &DMatrix<f64>, dist: &mut DMatrix<f64>, logobs: &mut DMatrix<f64>) {
-        let n = phi.nrows();
-        let d = self.mu[0].len();
+    /// `logobs[i, k] = log π_k + log N(x_i; μ_k, Σ_k)` from the points `xt` centred at
+    /// `self.center` (`[n, D]`), lifted [`lift_rows`] rows at a time
+    /// into `lifted` (scratch of [`lift_scratch`]); `dist` is scratch for the squared distances of the
+    /// distinct clusters, `[n, columns of coef]`.
+    fn estep_lifted(&self, xt: &DMatrix<f64>, lifted: &mut [f64], dist: &mut DMatrix<f64>, logobs: &mut DMatrix<f64>) {
+        let (n, d) = xt.shape();
+        let fw = lifted_width(d);
         let cst = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
         if dist.shape() != (n, self.coef.ncols()) {
             *dist = DMatrix::zeros(n, self.coef.ncols());
         }
-        mm(fm_mut(dist), false, 1.0, fm(phi), fm(&self.coef));
+        let block = lift_rows(d);
+        let mut dv = fm_mut(dist);
+        for r0 in (0..n).step_by(block) {
+            let b = block.min(n - r0);
+            lift_block(xt, r0, b, &mut lifted[..b * fw]);
+            let phi = MatRef::from_column_major_slice(&lifted[..b * fw], b, fw);
+            mm(dv.as_mut().subrows_mut(r0, b), false, 1.0, phi, fm(&self.coef));
+        }
         for c in 0..self.mu.len() {
             let base = self.logmass[c] - self.half_logdet[c] - cst;
             let u = self.coef_col[c];
@@ -532,15 +587,15 @@ impl Gmm {
         }
     }
 
-    /// Weighted means and covariances from column-normalized responsibilities `w` `[N, K]`,
-    /// skipping weights ≤ [`W_SKIP`]; `buf` is `N·D` scratch.
+    /// Weighted means and covariances from the normalized sparse posterior, skipping weights
+    /// ≤ [`W_SKIP`]; `buf` is `N·D` scratch.
     ///
-    /// Clusters whose weights are the reboot's `1/N` everywhere all get the equal-weight fit,
-    /// computed once per [`update`](Self::update) into `uniform` and shared (with their factors).
+    /// Rebooted clusters all get the equal-weight fit, computed once per
+    /// [`update`](Self::update) into `uniform` and shared (with their factors).
     fn mstep(
         &mut self,
         data: &DMatrix<f64>,
-        w: &DMatrix<f64>,
+        post: &Posterior,
         buf: &mut [f64],
         uniform: &mut Option<(DVector<f64>, DMatrix<f64>)>,
         reg: f64,
@@ -548,13 +603,13 @@ impl Gmm {
         let (n, d) = data.shape();
         let x = data.as_slice();
         let mut idx: Vec<usize> = Vec::with_capacity(n);
+        let mut wsel: Vec<f64> = Vec::with_capacity(n);
         let mut sw: Vec<f64> = Vec::with_capacity(n);
         let mut first_reboot = None;
         let uw = 1.0 / n as f64;
         for c in 0..self.mu.len() {
-            let wc = &w.as_slice()[c * n..(c + 1) * n];
             self.same_as[c] = c;
-            if wc.iter().all(|&v| v == uw) {
+            if post.reboot[c] {
                 let (mu, sigma) = uniform.get_or_insert_with(|| {
                     let mu: DVector<f64> = data.row_sum().transpose() * uw;
                     let mut sigma = scatter(data, &mu) * uw;
@@ -570,15 +625,21 @@ impl Gmm {
                 continue;
             }
             idx.clear();
-            idx.extend((0..n).filter(|&i| wc[i] > W_SKIP));
+            wsel.clear();
+            for (&i, &w) in post.active[c].iter().zip(&post.weight[c]) {
+                if w > W_SKIP {
+                    idx.push(i);
+                    wsel.push(w);
+                }
+            }
             let m = idx.len();
             let mu = &mut self.mu[c];
             for j in 0..d {
                 let col = &x[j * n..(j + 1) * n];
-                mu[j] = idx.iter().map(|&i| wc[i] * col[i]).sum();
+                mu[j] = idx.iter().zip(&wsel).map(|(&i, w)| w * col[i]).sum();
             }
             sw.clear();
-            sw.extend(idx.iter().map(|&i| wc[i].sqrt()));
+            sw.extend(wsel.iter().map(|w| w.sqrt()));
             // Rows √w_i (x_i − μ) of the active points, column-major [m, D].
             for j in 0..d {
                 let (col, mj) = (&x[j * n..(j + 1) * n], mu[j]);
@@ -677,9 +738,9 @@ impl Gmm {
         let n = pts.nrows();
         let mut logobs = DMatrix::zeros(n, self.mu.len());
         let mut xt = DMatrix::zeros(n, d);
-        let mut phi = DMatrix::zeros(n, lifted_width(d));
-        lift_into(pts, &self.center, &mut xt, &mut phi);
-        self.estep_lifted(&phi, &mut DMatrix::zeros(0, 0), &mut logobs);
+        center_into(pts, &self.center, &mut xt);
+        let mut lifted = vec![0.0; lift_scratch(n, d)];
+        self.estep_lifted(&xt, &mut lifted, &mut DMatrix::zeros(0, 0), &mut logobs);
         Ok(logobs)
     }
 
@@ -772,7 +833,7 @@ mod tests {
         let centers = [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 5.0]];
         let data = blobs(&centers, 200, 0.5, 4);
         let mut g = Gmm::new();
-        let config = GmmConfig { tol: 1e-9, ..Default::default() };
+        let config = GmmConfig { rel_tol: 1e-12, ..Default::default() };
         g.update(&data, 3, &config).unwrap();
         for c in &centers {
             let c = DVector::from_column_slice(c);
@@ -798,7 +859,7 @@ mod tests {
         // Overlapping clusters and more components than blobs: EM has work to do.
         let data = blobs(&[[0.0, 0.0, 0.0], [1.5, 0.5, 0.0]], 150, 1.0, 5);
         let mut g = Gmm::new();
-        g.update(&data, 4, &GmmConfig { tol: 1e-10, max_iterations: 60, ..Default::default() }).unwrap();
+        g.update(&data, 4, &GmmConfig { rel_tol: 1e-12, max_iterations: 60, ..Default::default() }).unwrap();
         let ll = g.log_likelihoods();
         assert!(ll.len() > 5, "{ll:?}");
         for p in ll.windows(2) {
@@ -833,6 +894,99 @@ mod tests {
             assert_eq!((p.m, p.n0), (q.m, q.n0));
         }
         assert!(g.inference_groups(&pts, 5).is_err());
+    }
+
+    /// GPS's EM as written (dense posterior, explicit inverses, no skipping), from the same
+    /// start, for `iters` iterations: the log-likelihoods and the final parameters.
+    fn dense_em(
+        g0: &Gmm,
+        data: &DMatrix<f64>,
+        iters: usize,
+        reg: f64,
+    ) -> (Vec<f64>, Vec<DVector<f64>>, Vec<DMatrix<f64>>) {
+        let (n, d) = data.shape();
+        let k = g0.num_clusters();
+        let (mut mu, mut sigma, mut logmass) = (g0.mu.clone(), g0.sigma.clone(), g0.logmass.clone());
+        let cst = 0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
+        let mut lls = Vec::new();
+        for _ in 0..iters {
+            let mut logobs = DMatrix::zeros(n, k);
+            for c in 0..k {
+                let inv = sigma[c].clone().try_inverse().unwrap();
+                let half_logdet = 0.5 * sigma[c].determinant().ln();
+                for i in 0..n {
+                    let r = data.row(i).transpose() - &mu[c];
+                    logobs[(i, c)] = logmass[c] - half_logdet - cst - 0.5 * r.dot(&(&inv * &r));
+                }
+            }
+            let lse: Vec<f64> = (0..n).map(|i| logsumexp(logobs.row(i).transpose().as_slice())).collect();
+            lls.push(lse.iter().sum());
+            let mut w = DMatrix::from_fn(n, k, |i, c| (logobs[(i, c)] - lse[i]).exp());
+            let mass: Vec<f64> = (0..k).map(|c| w.column(c).sum()).collect();
+            let total: f64 = mass.iter().sum();
+            for c in 0..k {
+                logmass[c] = (mass[c] / total).ln();
+                let col = if mass[c] / total < 1e-4 / k as f64 {
+                    DVector::from_element(n, 1.0 / n as f64)
+                } else {
+                    w.column(c) / mass[c]
+                };
+                w.set_column(c, &col);
+                mu[c] = data.transpose() * w.column(c);
+                let mut s = DMatrix::zeros(d, d);
+                for i in 0..n {
+                    let r = data.row(i).transpose() - &mu[c];
+                    s.ger(w[(i, c)], &r, &r, 1.0);
+                }
+                sigma[c] = s + DMatrix::identity(d, d) * reg;
+            }
+        }
+        (lls, mu, sigma)
+    }
+
+    #[test]
+    fn blocked_lifted_sparse_em_matches_the_dense_formulas() {
+        // D = 20: 231 lifted features, 380 rows per block, so the 1,200 points take 4 blocks.
+        let (n, d, k) = (1200, 20, 6);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+        let centers: Vec<Vec<f64>> = (0..4).map(|_| (0..d).map(|_| 3.0 * normal()).collect()).collect();
+        let data = DMatrix::from_fn(n, d, |i, j| centers[i % 4][j] + (0.5 + 0.1 * j as f64) * normal());
+        assert!(n > lift_rows(d) * 3, "the test must cover several blocks");
+        let mut g = Gmm::new();
+        g.update(&data, k, &GmmConfig { max_iterations: 2, ..Default::default() }).unwrap();
+        let start = g.clone();
+        let iters = 8;
+        g.update(&data, k, &GmmConfig { max_iterations: iters, rel_tol: f64::NEG_INFINITY, ..Default::default() })
+            .unwrap();
+        let (lls, mu, sigma) = dense_em(&start, &data, iters, GmmConfig::default().reg);
+        assert_eq!(g.log_likelihoods().len(), iters);
+        for (a, b) in g.log_likelihoods().iter().zip(&lls) {
+            assert!((a - b).abs() <= 1e-9 * b.abs(), "log-likelihood {a} vs dense {b}");
+        }
+        // The dense run did one more M-step than the last E-step the fit recorded: compare the
+        // parameters after the same number of M-steps.
+        for c in 0..k {
+            assert!((&g.means()[c] - &mu[c]).amax() <= 1e-9 * mu[c].amax().max(1.0), "mean {c}");
+            assert!((&g.covariances()[c] - &sigma[c]).amax() <= 1e-9 * sigma[c].amax().max(1.0), "covariance {c}");
+        }
+    }
+
+    #[test]
+    fn em_stops_on_a_small_relative_change() {
+        let data = blobs(&[[0.0, 0.0, 0.0], [1.5, 0.5, 0.0]], 150, 1.0, 5);
+        for rel_tol in [1e-3, 1e-4] {
+            let mut g = Gmm::new();
+            g.update(&data, 4, &GmmConfig { rel_tol, ..Default::default() }).unwrap();
+            let ll = g.log_likelihoods();
+            let n = ll.len();
+            assert!((3..100).contains(&n), "{rel_tol}: {n} iterations");
+            // Every earlier change was larger than the threshold; the last one was not.
+            for p in ll[..n - 1].windows(2) {
+                assert!(p[1] - p[0] >= rel_tol * p[0].abs(), "{rel_tol}: stopped late: {ll:?}");
+            }
+            assert!(ll[n - 1] - ll[n - 2] < rel_tol * ll[n - 2].abs(), "{rel_tol}: {ll:?}");
+        }
     }
 
     #[test]

@@ -123,7 +123,9 @@ pub fn loss_reference(
     check_batch(demos, samples, horizon, dx)?;
     let cost = params.cost();
     let per_step = |t: &IocTrajectory| -> Vec<f64> {
-        (0..horizon).map(|s| cost.state_cost(&t.states[s * dx..(s + 1) * dx])).collect()
+        let mut c = vec![0.0; horizon];
+        cost.state_costs_into(&t.states[..horizon * dx], &mut c);
+        c
     };
     let lcr =
         |c: &[f64]| (1..c.len().saturating_sub(1)).map(|t| (c[t + 1] - 2.0 * c[t] + c[t - 1]).powi(2)).sum::<f64>();
@@ -184,9 +186,7 @@ pub fn partition_stats(
     let sr: Vec<&IocTrajectory> = samples.iter().collect();
     check_batch(&dr, &sr, horizon, dx)?;
     let cost = params.cost();
-    let total = |t: &IocTrajectory| -> f64 {
-        (0..horizon).map(|s| cost.state_cost(&t.states[s * dx..(s + 1) * dx])).sum::<f64>() + t.action_cost
-    };
+    let total = |t: &IocTrajectory| -> f64 { cost.state_cost_sum(&t.states, horizon) + t.action_cost };
     let (cd, cs): (Vec<f64>, Vec<f64>) = (demos.iter().map(total).collect(), samples.iter().map(total).collect());
     let log_w = |c: &[f64], t: &[IocTrajectory]| -> Vec<f64> { c.iter().zip(t).map(|(c, t)| -c - t.log_q).collect() };
     let (wd, ws) = (log_w(&cd, demos), log_w(&cs, samples));
