@@ -154,8 +154,16 @@ fn a_policy_step_that_fails_leaves_the_state_as_it_was() {
     assert!(true_cost(&spec, 4, 2).err().unwrap().to_string().contains("x[0:6]"));
     assert_eq!(alg.policies()[0], &before);
     set = gcl::sample::SampleSet::from_trajectories(&trajs[0]).unwrap();
-    alg.iteration(&[set], cost.as_ref(), None).unwrap();
+    alg.iteration(&[set.clone()], cost.as_ref(), None).unwrap();
     assert_eq!(alg.iteration_count(), 1);
+    // The shared prior's refit is timed apart from the conditions' clocks (GCL adds it to the
+    // iteration's dynamics seconds); without a shared prior there is none.
+    assert_eq!(alg.shared_prior_seconds(), 0.0);
+    let mut shared_config = config.algorithm;
+    shared_config.shared_prior = true;
+    let mut shared = TrajOptAlgorithm::new(shared_config, alg.policies().into_iter().cloned().collect()).unwrap();
+    shared.iteration(&[set], cost.as_ref(), None).unwrap();
+    assert!(shared.shared_prior_seconds() > 0.0);
 }
 
 fn gcl_bin() -> Command {

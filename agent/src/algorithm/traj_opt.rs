@@ -126,6 +126,9 @@ pub struct TrajOptAlgorithm {
     /// The prior of all conditions when `config.shared_prior`.
     shared: Option<DynamicsPriorGmm>,
     iteration: usize,
+    /// Wall seconds of the last iteration's shared-prior update (0 without a shared prior): it
+    /// runs before the per-condition threads, so no condition's clock holds it.
+    shared_prior_seconds: f64,
 }
 
 impl TrajOptAlgorithm {
@@ -170,7 +173,7 @@ impl TrajOptAlgorithm {
             c.max_samples = c.max_samples.saturating_mul(conditions.len());
             DynamicsPriorGmm::new(c)
         });
-        Ok(TrajOptAlgorithm { config, conditions, shared, iteration: 0 })
+        Ok(TrajOptAlgorithm { config, conditions, shared, iteration: 0, shared_prior_seconds: 0.0 })
     }
 
     /// Resumes from saved per-condition states (and the shared prior, when the config has one)
@@ -190,7 +193,13 @@ impl TrajOptAlgorithm {
                 config.shared_prior
             )));
         }
-        Ok(TrajOptAlgorithm { config, conditions, shared: shared.or(fresh.shared), iteration })
+        Ok(TrajOptAlgorithm {
+            config,
+            conditions,
+            shared: shared.or(fresh.shared),
+            iteration,
+            shared_prior_seconds: 0.0,
+        })
     }
 
     /// The prior of all conditions, when `config.shared_prior`.
@@ -211,6 +220,12 @@ impl TrajOptAlgorithm {
     /// The current controller of every condition (what to sample next).
     pub fn policies(&self) -> Vec<&LinearGaussianPolicy> {
         self.conditions.iter().map(|c| &c.policy).collect()
+    }
+
+    /// Wall seconds the last [`iteration`](Self::iteration) spent refitting the shared dynamics
+    /// prior (0 without one), before the per-condition work.
+    pub fn shared_prior_seconds(&self) -> f64 {
+        self.shared_prior_seconds
     }
 
     /// One iteration on `samples[m]`, the samples of condition m drawn from its current
@@ -242,6 +257,7 @@ impl TrajOptAlgorithm {
         let config = self.config;
         // The shared prior learns from every condition's samples first, on a copy, so a failure
         // below leaves it as it was.
+        let started = std::time::Instant::now();
         let shared = match &self.shared {
             Some(p) => {
                 let mut p = p.clone();
@@ -250,6 +266,7 @@ impl TrajOptAlgorithm {
             }
             None => None,
         };
+        let shared_prior_seconds = if shared.is_some() { started.elapsed().as_secs_f64() } else { 0.0 };
         let shared_ref = shared.as_ref();
         let iteration = self.iteration as u64;
         let results: Vec<Result<(ConditionState, ConditionReport)>> = std::thread::scope(|scope| {
@@ -284,6 +301,7 @@ impl TrajOptAlgorithm {
         if shared.is_some() {
             self.shared = shared;
         }
+        self.shared_prior_seconds = shared_prior_seconds;
         self.iteration += 1;
         Ok(reports)
     }

@@ -171,7 +171,7 @@ pub struct GmmConfig {
     /// Stop when the log-likelihood changes by less than this fraction of its previous value's
     /// magnitude (1e-5). This is GPS's rule (`|ll − prevll| < 1e-5·prevll`) with the sign made
     /// safe: GPS's never fires for a negative log-likelihood. On the benchmark's prior update
-    /// (2,000 points, D = 59, K = 50) both stop after 14 E-steps. GPS also stops on any decrease;
+    /// (2,000 points, D = 59, K = 50) both stop after 20 E-steps. GPS also stops on any decrease;
     /// EM cannot decrease the likelihood beyond rounding and the covariance regularization, so
     /// a decrease is treated as a small change and ends the fit here too.
     pub rel_tol: f64,
@@ -558,9 +558,9 @@ impl Gmm {
     }
 
     /// `logobs[i, k] = log π_k + log N(x_i; μ_k, Σ_k)` from the points `xt` centred at
-    /// `self.center` (`[n, D]`), lifted [`lift_rows`] rows at a time
-    /// into `lifted` (scratch of [`lift_scratch`]); `dist` is scratch for the squared distances of the
-    /// distinct clusters, `[n, columns of coef]`.
+    /// `self.center` (`[n, D]`), lifted [`lift_rows`] rows at a time into `lifted` (scratch of
+    /// [`lift_scratch`]); `dist` is scratch for the squared distances of the distinct clusters,
+    /// `[n, columns of coef]`.
     fn estep_lifted(&self, xt: &DMatrix<f64>, lifted: &mut [f64], dist: &mut DMatrix<f64>, logobs: &mut DMatrix<f64>) {
         let (n, d) = xt.shape();
         let fw = lifted_width(d);

@@ -422,7 +422,8 @@ pub struct Timings {
     pub sampling: f64,
     /// Importance weights and IOC steps.
     pub ioc: f64,
-    /// Dynamics fits (wall time, apportioned: see [`Gcl::iteration`]).
+    /// Dynamics fits and the shared prior's refit (wall time, the fits apportioned: see
+    /// [`Gcl::iteration`]).
     pub dynamics: f64,
     /// Cost quadratization, step-size rule and policy steps (wall time, apportioned).
     pub policy: f64,
@@ -647,7 +648,9 @@ impl Gcl {
         } else {
             Vec::new()
         };
-        let policy_wall = policy_started.elapsed().as_secs_f64();
+        // The shared prior's refit (if any) is dynamics work that no condition's clock holds.
+        let shared_prior = if policy_step { next.algorithm.shared_prior_seconds() } else { 0.0 };
+        let policy_wall = (policy_started.elapsed().as_secs_f64() - shared_prior).max(0.0);
         // Conditions run on parallel threads, so their own clocks overlap; the wall time of the
         // step is split between dynamics and policy in the ratio of their summed clocks.
         let (dyn_sum, pol_sum): (f64, f64) =
@@ -680,7 +683,7 @@ impl Gcl {
             seconds: Timings {
                 sampling,
                 ioc: ioc_seconds,
-                dynamics: policy_wall * dyn_share,
+                dynamics: shared_prior + policy_wall * dyn_share,
                 policy: policy_wall * (1.0 - dyn_share),
                 total: started.elapsed().as_secs_f64(),
             },
