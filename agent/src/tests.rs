@@ -457,6 +457,23 @@ fn forward_pass_propagates_the_dynamics_noise() {
         mx = &f * &mu + &p.c;
         sx = &f * &s * f.transpose() + &w;
     }
+    // The η search's state-only pass: the same state blocks (and so the same KL), its action
+    // blocks untouched.
+    let mut state = crate::traj_opt::lqr::Marginals::zeros(horizon, dx, du);
+    let mut ws = LqrWorkspace::new(horizon, dx, du);
+    crate::traj_opt::lqr::state_forward_into(&policy, &p.dynamics, &mut ws, &mut state);
+    for t in 0..horizon {
+        let (a, b) = (state.sigma[t].view((0, 0), (dx, dx)), m.sigma[t].view((0, 0), (dx, dx)));
+        assert!((a - b).norm() <= 1e-12 * b.norm(), "Σx at t = {t}");
+        assert!(
+            (state.mu[t].rows(0, dx) - m.mu[t].rows(0, dx)).norm() <= 1e-12 * (1.0 + m.mu[t].norm()),
+            "μx at t = {t}"
+        );
+        assert_eq!(state.sigma[t].view((dx, dx), (du, du)).amax(), 0.0);
+    }
+    let prev = random_policy(horizon, dx, du, 0.3, 94);
+    let (kl_state, kl_full) = (traj_kl(&state, &policy, &prev).unwrap(), traj_kl(&m, &policy, &prev).unwrap());
+    assert!((kl_state - kl_full).abs() <= 1e-12 * kl_full.abs(), "{kl_state} vs {kl_full}");
 }
 
 #[test]

@@ -57,6 +57,13 @@ pub struct LqrWorkspace {
     fs: DMatrix<f64>,
     sx: DMatrix<f64>,
     mx: DVector<f64>,
+    /// `A = F_x + F_u K`, `A Σx` (`[dX, dX]`), `F_u Σ_u` (`[dX, dU]`), `K μx + k` (`[dU]`) and
+    /// the next `μx`: the state-only forward pass.
+    ax: DMatrix<f64>,
+    asx: DMatrix<f64>,
+    fus: DMatrix<f64>,
+    mu: DVector<f64>,
+    mx_next: DVector<f64>,
     /// Per step, `−log p̂(u|x)` quadratized, laid out like `qa`: quadratic part
     /// `[K̂ᵀP̂K̂, −K̂ᵀP̂; −P̂K̂, P̂]`, linear part `[K̂ᵀP̂k̂; −P̂k̂]`.
     prior_qa: Vec<DMatrix<f64>>,
@@ -81,6 +88,11 @@ impl LqrWorkspace {
             fs: DMatrix::zeros(dx, dz),
             sx: DMatrix::zeros(dx, dx),
             mx: DVector::zeros(dx),
+            ax: DMatrix::zeros(dx, dx),
+            asx: DMatrix::zeros(dx, dx),
+            fus: DMatrix::zeros(dx, du),
+            mu: DVector::zeros(du),
+            mx_next: DVector::zeros(dx),
             prior_qa: vec![DMatrix::zeros(dz, dz + 1); horizon],
             quu: vec![DMatrix::zeros(du, du); horizon],
         }
@@ -362,6 +374,45 @@ pub(crate) fn forward_into(
             symmetrize(&mut ws.sx);
             ws.mx.copy_from(&dynamics.fv[t]);
             ws.mx.gemv(1.0, f, &out.mu[t], 1.0);
+        }
+    }
+}
+
+/// The state blocks of [`forward_into`]'s marginals only: `out.mu[t][..dX]` and
+/// `out.sigma[t][..dX, ..dX]` (the action blocks are left as they were), which is all the KL
+/// reads. It propagates `Σx_{t+1} = A Σx Aᵀ + F_u Σ_u F_uᵀ + Σ^dyn` with `A = F_x + F_u K`
+/// (algebraically `F Σ Fᵀ + Σ^dyn` on the joint) and never forms the `[dX+dU]²` joint: square
+/// `dX` products instead of `dX × (dX+dU+1)` ones, for the η search's repeated passes.
+pub(crate) fn state_forward_into(
+    policy: &LinearGaussianPolicy,
+    dynamics: &LinearGaussianDynamics,
+    ws: &mut LqrWorkspace,
+    out: &mut Marginals,
+) {
+    let (horizon, dx, du) = (policy.horizon(), policy.dx(), policy.du());
+    ws.sx.copy_from(&dynamics.x0sigma);
+    ws.mx.copy_from(&dynamics.x0mu);
+    for t in 0..horizon {
+        let (k, kb) = (&policy.gain[t], &policy.bias[t]);
+        out.sigma[t].view_mut((0, 0), (dx, dx)).copy_from(&ws.sx);
+        out.mu[t].rows_mut(0, dx).copy_from(&ws.mx);
+        if t + 1 < horizon {
+            let f = &dynamics.fm[t];
+            let fu = fblock(f, (0, dx), (dx, du));
+            ws.ax.copy_from(&f.view((0, 0), (dx, dx)));
+            mm(fm_mut(&mut ws.ax), true, 1.0, fu, fm(k));
+            mm(fm_mut(&mut ws.asx), false, 1.0, fm(&ws.ax), fm(&ws.sx));
+            mm(fm_mut(&mut ws.fus), false, 1.0, fu, fm(&policy.covar[t]));
+            ws.sx.copy_from(&dynamics.dyn_covar[t]);
+            mm(fm_mut(&mut ws.sx), true, 1.0, fm(&ws.asx), fm(&ws.ax).transpose());
+            mm(fm_mut(&mut ws.sx), true, 1.0, fm(&ws.fus), fu.transpose());
+            symmetrize(&mut ws.sx);
+            ws.mu.copy_from(kb);
+            ws.mu.gemv(1.0, k, &ws.mx, 1.0);
+            ws.mx_next.copy_from(&dynamics.fv[t]);
+            ws.mx_next.gemv(1.0, &f.view((0, 0), (dx, dx)), &ws.mx, 1.0);
+            ws.mx_next.gemv(1.0, &f.view((0, dx), (dx, du)), &ws.mu, 1.0);
+            std::mem::swap(&mut ws.mx, &mut ws.mx_next);
         }
     }
 }

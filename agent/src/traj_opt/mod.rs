@@ -138,7 +138,8 @@ impl TrajOptLqr {
         let mut used = eta;
         for itr in 0..c.max_iterations {
             used = lqr::backward_into(dynamics, cost, eta, c.into(), &mut self.ws, &mut policy)?;
-            lqr::forward_into(&policy, dynamics, &mut self.ws, &mut self.marginals);
+            // The KL reads the state marginals only.
+            lqr::state_forward_into(&policy, dynamics, &mut self.ws, &mut self.marginals);
             kl = kl::kl_unchecked(&self.marginals, &policy, prev).iter().sum();
             if !kl.is_finite() {
                 return Err(Error::NonFinite {
