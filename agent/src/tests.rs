@@ -461,7 +461,7 @@ fn forward_pass_propagates_the_dynamics_noise() {
     // blocks untouched.
     let mut state = crate::traj_opt::lqr::Marginals::zeros(horizon, dx, du);
     let mut ws = LqrWorkspace::new(horizon, dx, du);
-    crate::traj_opt::lqr::state_forward_into(&policy, &p.dynamics, &mut ws, &mut state);
+    crate::traj_opt::lqr::forward_into(&policy, &p.dynamics, &mut ws, &mut state, crate::traj_opt::lqr::Blocks::State);
     for t in 0..horizon {
         let (a, b) = (state.sigma[t].view((0, 0), (dx, dx)), m.sigma[t].view((0, 0), (dx, dx)));
         assert!((a - b).norm() <= 1e-12 * b.norm(), "Σx at t = {t}");

@@ -37,7 +37,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{fm, fm_mut, mm};
 use crate::policy::LinearGaussianPolicy;
 use crate::sample::SampleSet;
-use crate::traj_opt::lqr::{LqrWorkspace, Marginals, backward_into, forward_into};
+use crate::traj_opt::lqr::{Blocks, LqrWorkspace, Marginals, backward_into, forward_into};
 use crate::traj_opt::{TrajOptConfig, TrajOptLqr, kl};
 
 /// What to run. `Default` is the peg-sized problem from seed 0, 20 repeats, a text table.
@@ -467,7 +467,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport> {
         flops::backward(horizon, dx, du),
         None,
     );
-    let t_fwd = time(reps, || forward_into(&pol, &p.dynamics, &mut ws, &mut marg));
+    let t_fwd = time(reps, || forward_into(&pol, &p.dynamics, &mut ws, &mut marg, Blocks::Joint));
     push("forward", "one forward pass (state-action marginals)", t_fwd, reps, flops::forward(horizon, dx, du), None);
     let mut kl_val = 0.0;
     let t_kl = time(reps, || kl_val = kl::kl_unchecked(&marg, &pol, &p.prev).iter().sum());

@@ -339,65 +339,42 @@ pub fn backward(
     Ok((out, eta))
 }
 
+/// Which blocks of the marginals a forward pass fills.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Blocks {
+    /// The whole state-action marginals (GPS `forward`).
+    Joint,
+    /// The state blocks only, `mu[t][..dX]` and `sigma[t][..dX, ..dX]` (the action blocks are
+    /// left as they were): all the KL reads, for the η search's repeated passes. It propagates
+    /// `Σx' = A Σx Aᵀ + F_u Σ^pol F_uᵀ + Σ^dyn` with `A = F_x + F_u K` (algebraically the joint
+    /// form below) and never forms the `[dX+dU]²` joint: square `dX` products instead of
+    /// `dX × (dX+dU)` ones.
+    State,
+}
+
 /// GPS `forward`: the state-action marginals of `policy` under `dynamics`, into `out`:
 /// `Σ_t = [Σx, Σx Kᵀ; K Σx, K Σx Kᵀ + Σ^pol]`, `μ_t = [μx; K μx + k]`,
-/// `Σx' = F Σ_t Fᵀ + Σ^dyn`, `μx' = F μ_t + f`.
+/// `Σx' = F Σ_t Fᵀ + Σ^dyn`, `μx' = F μ_t + f`; with [`Blocks::State`], only the state blocks.
 pub(crate) fn forward_into(
     policy: &LinearGaussianPolicy,
     dynamics: &LinearGaussianDynamics,
     ws: &mut LqrWorkspace,
     out: &mut Marginals,
+    blocks: Blocks,
 ) {
     let (horizon, dx, du) = (policy.horizon(), policy.dx(), policy.du());
     ws.sx.copy_from(&dynamics.x0sigma);
     ws.mx.copy_from(&dynamics.x0mu);
     for t in 0..horizon {
         let (k, kb) = (&policy.gain[t], &policy.bias[t]);
-        let s = &mut out.sigma[t];
-        mm(fm_mut(&mut ws.kx), false, 1.0, fm(k), fm(&ws.sx)); // K Σx
-        s.view_mut((0, 0), (dx, dx)).copy_from(&ws.sx);
-        s.view_mut((dx, 0), (du, dx)).copy_from(&ws.kx);
-        copy_transpose(&mut s.view_mut((0, dx), (dx, du)), &ws.kx);
-        s.view_mut((dx, dx), (du, du)).copy_from(&policy.covar[t]);
-        mm(fm_mut(s).submatrix_mut(dx, dx, du, du), true, 1.0, fm(&ws.kx), fm(k).transpose());
-        symmetrize(s);
-        let m = &mut out.mu[t];
-        m.rows_mut(0, dx).copy_from(&ws.mx);
-        let mut mu_u = m.rows_mut(dx, du);
-        mu_u.copy_from(kb);
-        mu_u.gemv(1.0, k, &ws.mx, 1.0);
-        if t + 1 < horizon {
-            let f = &dynamics.fm[t];
-            mm(fm_mut(&mut ws.fs), false, 1.0, fm(f), fm(s));
-            ws.sx.copy_from(&dynamics.dyn_covar[t]);
-            mm(fm_mut(&mut ws.sx), true, 1.0, fm(&ws.fs), fm(f).transpose());
-            symmetrize(&mut ws.sx);
-            ws.mx.copy_from(&dynamics.fv[t]);
-            ws.mx.gemv(1.0, f, &out.mu[t], 1.0);
-        }
-    }
-}
-
-/// The state blocks of [`forward_into`]'s marginals only: `out.mu[t][..dX]` and
-/// `out.sigma[t][..dX, ..dX]` (the action blocks are left as they were), which is all the KL
-/// reads. It propagates `Σx_{t+1} = A Σx Aᵀ + F_u Σ_u F_uᵀ + Σ^dyn` with `A = F_x + F_u K`
-/// (algebraically `F Σ Fᵀ + Σ^dyn` on the joint) and never forms the `[dX+dU]²` joint: square
-/// `dX` products instead of `dX × (dX+dU+1)` ones, for the η search's repeated passes.
-pub(crate) fn state_forward_into(
-    policy: &LinearGaussianPolicy,
-    dynamics: &LinearGaussianDynamics,
-    ws: &mut LqrWorkspace,
-    out: &mut Marginals,
-) {
-    let (horizon, dx, du) = (policy.horizon(), policy.dx(), policy.du());
-    ws.sx.copy_from(&dynamics.x0sigma);
-    ws.mx.copy_from(&dynamics.x0mu);
-    for t in 0..horizon {
-        let (k, kb) = (&policy.gain[t], &policy.bias[t]);
-        out.sigma[t].view_mut((0, 0), (dx, dx)).copy_from(&ws.sx);
-        out.mu[t].rows_mut(0, dx).copy_from(&ws.mx);
-        if t + 1 < horizon {
-            let f = &dynamics.fm[t];
+        let f = &dynamics.fm[t];
+        let last = t + 1 == horizon;
+        if blocks == Blocks::State {
+            out.sigma[t].view_mut((0, 0), (dx, dx)).copy_from(&ws.sx);
+            out.mu[t].rows_mut(0, dx).copy_from(&ws.mx);
+            if last {
+                continue;
+            }
             let fu = fblock(f, (0, dx), (dx, du));
             ws.ax.copy_from(&f.view((0, 0), (dx, dx)));
             mm(fm_mut(&mut ws.ax), true, 1.0, fu, fm(k));
@@ -413,6 +390,28 @@ pub(crate) fn state_forward_into(
             ws.mx_next.gemv(1.0, &f.view((0, 0), (dx, dx)), &ws.mx, 1.0);
             ws.mx_next.gemv(1.0, &f.view((0, dx), (dx, du)), &ws.mu, 1.0);
             std::mem::swap(&mut ws.mx, &mut ws.mx_next);
+            continue;
+        }
+        let s = &mut out.sigma[t];
+        mm(fm_mut(&mut ws.kx), false, 1.0, fm(k), fm(&ws.sx)); // K Σx
+        s.view_mut((0, 0), (dx, dx)).copy_from(&ws.sx);
+        s.view_mut((dx, 0), (du, dx)).copy_from(&ws.kx);
+        copy_transpose(&mut s.view_mut((0, dx), (dx, du)), &ws.kx);
+        s.view_mut((dx, dx), (du, du)).copy_from(&policy.covar[t]);
+        mm(fm_mut(s).submatrix_mut(dx, dx, du, du), true, 1.0, fm(&ws.kx), fm(k).transpose());
+        symmetrize(s);
+        let m = &mut out.mu[t];
+        m.rows_mut(0, dx).copy_from(&ws.mx);
+        let mut mu_u = m.rows_mut(dx, du);
+        mu_u.copy_from(kb);
+        mu_u.gemv(1.0, k, &ws.mx, 1.0);
+        if !last {
+            mm(fm_mut(&mut ws.fs), false, 1.0, fm(f), fm(s));
+            ws.sx.copy_from(&dynamics.dyn_covar[t]);
+            mm(fm_mut(&mut ws.sx), true, 1.0, fm(&ws.fs), fm(f).transpose());
+            symmetrize(&mut ws.sx);
+            ws.mx.copy_from(&dynamics.fv[t]);
+            ws.mx.gemv(1.0, f, &out.mu[t], 1.0);
         }
     }
 }
@@ -423,6 +422,6 @@ pub fn forward(policy: &LinearGaussianPolicy, dynamics: &LinearGaussianDynamics)
     let (horizon, dx, du) = (policy.horizon(), policy.dx(), policy.du());
     let mut ws = LqrWorkspace::new(horizon, dx, du);
     let mut out = Marginals::zeros(horizon, dx, du);
-    forward_into(policy, dynamics, &mut ws, &mut out);
+    forward_into(policy, dynamics, &mut ws, &mut out, Blocks::Joint);
     Ok(out)
 }

@@ -139,7 +139,7 @@ impl TrajOptLqr {
         for itr in 0..c.max_iterations {
             used = lqr::backward_into(dynamics, cost, eta, c.into(), &mut self.ws, &mut policy)?;
             // The KL reads the state marginals only.
-            lqr::state_forward_into(&policy, dynamics, &mut self.ws, &mut self.marginals);
+            lqr::forward_into(&policy, dynamics, &mut self.ws, &mut self.marginals, lqr::Blocks::State);
             kl = kl::kl_unchecked(&self.marginals, &policy, prev).iter().sum();
             if !kl.is_finite() {
                 return Err(Error::NonFinite {

@@ -1,7 +1,7 @@
 //! The step-size rule of Levine et al. 2015 as GPS implements it (`_stepadjust`,
 //! `_set_new_mult`), and the expected cost it compares (GPS `estimate_cost`).
 
-use super::lqr::{LqrWorkspace, Marginals, check_problem, forward_into};
+use super::lqr::{Blocks, LqrWorkspace, Marginals, check_problem, forward_into};
 use crate::cost::TrajCost;
 use crate::dynamics::LinearGaussianDynamics;
 use crate::error::{Error, Result};
@@ -75,7 +75,7 @@ pub fn estimate_cost(
     let (horizon, dx, du) = (policy.horizon(), policy.dx(), policy.du());
     let mut ws = LqrWorkspace::new(horizon, dx, du);
     let mut m = Marginals::zeros(horizon, dx, du);
-    forward_into(policy, dynamics, &mut ws, &mut m);
+    forward_into(policy, dynamics, &mut ws, &mut m, Blocks::Joint);
     expected_cost_of_marginals(&m, cost)
 }
 
