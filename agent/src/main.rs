@@ -140,6 +140,10 @@ enum Command {
         /// Print a machine-readable summary (JSON) as the last line.
         #[arg(long)]
         json: bool,
+        /// Units (GCL runs, baselines) run at once [default: one per core, at most 4]; the
+        /// results do not depend on it.
+        #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+        jobs: Option<usize>,
     },
     /// The paper's Appendix B consistency evaluation: KL(learned ‖ true) on the point mass for
     /// true and estimated demo weights, no importance weights and no MaxEnt, over seeds.
@@ -386,7 +390,7 @@ fn main() -> ExitCode {
                 json,
             })
         }
-        Command::Experiment { config, run_dir, markdown, tiny, json } => {
+        Command::Experiment { config, run_dir, markdown, tiny, json, jobs } => {
             commands::experiment::run_experiment(&commands::experiment::ExperimentArgs {
                 config: &config,
                 run_dir: run_dir.as_deref(),
@@ -394,6 +398,7 @@ fn main() -> ExitCode {
                 tiny,
                 json,
                 zenoh: &zenoh,
+                jobs: jobs.unwrap_or(0),
             })
         }
         Command::Consistency {

@@ -23,8 +23,12 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn run_tiny(config: &str, dir: &Path, markdown: &Path) -> Output {
+    run_tiny_jobs(config, dir, markdown, 2)
+}
+
+fn run_tiny_jobs(config: &str, dir: &Path, markdown: &Path, jobs: usize) -> Output {
     gcl_bin()
-        .args(["experiment", "--config", config, "--tiny", "--json", "--run-dir"])
+        .args(["experiment", "--config", config, "--tiny", "--json", "--jobs", &jobs.to_string(), "--run-dir"])
         .arg(dir)
         .arg("--markdown")
         .arg(markdown)
@@ -119,6 +123,29 @@ fn reacher_experiment_tiny_over_a_spawned_python_server() {
     let summary = last_json(&ok(&run_tiny("configs/reacher.toml", &run, &md)));
     check_outputs("reacher", &run, &md, &summary, true);
     assert!(summary["peak_rss_bytes"]["server"].as_u64().unwrap() > 0, "the spawned server's memory is reported");
+    // Units run two at a time above; one at a time, every unit's numbers are the same (each
+    // seeds its own rollouts and minibatches), the ablation's reuse of the main runs included.
+    let serial = last_json(&ok(&run_tiny_jobs("configs/reacher.toml", &dir.join("serial"), &md, 1)));
+    let strip = |v: &serde_json::Value| {
+        let mut v = v.clone();
+        strip_seconds(&mut v);
+        v
+    };
+    assert_eq!(strip(&summary["main"]), strip(&serial["main"]));
+    assert_eq!(strip(&summary["ablation"]), strip(&serial["ablation"]));
+    assert_ne!(summary["ablation"], serde_json::Value::Array(Vec::new()));
+}
+
+/// `v` without its wall-clock fields (`seconds`), which depend on the schedule.
+fn strip_seconds(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Object(m) => {
+            m.remove("seconds");
+            m.values_mut().for_each(strip_seconds);
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(strip_seconds),
+        _ => {}
+    }
 }
 
 #[test]

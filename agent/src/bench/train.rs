@@ -15,7 +15,7 @@ use crate::algorithm::gcl::{GclSummary, Timings};
 use crate::sampler::{Sampler, SamplerOptions};
 
 use crate::commands::consistency::{ConsistencyArgs, run_one};
-use crate::commands::train::train;
+use crate::commands::train::{Progress, train};
 
 fn mean_timings(h: &[GclSummary]) -> (Timings, f64) {
     let n = h.len().max(1) as f64;
@@ -84,7 +84,7 @@ pub fn run_bench(repeats: usize, iterations: usize, write_inputs: Option<&Path>,
         ..TrainConfig::default()
     };
     let started = Instant::now();
-    let nav = train(&config, &dir.join("run"), true, &Default::default())?;
+    let nav = train(&config, &dir.join("run"), Progress::Quiet, &Default::default())?;
     let nav_run = started.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&dir);
     let (nav_t, nav_sps) = mean_timings(&nav.history);

@@ -19,7 +19,7 @@ use crate::algorithm::optimize::{self, Init, OptimizeConfig, TaskInfo};
 use crate::io::demos::Demos;
 use crate::sampler::{Sampler, SamplerOptions};
 
-use crate::commands::train::{evaluate, train};
+use crate::commands::train::{Progress, evaluate, train};
 
 /// Settings of the demo that the tests shrink.
 pub struct DemoArgs<'a> {
@@ -61,7 +61,7 @@ pub fn run_demo(a: &DemoArgs<'_>) -> Result<()> {
         ..TrainConfig::default()
     };
     // Nav2D in process: no zenoh network.
-    let t = train(&train_config, &a.run_dir.join("run"), false, &Default::default())?;
+    let t = train(&train_config, &a.run_dir.join("run"), Progress::Bar, &Default::default())?;
     let mut session = t.session;
     let evals = evaluate(&mut session, &t.gcl, 5)?;
     let demos = Demos::load(&demos_path)?;

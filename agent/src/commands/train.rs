@@ -236,9 +236,21 @@ pub(crate) struct Trained {
     pub(crate) seconds: f64,
 }
 
-/// Runs (or resumes) GCL into `dir`; `quiet` hides the progress bar and the per-iteration lines;
+/// Where [`train`] shows its progress.
+#[derive(Clone, Copy)]
+pub(crate) enum Progress<'a> {
+    /// Nothing (a checkpoint reloaded, a benchmark).
+    Quiet,
+    /// A bar of its own on stderr, and each iteration's line.
+    Bar,
+    /// A bar among others (units run at once), each iteration's line tagged with the label.
+    Multi(&'a indicatif::MultiProgress, &'a str),
+}
+
+/// Runs (or resumes) GCL into `dir`, showing its progress as `progress` says;
 /// `zenoh` is the network of a `zenoh:` env address.
-pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohOptions) -> Result<Trained> {
+pub(crate) fn train(train: &TrainConfig, dir: &Path, progress: Progress<'_>, zenoh: &ZenohOptions) -> Result<Trained> {
+    let quiet = matches!(progress, Progress::Quiet);
     let started = Instant::now();
     let mut session = Session::open(train, zenoh)?;
     let (mut folder, resumed) = TrainFolder::open(dir, &session)?;
@@ -264,7 +276,11 @@ pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohO
         c.ioc.steps,
         dir.display()
     );
-    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(c.run.iterations as u64) };
+    let (bar, tag) = match progress {
+        Progress::Quiet => (ProgressBar::hidden(), String::new()),
+        Progress::Bar => (ProgressBar::new(c.run.iterations as u64), String::new()),
+        Progress::Multi(m, label) => (m.add(ProgressBar::new(c.run.iterations as u64)), format!("[{label}] ")),
+    };
     bar.set_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} iterations  {elapsed_precise}  {msg}  {prefix}")
             .expect("valid template"),
@@ -276,7 +292,7 @@ pub(crate) fn train(train: &TrainConfig, dir: &Path, quiet: bool, zenoh: &ZenohO
         let true_cost = true_cost.as_deref().map(|c| c as &(dyn Cost + Sync));
         let (task, demos): (&TaskInfo, &DemoData) = (task, demos);
         let r = gcl.run(sampler, task, config, demos, true_cost, |s, g| {
-            let line = format_summary(s);
+            let line = format!("{tag}{}", format_summary(s));
             // A hidden bar (stderr not a terminal) drops println; the log must still show it.
             if bar.is_hidden() {
                 if !quiet {
@@ -407,7 +423,7 @@ pub fn run_train(
     if let Some(n) = iterations {
         train_config.iterations = n;
     }
-    let t = train(&train_config, &dir, false, zenoh)?;
+    let t = train(&train_config, &dir, Progress::Bar, zenoh)?;
     let mut session = t.session;
     let n = session.config.run.samples_per_condition;
     let evals = evaluate(&mut session, &t.gcl, n)?;

@@ -22,7 +22,11 @@ mod plots;
 mod tables;
 
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
+
+use indicatif::MultiProgress;
 
 use crate::error::{Context, Error, Result, bail};
 use serde::{Deserialize, Serialize};
@@ -45,7 +49,7 @@ use gymwire_bridge::zenoh_transport::ZenohOptions;
 use gymwire_bridge::{Address, SpawnOptions, SpawnedServer};
 use gymwire_proto::rollout::Trajectory;
 
-use crate::commands::train::{Session, train};
+use crate::commands::train::{Progress, Session, train};
 
 /// What the command line sets.
 pub struct ExperimentArgs<'a> {
@@ -61,6 +65,17 @@ pub struct ExperimentArgs<'a> {
     pub json: bool,
     /// The zenoh network of a `zenoh:` env address (the `gcl` flags).
     pub zenoh: &'a ZenohOptions,
+    /// Units (GCL runs, baselines) run at once; 0: [`default_jobs`]. A unit's result does not
+    /// depend on it: every unit seeds its own rollouts and minibatches.
+    pub jobs: usize,
+}
+
+/// Units at once by default: one per core, at most 4. A unit's own threads (per-condition
+/// dynamics and policy steps, parallel rollouts) keep a core busy only part of the time (the
+/// IOC steps are one thread), so one unit leaves most of a second core idle; past 4 the one
+/// env server (its Python steps take turns on the GIL) becomes the limit.
+pub fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get()).min(4)
 }
 
 /// The task metric (and success rate) of one set of controllers.
@@ -131,6 +146,13 @@ const DEMONSTRATOR_SEED: u64 = 0xDE30;
 struct Usage {
     /// Sum of the units' own times (demos, each run), seconds.
     compute_seconds: f64,
+    /// Wall-clock time of the invocations, summed, seconds (units run at once overlap, so this
+    /// is less than `compute_seconds` with `jobs` > 1).
+    #[serde(default)]
+    wall_seconds: f64,
+    /// Units run at once by the last invocation.
+    #[serde(default)]
+    jobs: usize,
     /// Largest peak resident memory of the agent process over the invocations, bytes.
     peak_agent: Option<u64>,
     /// Likewise for the env server it spawned.
@@ -144,11 +166,14 @@ struct Experiment {
     address: String,
     demos: PathBuf,
     sketch: Option<[usize; 2]>,
-    units_done: usize,
+    /// Units started, for the progress lines.
+    units_done: AtomicUsize,
     started: Instant,
     /// Sum of the units' times (see [`Usage`]).
     compute_seconds: f64,
     zenoh: ZenohOptions,
+    /// The per-unit progress bars (one per running unit).
+    bars: MultiProgress,
 }
 
 /// `gcl experiment`: the whole experiment, resumed unit by unit; tables to stdout, the run
@@ -184,16 +209,17 @@ pub fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
         dir,
         address,
         sketch,
-        units_done: 0,
+        units_done: AtomicUsize::new(0),
         started,
         compute_seconds: 0.0,
         zenoh: a.zenoh.clone(),
+        bars: MultiProgress::new(),
     };
+    let jobs = if a.jobs == 0 { default_jobs() } else { a.jobs };
 
     let demo_score = x.demos()?;
     let demonstrator = x.demonstrator()?;
-    let main = x.main()?;
-    let ablation = x.ablation(&main)?;
+    let (main, ablation) = x.units(jobs)?;
     let tables = Tables { demo: demo_score, demonstrator, main, ablation };
     let seconds = started.elapsed().as_secs_f64();
     let saved: Usage = std::fs::read_to_string(x.dir.join("usage.json"))
@@ -203,6 +229,8 @@ pub fn run_experiment(a: &ExperimentArgs<'_>) -> Result<()> {
     let max = |a: Option<u64>, b: Option<u64>| a.max(b);
     let usage = Usage {
         compute_seconds: x.compute_seconds,
+        wall_seconds: saved.wall_seconds + started.elapsed().as_secs_f64(),
+        jobs,
         peak_agent: max(saved.peak_agent, gymwire_bridge::spawn::peak_rss_of("/proc/self/status")),
         peak_server: max(saved.peak_server, server.as_ref().and_then(SpawnedServer::peak_rss_bytes)),
     };
@@ -252,14 +280,15 @@ fn sketch_axes(c: &ExperimentConfig) -> Option<[usize; 2]> {
 }
 
 impl Experiment {
-    fn progress(&mut self, what: &str) {
-        self.units_done += 1;
-        eprintln!(
-            "gcl experiment {}: [{}] {what} ({:.0} s)",
-            self.cfg.name,
-            self.units_done,
-            self.started.elapsed().as_secs_f64()
-        );
+    fn progress(&self, what: &str) {
+        let n = self.units_done.fetch_add(1, Ordering::Relaxed) + 1;
+        let line =
+            format!("gcl experiment {}: [{n}] {what} ({:.0} s)", self.cfg.name, self.started.elapsed().as_secs_f64());
+        if self.bars.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bars.suspend(|| eprintln!("{line}"));
+        }
     }
 
     fn sampler(&self) -> Result<Sampler> {
@@ -392,22 +421,26 @@ impl Experiment {
 
     /// One GCL run into `sub/label`, with its score, curve and (with held-out starts) the
     /// re-optimized cost from them.
-    fn gcl_run(&mut self, sub: &str, init: PolicyInit, seed: u64, variant: Variant) -> Result<UnitResult> {
+    fn gcl_run(&self, sub: &str, init: PolicyInit, seed: u64, variant: Variant) -> Result<UnitResult> {
         let label =
             format!("{}-{}-s{seed}", if variant == Variant::Full { "gcl" } else { variant.name() }, init_name(init));
         let dir = self.dir.join(sub).join(&label);
         if let Some(r) = Self::load_unit(&dir.join("result.json")) {
-            self.compute_seconds += r.seconds;
             if seed == 0 && sub == "main" && !dir.join("frame.png").exists() {
                 // A unit finished before frames were rendered: its checkpoint has the controllers.
-                let t = train(&self.train_config(init, seed, variant), &dir.join("run"), true, &self.zenoh)?;
+                let t = train(&self.train_config(init, seed, variant), &dir.join("run"), Progress::Quiet, &self.zenoh)?;
                 self.save_frame(&dir, &t.session.task, &t.gcl.algorithm.policies())?;
             }
             return Ok(r);
         }
         self.progress(&format!("{sub}/{label}"));
         let started = Instant::now();
-        let t = train(&self.train_config(init, seed, variant), &dir.join("run"), false, &self.zenoh)?;
+        let t = train(
+            &self.train_config(init, seed, variant),
+            &dir.join("run"),
+            Progress::Multi(&self.bars, &format!("{sub}/{label}")),
+            &self.zenoh,
+        )?;
         let mut session = t.session;
         let per_itr = (session.task.conditions.len() * session.config.run.samples_per_condition) as f64;
         let history = std::fs::read_to_string(dir.join("run/metrics.jsonl")).context("the run's metrics.jsonl")?;
@@ -439,18 +472,16 @@ impl Experiment {
             ..UnitResult::default()
         };
         Self::save_unit(&dir, &r)?;
-        self.compute_seconds += r.seconds;
         Ok(r)
     }
 
     /// The relative-entropy IRL baseline for one seed: the cost learned from samples of the
     /// fixed initial controllers (demos in the background set, importance weights as GCL's),
     /// re-optimized by the policy step after each budget.
-    fn relent_run(&mut self, seed: u64) -> Result<UnitResult> {
+    fn relent_run(&self, seed: u64) -> Result<UnitResult> {
         let label = format!("relent-s{seed}");
         let dir = self.dir.join("main").join(&label);
         if let Some(r) = Self::load_unit(&dir.join("result.json")) {
-            self.compute_seconds += r.seconds;
             return Ok(r);
         }
         self.progress(&format!("main/{label}"));
@@ -505,7 +536,6 @@ impl Experiment {
         }
         out.seconds = started.elapsed().as_secs_f64();
         Self::save_unit(&dir, &out)?;
-        self.compute_seconds += out.seconds;
         Ok(out)
     }
 
@@ -644,44 +674,107 @@ impl Experiment {
             .collect()
     }
 
-    fn main(&mut self) -> Result<MainResults> {
-        let mut gcl = Vec::new();
-        for &init in &self.cfg.main.inits.clone() {
-            let runs = (0..self.cfg.main.seeds as u64)
-                .map(|s| self.gcl_run("main", init, s, Variant::Full))
-                .collect::<Result<Vec<_>>>()?;
-            gcl.push((init, runs));
+    /// Every unit of the main comparison and the ablation, `jobs` at once: the main
+    /// comparison's GCL runs and baselines, then the ablation's variants (its `full` runs are
+    /// the main comparison's). Units are started in that order; after a failure no new one
+    /// starts, the running ones finish (and are saved for the resume), and the first failure
+    /// in unit order is the error.
+    fn units(&mut self, jobs: usize) -> Result<(MainResults, Ablation)> {
+        let (main, ab) = (self.cfg.main.clone(), self.cfg.ablation.clone());
+        let mut units = Vec::new();
+        for &init in &main.inits {
+            units.extend((0..main.seeds as u64).map(|seed| Unit::Gcl {
+                sub: "main",
+                init,
+                seed,
+                variant: Variant::Full,
+            }));
         }
-        let relent = if self.cfg.main.baseline_budgets.is_empty() {
-            Vec::new()
-        } else {
-            (0..self.cfg.main.seeds as u64).map(|s| self.relent_run(s)).collect::<Result<Vec<_>>>()?
+        if !main.baseline_budgets.is_empty() {
+            units.extend((0..main.seeds as u64).map(|seed| Unit::Relent { seed }));
+        }
+        // The main comparison's run of (init, seed), the ablation's `full` variant reuses.
+        let reused = |init: PolicyInit, seed: u64| {
+            let i = main.inits.iter().position(|&i| i == init)?;
+            (seed < main.seeds as u64).then(|| i * main.seeds + seed as usize)
         };
-        Ok(MainResults { gcl, relent })
+        let mut table = Vec::new();
+        for &variant in &ab.variants {
+            for &init in &ab.inits {
+                let mut at = Vec::new();
+                for seed in 0..ab.seeds as u64 {
+                    match reused(init, seed).filter(|_| variant == Variant::Full) {
+                        Some(i) => at.push(i),
+                        None => {
+                            at.push(units.len());
+                            units.push(Unit::Gcl { sub: "ablation", init, seed, variant });
+                        }
+                    }
+                }
+                table.push((variant, init, at));
+            }
+        }
+        let mut results = self.run_units(&units, jobs)?;
+        let ablation =
+            table.into_iter().map(|(v, i, at)| (v, i, at.into_iter().map(|k| results[k].clone()).collect())).collect();
+        let n_gcl = main.inits.len() * main.seeds;
+        let relent = results
+            .split_off(n_gcl)
+            .into_iter()
+            .take(if main.baseline_budgets.is_empty() { 0 } else { main.seeds })
+            .collect();
+        let mut it = results.into_iter();
+        let gcl = main.inits.iter().map(|&init| (init, it.by_ref().take(main.seeds).collect())).collect();
+        Ok((MainResults { gcl, relent }, ablation))
     }
 
-    fn ablation(&mut self, main: &MainResults) -> Result<Vec<(Variant, PolicyInit, Vec<UnitResult>)>> {
-        let a = self.cfg.ablation.clone();
-        let mut out = Vec::new();
-        for &variant in &a.variants {
-            for &init in &a.inits {
-                let mut runs = Vec::new();
-                for seed in 0..a.seeds as u64 {
-                    let reused = (variant == Variant::Full)
-                        .then(|| main.gcl.iter().find(|(i, _)| *i == init))
-                        .flatten()
-                        .and_then(|(_, r)| r.get(seed as usize).cloned());
-                    runs.push(match reused {
-                        Some(r) => r,
-                        None => self.gcl_run("ablation", init, seed, variant)?,
-                    });
+    /// Runs `units` on `jobs` threads (see [`units`](Self::units)); their results in order.
+    fn run_units(&mut self, units: &[Unit], jobs: usize) -> Result<Vec<UnitResult>> {
+        let next = AtomicUsize::new(0);
+        let failed = AtomicBool::new(false);
+        let slots: Vec<Mutex<Option<Result<UnitResult>>>> = units.iter().map(|_| Mutex::new(None)).collect();
+        let this = &*self;
+        std::thread::scope(|s| {
+            for _ in 0..jobs.clamp(1, units.len().max(1)) {
+                s.spawn(|| {
+                    while !failed.load(Ordering::Relaxed) {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(&unit) = units.get(i) else { break };
+                        let r = match unit {
+                            Unit::Gcl { sub, init, seed, variant } => this.gcl_run(sub, init, seed, variant),
+                            Unit::Relent { seed } => this.relent_run(seed),
+                        };
+                        failed.fetch_or(r.is_err(), Ordering::Relaxed);
+                        *slots[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+                    }
+                });
+            }
+        });
+        let mut out = Vec::with_capacity(units.len());
+        for slot in slots {
+            match slot.into_inner().unwrap_or_else(|e| e.into_inner()) {
+                Some(r) => {
+                    let r = r?;
+                    self.compute_seconds += r.seconds;
+                    out.push(r);
                 }
-                out.push((variant, init, runs));
+                // Units are started in order, so an unstarted one follows a failed one.
+                None => bail!("internal: an experiment unit was not run and no earlier one failed"),
             }
         }
         Ok(out)
     }
 }
+
+/// One unit of the experiment: a GCL run into `sub/LABEL`, or a relative-entropy IRL baseline.
+#[derive(Clone, Copy, Debug)]
+enum Unit {
+    Gcl { sub: &'static str, init: PolicyInit, seed: u64, variant: Variant },
+    Relent { seed: u64 },
+}
+
+/// The ablation's arms: variant, init and the runs of each seed.
+type Ablation = Vec<(Variant, PolicyInit, Vec<UnitResult>)>;
 
 struct MainResults {
     gcl: Vec<(PolicyInit, Vec<UnitResult>)>,
@@ -693,7 +786,7 @@ struct Tables {
     /// The demos' controllers over many rollouts (see `Experiment::demonstrator`).
     demonstrator: Option<Score>,
     main: MainResults,
-    ablation: Vec<(Variant, PolicyInit, Vec<UnitResult>)>,
+    ablation: Ablation,
 }
 
 /// The policy step alone under `cost`, from zero-mean controllers, for `iterations`.
@@ -743,7 +836,7 @@ impl Experiment {
     fn summary_json(&self, t: &Tables, seconds: f64, usage: &Usage) -> serde_json::Value {
         json!({
             "name": self.cfg.name, "metric": self.cfg.metric, "seconds": seconds,
-            "compute_seconds": usage.compute_seconds,
+            "compute_seconds": usage.compute_seconds, "wall_seconds": usage.wall_seconds, "jobs": usage.jobs,
             "peak_rss_bytes": {"agent": usage.peak_agent, "server": usage.peak_server},
             "demos": t.demo,
             "demonstrator": t.demonstrator,
@@ -834,10 +927,11 @@ pub(super) mod fixture {
             address: "local:PointMass-v0".into(),
             demos: dir.join("demos.safetensors"),
             sketch: Some([0, 1]),
-            units_done: 0,
+            units_done: AtomicUsize::new(0),
             started: Instant::now(),
             compute_seconds: 12.0,
             zenoh: ZenohOptions::default(),
+            bars: MultiProgress::new(),
         }
     }
 

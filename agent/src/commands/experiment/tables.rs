@@ -10,9 +10,13 @@ impl Experiment {
         let per_itr = (c.train.conditions.len() * c.train.samples_per_condition) as f64;
         let mut s = String::new();
         let cmd = format!("gcl experiment --config {}{}", a.config.display(), if a.tiny { " --tiny" } else { "" });
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         s += &format!(
-            "Command: `{cmd}`; {:.1} min of run time (the units' own times summed over every invocation, \
-             resumes included), peak memory {} (agent) + {} (env server); 2 cores.\n\n",
+            "Command: `{cmd}`; {:.1} min wall-clock ({} units at once) and {:.1} min of the units' own times \
+             summed, each over every invocation, resumes included; peak memory {} (agent) + {} (env server); \
+             {cores} cores.\n\n",
+            usage.wall_seconds / 60.0,
+            usage.jobs.max(1),
             usage.compute_seconds / 60.0,
             mib(usage.peak_agent),
             mib(usage.peak_server)
@@ -319,11 +323,18 @@ mod tests {
             tiny: true,
             json: false,
             zenoh: &zenoh,
+            jobs: 2,
         };
-        let usage = Usage { compute_seconds: 90.0, peak_agent: Some(300 << 20), peak_server: None };
+        let usage = Usage {
+            compute_seconds: 90.0,
+            wall_seconds: 48.0,
+            jobs: 2,
+            peak_agent: Some(300 << 20),
+            peak_server: None,
+        };
         let md = x.markdown(&fixture::tables(), &usage, &args);
         assert!(md.contains("`gcl experiment --config configs/fixture.toml --tiny`"), "{md}");
-        assert!(md.contains("1.5 min") && md.contains("300 MiB"), "{md}");
+        assert!(md.contains("0.8 min wall-clock (2 units at once) and 1.5 min") && md.contains("300 MiB"), "{md}");
         assert!(md.contains("**Main comparison**"), "{md}");
         // Both GCL arms, the baseline and the ablation arm each have a row.
         for needle in ["RelEnt", "no_lcr", "10 samples", "20 samples"] {
