@@ -17,6 +17,7 @@ use crate::algorithm::TrajOptAlgorithm;
 use crate::algorithm::gcl::config::TrainConfig;
 use crate::algorithm::optimize::{self, Init, OptimizeConfig, TaskInfo};
 use crate::io::demos::Demos;
+use crate::policy::LinearGaussianPolicy;
 use crate::sampler::{Sampler, SamplerOptions};
 
 use crate::commands::train::{Progress, evaluate, train};
@@ -113,15 +114,23 @@ pub(crate) fn expert_demos(conditions: &[usize], iterations: usize) -> Result<De
     config.algorithm.traj_opt.kl_step = 1.0;
     let extra = 40usize.saturating_sub(conditions.len()).min(conditions.len());
     let per_condition: Vec<usize> = (0..conditions.len()).map(|m| if m < extra { 2 } else { 1 }).collect();
-    Ok(expert_demos_from(&mut sampler, &config, &per_condition, "gcl demo".into())?.0)
+    Ok(expert_demos_from(&mut sampler, &config, 1, &per_condition, "gcl demo".into())?.0)
 }
 
 /// Demonstrations as the paper made them: the policy step under the task's true cost with
 /// `config`, then `per_condition[m]` noisy rollouts of condition m's final controller. Returns
 /// the demos and their rollouts (with the env's `info`) by condition.
+///
+/// With `restarts` > 1 the policy step runs that many times, from seeds `config.seed`,
+/// `config.seed + 1`, …, and each condition keeps the run whose demos have the highest mean
+/// return (the lowest true cost; every run's demos are drawn with the same noise). The policy
+/// step is a local method: on the reacher a run from seed 0 leaves 3 of 12 conditions in a
+/// basin at a third of the others' cost (demos 4.7 cm from the target), one from seed 1 two
+/// other conditions, so a single run's demos are partly a draw of that luck.
 pub(crate) fn expert_demos_from(
     sampler: &mut Sampler,
     config: &OptimizeConfig,
+    restarts: usize,
     per_condition: &[usize],
     created_by: String,
 ) -> Result<(Demos, Vec<Vec<gymwire_proto::rollout::Trajectory>>)> {
@@ -134,32 +143,64 @@ pub(crate) fn expert_demos_from(
             per_condition.iter().sum::<usize>()
         );
     }
-    let cost = crate::cost::true_cost(sampler.spec(), dx, du)?;
-    let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(sampler, &task, config)?)?;
-    eprintln!(
-        "gcl: optimizing the expert controllers under the true cost ({} conditions, {} iterations)",
-        task.conditions.len(),
-        config.iterations
-    );
-    let bar = indicatif::ProgressBar::new(config.iterations as u64);
-    let last = optimize::run(sampler, &task, &mut alg, cost.as_ref(), config, |s, _| {
-        bar.inc(1);
-        bar.set_message(format!("cost {:.3}", s.cost));
-        Ok(())
-    })?;
-    bar.finish_and_clear();
-    if let Some(s) = last.last() {
-        let m: String = s.metrics.iter().map(|(k, v)| format!(" {k} {v:.4}")).collect();
-        eprintln!("gcl: expert after {} iterations: cost {:.3}{m}", s.iteration + 1, s.cost);
+    if restarts == 0 {
+        bail!("the expert needs at least 1 run of the policy step (restarts = 0)");
     }
-    let policies = alg.policies();
+    let cost = crate::cost::true_cost(sampler.spec(), dx, du)?;
     let most = per_condition.iter().copied().max().unwrap_or(1);
-    let mut trajs = optimize::sample_conditions(sampler, &task, &policies, most, 0xD3_05, Some(u64::MAX - 2))?;
+    let mut best: Vec<Option<ExpertRun>> = vec![None; task.conditions.len()];
+    for r in 0..restarts {
+        let config = OptimizeConfig { seed: config.seed.wrapping_add(r as u64), ..config.clone() };
+        let mut alg = TrajOptAlgorithm::new(config.algorithm, optimize::initial_policies(sampler, &task, &config)?)?;
+        let of = if restarts > 1 { format!(", run {} of {restarts}", r + 1) } else { String::new() };
+        eprintln!(
+            "gcl: optimizing the expert controllers under the true cost ({} conditions, {} iterations{of})",
+            task.conditions.len(),
+            config.iterations
+        );
+        let bar = indicatif::ProgressBar::new(config.iterations as u64);
+        let last = optimize::run(sampler, &task, &mut alg, cost.as_ref(), &config, |s, _| {
+            bar.inc(1);
+            bar.set_message(format!("cost {:.3}", s.cost));
+            Ok(())
+        })?;
+        bar.finish_and_clear();
+        if let Some(s) = last.last() {
+            let m: String = s.metrics.iter().map(|(k, v)| format!(" {k} {v:.4}")).collect();
+            eprintln!("gcl: expert after {} iterations: cost {:.3}{m}", s.iteration + 1, s.cost);
+        }
+        let policies = alg.policies();
+        let trajs = optimize::sample_conditions(sampler, &task, &policies, most, 0xD3_05, Some(u64::MAX - 2))?;
+        for (m, (t, p)) in trajs.into_iter().zip(&policies).enumerate() {
+            let ret = t.iter().map(|t| t.rewards.iter().sum::<f64>()).sum::<f64>() / t.len().max(1) as f64;
+            if best[m].as_ref().is_none_or(|b| ret > b.ret) {
+                best[m] = Some(ExpertRun { ret, policy: (*p).clone(), demos: t, run: r });
+            }
+        }
+    }
+    let best: Vec<_> = best.into_iter().flatten().collect();
+    if restarts > 1 {
+        let runs: Vec<usize> = best.iter().map(|b| b.run + 1).collect();
+        eprintln!("gcl: expert: per condition the best of {restarts} runs by its demos' return: runs {runs:?}");
+    }
+    let policies: Vec<&LinearGaussianPolicy> = best.iter().map(|b| &b.policy).collect();
+    let mut trajs: Vec<Vec<gymwire_proto::rollout::Trajectory>> = best.iter().map(|b| b.demos.clone()).collect();
     for (t, &n) in trajs.iter_mut().zip(per_condition) {
         t.truncate(n);
     }
     let d = Demos::from_rollouts(&task, &sampler.spec().metadata, &policies, &trajs, created_by)?;
     Ok((d, trajs))
+}
+
+/// One condition's outcome of one expert run (see [`expert_demos_from`]).
+#[derive(Clone)]
+struct ExpertRun {
+    /// Mean return of its demos.
+    ret: f64,
+    policy: LinearGaussianPolicy,
+    demos: Vec<gymwire_proto::rollout::Trajectory>,
+    /// 0-based run.
+    run: usize,
 }
 
 /// The goal of the Nav2D task from the demos' metadata.
@@ -168,5 +209,38 @@ fn demo_goal(d: &Demos) -> [f64; 2] {
     match g.map(|g| g.iter().filter_map(|v| v.as_f64()).collect::<Vec<_>>()) {
         Some(v) if v.len() == 2 => [v[0], v[1]],
         _ => [1.0, 0.0],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Mean return of each condition's demos.
+    fn returns(trajs: &[Vec<gymwire_proto::rollout::Trajectory>]) -> Vec<f64> {
+        trajs.iter().map(|t| t.iter().map(|t| t.rewards.iter().sum::<f64>()).sum::<f64>() / t.len() as f64).collect()
+    }
+
+    #[test]
+    fn expert_restarts_keep_each_conditions_best_run() {
+        let mut sampler = Sampler::connect("local:Nav2D-v0", &SamplerOptions::default()).unwrap();
+        let config = OptimizeConfig { conditions: vec![0, 1, 2, 3], iterations: 2, ..OptimizeConfig::default() };
+        let per = [2, 2, 2, 2];
+        let one = |seed: u64, sampler: &mut Sampler| {
+            let c = OptimizeConfig { seed, ..config.clone() };
+            returns(&expert_demos_from(sampler, &c, 1, &per, "test".into()).unwrap().1)
+        };
+        let (r0, r1) = (one(0, &mut sampler), one(1, &mut sampler));
+        let (d, trajs) = expert_demos_from(&mut sampler, &config, 2, &per, "test".into()).unwrap();
+        let best = returns(&trajs);
+        for m in 0..4 {
+            // Each condition has the better of the two runs' demos (the same noise in both).
+            assert!((best[m] - r0[m].max(r1[m])).abs() < 1e-9, "condition {m}: {best:?} vs {r0:?} / {r1:?}");
+        }
+        // The runs differ somewhere, so the choice is not vacuous.
+        assert!(r0.iter().zip(&r1).any(|(a, b)| (a - b).abs() > 1e-6), "{r0:?} {r1:?}");
+        assert_eq!(d.len(), 8);
+        let e = expert_demos_from(&mut sampler, &config, 0, &per, "test".into()).unwrap_err().to_string();
+        assert!(e.contains("restarts = 0"), "{e}");
     }
 }

@@ -18,6 +18,7 @@
 //! init = "zero"           # zero | lqr
 //! conditions = []         # [] = every condition the env declares
 //! demos = 20              # in all, spread over the conditions, the first get one more
+//! restarts = 1            # runs from successive seeds; per condition the lowest-cost demos
 //!
 //! [train]                 # gcl train's settings for every GCL run (gcl::algorithm::gcl::config)
 //! iterations = 15
@@ -118,6 +119,9 @@ pub struct ExpertToml {
     pub conditions: Vec<usize>,
     /// Demonstrations in all, spread over the conditions (the first ones get one more).
     pub demos: usize,
+    /// Runs of the policy step from successive seeds; each condition keeps the run whose demos
+    /// have the lowest true cost (`expert_demos_from`). 1: one run, as the paper.
+    pub restarts: usize,
 }
 
 impl Default for ExpertToml {
@@ -131,6 +135,7 @@ impl Default for ExpertToml {
             init: ExpertInit::Lqr,
             conditions: Vec::new(),
             demos: 40,
+            restarts: 1,
         }
     }
 }
@@ -305,8 +310,11 @@ impl ExperimentConfig {
         if self.metric.is_empty() {
             return Err("metric must name the task metric of the tables, e.g. \"distance\"".into());
         }
-        if self.expert.demos == 0 || self.expert.iterations == 0 {
-            return Err("[expert] demos and iterations must be ≥ 1".into());
+        if self.expert.demos == 0 || self.expert.iterations == 0 || self.expert.restarts == 0 {
+            return Err(format!(
+                "[expert] demos, iterations and restarts must be ≥ 1, got {}, {} and {}",
+                self.expert.demos, self.expert.iterations, self.expert.restarts
+            ));
         }
         if self.main.seeds == 0 || self.main.inits.is_empty() {
             return Err("[main] needs seeds ≥ 1 and at least one init".into());

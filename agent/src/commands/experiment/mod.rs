@@ -321,7 +321,8 @@ impl Experiment {
             oc.conditions.len()
         };
         let created_by = format!("gcl experiment {} (gcl {})", self.cfg.name, env!("CARGO_PKG_VERSION"));
-        let (d, trajs) = crate::commands::demo::expert_demos_from(&mut sampler, &oc, &e.per_condition(n), created_by)?;
+        let (d, trajs) =
+            crate::commands::demo::expert_demos_from(&mut sampler, &oc, e.restarts, &e.per_condition(n), created_by)?;
         // The demos' metric at their last step, on the training conditions (all demos where none
         // is on them).
         let on_train: Vec<&Vec<Trajectory>> = d
