@@ -72,8 +72,8 @@ pub struct ExperimentArgs<'a> {
 
 /// Units at once by default: one per core, at most 4. A unit's own threads (per-condition
 /// dynamics and policy steps, parallel rollouts) keep a core busy only part of the time (the
-/// IOC steps are one thread), so one unit leaves most of a second core idle; past 4 the one
-/// env server (its Python steps take turns on the GIL) becomes the limit.
+/// IOC steps are one thread), so one unit leaves most of a second core idle. The cap is a
+/// guess, not measured: the one env server's Python steps take turns on the GIL.
 pub fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get()).min(4)
 }
